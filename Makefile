@@ -1,0 +1,26 @@
+HOST ?= 127.0.0.1
+PORT ?= 8000
+PY := .venv/bin/python
+
+.PHONY: setup run test lint bench example
+
+setup:
+	@scripts/setup.sh
+
+## The service: API at http://$(HOST):$(PORT) with one worker; embedded Redis unless REDIS_URL is set.
+run: setup
+	$(PY) -m worker.cli serve --host $(HOST) --port $(PORT)
+
+## A design of the bundled example image from the command line.
+example: setup
+	$(PY) -m worker.cli design examples/heart.png --shape hemisphere --preset standard --out out/heart
+
+test:
+	@scripts/setup.sh --test
+	$(PY) -m pytest -q tests
+
+lint: setup
+	.venv/bin/ruff check .
+
+bench: setup
+	$(PY) benchmarks/run.py

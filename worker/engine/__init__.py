@@ -1,0 +1,1 @@
+"""The caustic design engine: a pure library (no HTTP, no Redis)."""

@@ -1,0 +1,109 @@
+"""The design parameters: one typed model, presets are instances of it.
+
+Units: millimetres for every length, the point light sits at (0, 0, light_height_mm)
+above the screen z = 0 (the jelly's base). Heights of the heightmap are millimetres of
+displacement of the jelly's top surface along its normal.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+ShapeKind = Literal["hemisphere", "cube", "half_cylinder", "rectangular_prism"]
+SHAPES: tuple[str, ...] = ("hemisphere", "cube", "half_cylinder", "rectangular_prism")
+RendererKind = Literal["fast", "mitsuba"]
+InitKind = Literal["flat", "ot"]
+PresetName = Literal["draft", "standard", "fine", "paper"]
+
+
+class DesignParams(BaseModel):
+    """Everything that decides a design. Frozen: derive a changed copy with ``model_copy``."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    # --- the jelly and the scene -------------------------------------------------------
+    shape: ShapeKind = "hemisphere"
+    size_mm: tuple[float, float, float] | None = Field(
+        default=None,
+        description="Bounding box (width x, depth y, height z) in mm; None takes the shape's "
+        "default for about 300 ml. See shapes.resolve_size for what each shape accepts.",
+    )
+    light_height_mm: float = Field(300.0, ge=30.0, le=5000.0)
+    ior: float = Field(1.35, ge=1.05, le=2.5, description="Refractive index of the jelly.")
+    extent_mm: tuple[float, float] | None = Field(
+        default=None,
+        description="Caustic rectangle (width x, height y) in mm, centred at the origin; None "
+        "takes the largest rectangle with the target's aspect inside the footprint.",
+    )
+
+    # --- the optimisation ------------------------------------------------------------------
+    preset: PresetName = "standard"
+    renderer: RendererKind = "fast"
+    render_res: int = Field(256, ge=16, le=2048, description="Caustic image, long side, px.")
+    heightmap_res: int = Field(256, ge=8, le=2048, description="Final heightmap, long side.")
+    upsampling_steps: int = Field(
+        3, ge=0, le=6, description="Coarse-to-fine levels after the first; each doubles the res."
+    )
+    iterations: int = Field(200, ge=0, le=100_000)
+    learning_rate: float = Field(0.02, gt=0.0, le=100.0)
+    spp: int = Field(16, ge=1, le=4096, description="Rays per caustic pixel per iteration.")
+    smoothing: float = Field(
+        1.0, ge=0.0, le=1e12, description="Lambda of the Laplacian term; 0 switches it off."
+    )
+    init: InitKind = "ot"
+    max_displacement_mm: float = Field(
+        12.0, gt=0.0, le=200.0, description="Heights are clipped to +- this after each step."
+    )
+    mesh_res: int = Field(384, ge=16, le=4096, description="Jelly top surface grid, long side.")
+    seed: int = Field(0, ge=0)
+
+    # --- outputs ---------------------------------------------------------------------------
+    preview_every: int = Field(10, ge=1, le=100_000)
+    checkpoint_every: int = Field(25, ge=1, le=100_000)
+    verify_spp: int = Field(64, ge=1, le=65536, description="Rays per pixel of the final render.")
+    mold_wall_mm: float = Field(4.0, ge=3.0, le=50.0)
+
+    @model_validator(mode="after")
+    def _check(self) -> DesignParams:
+        if self.heightmap_res >> self.upsampling_steps < 4:
+            raise ValueError(
+                f"heightmap_res {self.heightmap_res} with {self.upsampling_steps} upsampling "
+                "steps starts below 4 px; use fewer upsampling steps or a larger heightmap"
+            )
+        return self
+
+    @classmethod
+    def from_preset(cls, name: str, **overrides: object) -> DesignParams:
+        """A preset's parameters with the given fields replaced (None values are ignored)."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+        data = {**PRESETS[name], **{k: v for k, v in overrides.items() if v is not None}}
+        return cls(preset=name, **data)  # type: ignore[arg-type]
+
+
+# Presets are data. `paper` is the poster's settings; see README "Units" for how the
+# poster's numbers (lr 3e-5, lambda 1e7 in Mitsuba scene units) map onto millimetres.
+PRESETS: dict[str, dict[str, object]] = {
+    "draft": dict(
+        renderer="fast", render_res=64, heightmap_res=64, upsampling_steps=2, iterations=40,
+        learning_rate=0.05, spp=4, smoothing=1.0, init="ot", mesh_res=96, verify_spp=8,
+        preview_every=10, checkpoint_every=20,
+    ),
+    "standard": dict(
+        renderer="fast", render_res=256, heightmap_res=256, upsampling_steps=3, iterations=200,
+        learning_rate=0.02, spp=16, smoothing=1.0, init="ot", mesh_res=384, verify_spp=64,
+        preview_every=10, checkpoint_every=25,
+    ),
+    "fine": dict(
+        renderer="fast", render_res=512, heightmap_res=512, upsampling_steps=4, iterations=300,
+        learning_rate=0.02, spp=16, smoothing=1.0, init="ot", mesh_res=640, verify_spp=64,
+        preview_every=10, checkpoint_every=25,
+    ),
+    "paper": dict(
+        renderer="mitsuba", render_res=256, heightmap_res=256, upsampling_steps=3,
+        iterations=1000, learning_rate=3.0e-5, spp=256, smoothing=1.0e7, init="flat",
+        mesh_res=256, verify_spp=256, preview_every=10, checkpoint_every=25,
+    ),
+}

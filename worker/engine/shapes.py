@@ -1,0 +1,245 @@
+"""Starting shapes of the jelly and the heightmap's coordinate contract.
+
+Every module (mesh export, renderers, optimal-transport start) uses these definitions, so
+that the optimiser's surface and the exported mesh are the same surface.
+
+Coordinates: millimetres, z up, the jelly's flat base on z = 0, footprint centred at
+x = y = 0, the point light at (0, 0, light_height_mm).
+
+The top surface is ``P(x, y) = S(x, y) + fade(x, y) * h(x, y) * n(x, y)`` where ``S`` is
+the undisplaced top (``Shape.top``), ``n`` its outward unit normal, ``h`` the heightmap in
+mm and ``fade`` a weight that is 1 inside and falls smoothly to 0 at the footprint's
+boundary, so the sides stay as the shape has them and the rim never folds.
+
+Heightmap grid (vertex-aligned, the same orientation as an image seen from above):
+``h`` has shape ``(ny, nx)``; row ``i`` lies at ``y = +hy - 2 hy i / (ny - 1)`` (row 0 is the
++y edge) and column ``j`` at ``x = -hx + 2 hx j / (nx - 1)`` (column 0 is the -x edge), where
+``(hx, hy)`` are the footprint's half extents.
+
+Caustic images (targets and renders) cover the extent rectangle ``ex x ey`` centred at the
+origin on the plane z = 0, pixel-centred: pixel ``(r, c)`` of an ``H x W`` image has its centre
+at ``x = -ex/2 + (c + 0.5) ex / W``, ``y = +ey/2 - (r + 0.5) ey / H``. Brighter means more light.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from .params import SHAPES
+
+# Defaults sized for the poster's batch: about 300 ml of jelly.
+DEFAULT_SIZES_MM: dict[str, tuple[float, float, float]] = {
+    "hemisphere": (104.0, 104.0, 52.0),  # 2/3 pi 52^3 = 294 ml
+    "cube": (67.0, 67.0, 67.0),  # 301 ml
+    "half_cylinder": (94.0, 90.0, 45.0),  # length 94 along x, radius 45: 299 ml
+    "rectangular_prism": (100.0, 60.0, 50.0),  # 300 ml
+}
+MIN_SIZE_MM = 20.0
+MAX_SIZE_MM = 200.0
+
+
+def resolve_size(kind: str, size_mm: tuple[float, ...] | None) -> tuple[float, float, float]:
+    """The full (width, depth, height) in mm of a shape from what a user gave.
+
+    hemisphere: (diameter,) -- depth = diameter, height = radius.
+    cube: (edge,).
+    half_cylinder: (length, diameter) -- lying on its flat face, axis along x, height = radius.
+    rectangular_prism: (width, depth, height).
+    A full triple is accepted for every shape when it is consistent with the shape.
+    """
+    if kind not in SHAPES:
+        raise ValueError(f"unknown shape {kind!r}; choose one of {', '.join(SHAPES)}")
+    if size_mm is None or len(size_mm) == 0:
+        return DEFAULT_SIZES_MM[kind]
+    s = tuple(float(v) for v in size_mm)
+    if any(not math.isfinite(v) for v in s):
+        raise ValueError("size must be finite numbers of millimetres")
+    if kind == "hemisphere":
+        full = (s[0], s[0], s[0] / 2)
+    elif kind == "cube":
+        full = (s[0], s[0], s[0])
+    elif kind == "half_cylinder":
+        if len(s) == 1:
+            raise ValueError("half_cylinder needs length x diameter, for example 94x90")
+        full = (s[0], s[1], s[1] / 2)
+    else:
+        if len(s) != 3:
+            raise ValueError("rectangular_prism needs width x depth x height, e.g. 100x60x50")
+        full = (s[0], s[1], s[2])
+    if len(s) == 3 and any(abs(a - b) > 1e-6 * max(1.0, abs(b)) for a, b in zip(s, full)):
+        raise ValueError(
+            f"size {s[0]:g}x{s[1]:g}x{s[2]:g} does not fit a {kind}; "
+            f"it would be {full[0]:g}x{full[1]:g}x{full[2]:g}"
+        )
+    if len(s) > 3:
+        raise ValueError("size takes at most three numbers (width x depth x height)")
+    for name, v in zip(("width", "depth", "height"), full):
+        lo = MIN_SIZE_MM / 2 if (name == "height" and kind in ("hemisphere", "half_cylinder")) \
+            else MIN_SIZE_MM
+        if not lo <= v <= MAX_SIZE_MM:
+            raise ValueError(
+                f"{kind} {name} {v:g} mm is out of range; it must be between "
+                f"{lo:g} and {MAX_SIZE_MM:g} mm"
+            )
+    return full  # type: ignore[return-value]
+
+
+def _smoothstep(t: np.ndarray) -> np.ndarray:
+    t = np.clip(t, 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+@dataclass(frozen=True)
+class Shape:
+    """An undisplaced starting shape. All arrays are float64 numpy, lengths in mm."""
+
+    kind: str
+    width_mm: float
+    depth_mm: float
+    height_mm: float
+
+    @classmethod
+    def make(cls, kind: str, size_mm: tuple[float, ...] | None = None) -> Shape:
+        w, d, h = resolve_size(kind, size_mm)
+        return cls(kind, w, d, h)
+
+    # --- footprint ---------------------------------------------------------------------
+    @property
+    def half_extents(self) -> tuple[float, float]:
+        """(hx, hy): the footprint's bounding box is [-hx, hx] x [-hy, hy]."""
+        return self.width_mm / 2.0, self.depth_mm / 2.0
+
+    @property
+    def radius_mm(self) -> float:
+        """Radius of the curved top (hemisphere, half-cylinder); 0 for flat tops."""
+        if self.kind == "hemisphere":
+            return self.width_mm / 2.0
+        if self.kind == "half_cylinder":
+            return self.depth_mm / 2.0
+        return 0.0
+
+    @property
+    def flat_top(self) -> bool:
+        return self.kind in ("cube", "rectangular_prism")
+
+    def contains(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Bool mask: (x, y) lies inside the footprint (boundary included)."""
+        x, y = np.asarray(x, float), np.asarray(y, float)
+        hx, hy = self.half_extents
+        if self.kind == "hemisphere":
+            return x * x + y * y <= hx * hx * (1 + 1e-12)
+        return (np.abs(x) <= hx * (1 + 1e-12)) & (np.abs(y) <= hy * (1 + 1e-12))
+
+    def boundary_distance(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Distance in mm from (x, y) to the footprint's boundary (negative outside)."""
+        x, y = np.asarray(x, float), np.asarray(y, float)
+        hx, hy = self.half_extents
+        if self.kind == "hemisphere":
+            return hx - np.hypot(x, y)
+        return np.minimum(hx - np.abs(x), hy - np.abs(y))
+
+    @property
+    def fade_margin_mm(self) -> float:
+        """Width of the band along the boundary where the displacement fades to zero."""
+        return max(2.0, 0.06 * min(self.width_mm, self.depth_mm))
+
+    def fade(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Weight in [0, 1] of the displacement: 0 on the boundary, 1 a margin inside."""
+        return _smoothstep(self.boundary_distance(x, y) / self.fade_margin_mm)
+
+    # --- the undisplaced top -------------------------------------------------------------
+    def top(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Undisplaced top surface over (x, y): height z0 (...) and outward unit normal (..., 3).
+
+        Outside the footprint z0 is clamped to the rim height (0 for curved tops).
+        """
+        x, y = np.asarray(x, float), np.asarray(y, float)
+        n = np.zeros(x.shape + (3,))
+        if self.flat_top:
+            z0 = np.full(x.shape, self.height_mm)
+            n[..., 2] = 1.0
+            return z0, n
+        r = self.radius_mm
+        if self.kind == "hemisphere":
+            rho2 = np.minimum(x * x + y * y, r * r)
+            z0 = np.sqrt(r * r - rho2)
+            scale = np.sqrt(np.maximum(x * x + y * y, 1e-300) / np.maximum(rho2, 1e-300))
+            n[..., 0], n[..., 1], n[..., 2] = x / scale / r, y / scale / r, z0 / r
+            return z0, n
+        yc = np.clip(y, -r, r)
+        z0 = np.sqrt(r * r - yc * yc)
+        n[..., 1], n[..., 2] = yc / r, z0 / r
+        return z0, n
+
+    def displaced_top(self, x: np.ndarray, y: np.ndarray, h: np.ndarray) -> np.ndarray:
+        """P(x, y) = S + fade * h * n for heights h (same shape as x), as (..., 3)."""
+        z0, n = self.top(x, y)
+        s = np.stack([np.asarray(x, float), np.asarray(y, float), z0], axis=-1)
+        return s + (self.fade(x, y) * np.asarray(h, float))[..., None] * n
+
+    def volume_mm3(self) -> float:
+        """Volume of the undisplaced shape."""
+        r = self.radius_mm
+        if self.kind == "hemisphere":
+            return 2.0 / 3.0 * math.pi * r**3
+        if self.kind == "half_cylinder":
+            return 0.5 * math.pi * r * r * self.width_mm
+        return self.width_mm * self.depth_mm * self.height_mm
+
+    # --- heightmap grid and caustic extent ------------------------------------------------
+    def grid_shape(self, res: int) -> tuple[int, int]:
+        """(ny, nx) of a heightmap whose long side has ``res`` samples."""
+        w, d = self.width_mm, self.depth_mm
+        if w >= d:
+            return max(4, round(res * d / w)), res
+        return res, max(4, round(res * w / d))
+
+    def grid_xy(self, ny: int, nx: int) -> tuple[np.ndarray, np.ndarray]:
+        """Coordinates (x, y), each (ny, nx), of the vertex-aligned heightmap grid."""
+        hx, hy = self.half_extents
+        xs = np.linspace(-hx, hx, nx)
+        ys = np.linspace(hy, -hy, ny)
+        return np.meshgrid(xs, ys)
+
+    def default_extent(self, aspect: float) -> tuple[float, float]:
+        """Largest centred rectangle (ex, ey) with ex / ey = aspect inside the footprint."""
+        if not (aspect > 0 and math.isfinite(aspect)):
+            raise ValueError("aspect ratio must be a positive number")
+        hx, hy = self.half_extents
+        if self.kind == "hemisphere":
+            ey = 2.0 * hx / math.sqrt(1.0 + aspect * aspect)
+            return aspect * ey, ey
+        ey = min(2.0 * hy, 2.0 * hx / aspect)
+        return aspect * ey, ey
+
+
+def sample_heightmap(h: np.ndarray, shape: Shape, x: np.ndarray, y: np.ndarray,
+                     order: int = 1) -> np.ndarray:
+    """Heights at points (x, y) in mm, interpolated from the grid (order 1 bilinear, 3 cubic)."""
+    ny, nx = h.shape
+    hx, hy = shape.half_extents
+    col = (np.asarray(x, float) + hx) / (2 * hx) * (nx - 1)
+    row = (hy - np.asarray(y, float)) / (2 * hy) * (ny - 1)
+    return ndimage.map_coordinates(h, [row, col], order=order, mode="nearest", prefilter=order > 1)
+
+
+def resample_heightmap(h: np.ndarray, ny: int, nx: int) -> np.ndarray:
+    """The vertex-aligned heightmap on a (ny, nx) grid (cubic), for coarse-to-fine steps."""
+    h = np.asarray(h, float)
+    row = np.linspace(0, h.shape[0] - 1, ny)
+    col = np.linspace(0, h.shape[1] - 1, nx)
+    rr, cc = np.meshgrid(row, col, indexing="ij")
+    return ndimage.map_coordinates(h, [rr, cc], order=3, mode="nearest")
+
+
+def extent_pixel_centres(extent_mm: tuple[float, float], height_px: int, width_px: int
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel-centre coordinates (x, y), each (H, W), of an image over the extent."""
+    ex, ey = extent_mm
+    xs = -ex / 2 + (np.arange(width_px) + 0.5) * ex / width_px
+    ys = ey / 2 - (np.arange(height_px) + 0.5) * ey / height_px
+    return np.meshgrid(xs, ys)
