@@ -1,0 +1,48 @@
+"""Fidelity of a caustic against its target (numpy and scikit-image only)."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+from skimage.metrics import structural_similarity
+
+
+def unit_mean(img: np.ndarray) -> np.ndarray:
+    """The image scaled to mean 1 (the light's power is arbitrary); zeros stay zeros."""
+    img = np.asarray(img, np.float64)
+    m = float(img.mean())
+    return img / m if m > 0 else np.zeros_like(img)
+
+
+def pearson(a: np.ndarray, b: np.ndarray) -> float:
+    """Pearson correlation of two images (0 when either is constant)."""
+    a = np.asarray(a, np.float64).ravel() - np.mean(a)
+    b = np.asarray(b, np.float64).ravel() - np.mean(b)
+    den = float(np.sqrt((a * a).sum() * (b * b).sum()))
+    return float((a * b).sum() / den) if den > 0 else 0.0
+
+
+def ssim(caustic: np.ndarray, target: np.ndarray) -> float:
+    """SSIM of the two images after both are scaled to unit mean.
+
+    The data range is the target's range after scaling, so the figure does not depend on the
+    light's power; the caustic is clipped to it.
+    """
+    t = unit_mean(target)
+    c = unit_mean(caustic)
+    hi = float(t.max())
+    if hi <= 0:
+        raise ValueError("the target is black; SSIM is undefined")
+    return float(structural_similarity(np.clip(c, 0, hi), t, data_range=hi))
+
+
+def fidelity(caustic: np.ndarray, target: np.ndarray, blur_px: float = 0.0) -> dict[str, float]:
+    """SSIM and correlation of a caustic against the target of the same size.
+
+    ``blur_px`` > 0 applies a small Gaussian to the caustic first (to look past ray noise of
+    a Monte Carlo render; reported as such).
+    """
+    if caustic.shape != target.shape:
+        raise ValueError(f"caustic {caustic.shape} and target {target.shape} differ in size")
+    c = ndimage.gaussian_filter(caustic, blur_px) if blur_px > 0 else caustic
+    return {"ssim": ssim(c, target), "correlation": pearson(c, target)}

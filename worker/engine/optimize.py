@@ -1,0 +1,184 @@
+"""The poster's Eq. (1), optimised with Adam, coarse to fine.
+
+    loss(h) = 1/N_pix sum_pix (I(h)/mean I - T/mean T)^2
+              + lambda / N_pix * sum_cells (L h)^2
+
+``I(h)`` is a differentiable caustic render of heightmap ``h``, ``T`` the target, ``L`` the
+5-point Laplacian filter applied to the heightmap with heights in *metres* (the poster's
+scene unit as we read it), so that the poster's lambda = 1e7 means what it meant there.
+Dividing both terms by the pixel count keeps Eq. (1)'s argmin and makes the image term
+a mean squared error of unit-mean images: independent of the light's power.
+
+Heights are held in millimetres; Adam's step is invariant to the gradient's scale, so a
+learning rate of 0.03 mm is the poster's 3e-5 (in metres).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from .params import DesignParams
+from .shapes import Shape, resample_heightmap
+
+
+class Cancelled(Exception):
+    """The design was cancelled between iterations (a checkpoint was written first)."""
+
+
+class CausticRenderer(Protocol):
+    def render(self, h: Any) -> Any:  # mi.TensorXf (ny, nx) mm -> mi.TensorXf (H, W)
+        ...
+
+    def incident_flux(self) -> float:
+        ...
+
+
+@dataclass
+class Step:
+    """What the optimiser reports after each iteration."""
+
+    iteration: int  # 1-based, over all levels
+    iterations: int
+    level: int
+    loss: float
+    image_loss: float
+    smooth_loss: float
+    elapsed_s: float
+    image: Callable[[], np.ndarray]  # the current caustic (H, W), computed on demand
+
+
+@dataclass
+class State:
+    """Everything needed to resume: the heightmap, where we are and the loss history."""
+
+    heightmap: np.ndarray
+    iteration: int = 0
+    losses: list[tuple[float, float, float]] = field(default_factory=list)
+    elapsed_s: float = 0.0
+
+
+def level_resolutions(shape: Shape, params: DesignParams) -> list[tuple[int, int]]:
+    """(ny, nx) of each coarse-to-fine level, coarsest first."""
+    steps = params.upsampling_steps
+    return [shape.grid_shape(max(4, params.heightmap_res >> (steps - k)))
+            for k in range(steps + 1)]
+
+
+def level_of(iteration: int, params: DesignParams) -> int:
+    """The level (0-based) that iteration ``iteration`` (0-based) belongs to."""
+    levels = params.upsampling_steps + 1
+    per = max(1, math.ceil(params.iterations / levels))
+    return min(levels - 1, iteration // per)
+
+
+def height_bounds(shape: Shape, grid_hw: tuple[int, int], max_disp: float,
+                  min_thickness_mm: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+    """Per-cell (lower, upper) bounds on h: +-max_disp, and the top stays min_thickness above
+    the base (only where the displacement acts, i.e. fade * n_z > 0)."""
+    x, y = shape.grid_xy(*grid_hw)
+    z0, n = shape.top(x, y)
+    w = shape.fade(x, y) * n[..., 2]
+    room = np.maximum(z0 - min_thickness_mm, 0.0)
+    lower = np.where(w > 1e-6, -room / np.maximum(w, 1e-6), -max_disp)
+    return np.maximum(lower, -max_disp), np.full(grid_hw, max_disp)
+
+
+def optimize(
+    renderer: CausticRenderer,
+    target: np.ndarray,
+    shape: Shape,
+    params: DesignParams,
+    state: State,
+    on_step: Callable[[Step], None] | None = None,
+    should_cancel: Callable[[], bool] | None = None,
+    on_checkpoint: Callable[[State], None] | None = None,
+) -> State:
+    """Run the remaining iterations of ``state`` and return the final state.
+
+    ``target`` is (H, W) of the renderer's image size. ``state.heightmap`` may be of any level's
+    size: it is resampled to the level of ``state.iteration`` first.
+    """
+    from .backend import init_mitsuba
+
+    mi = init_mitsuba()
+    import drjit as dr
+
+    t = np.asarray(target, np.float64)
+    if t.mean() <= 0:
+        raise ValueError("the target image is black")
+    t_unit = mi.TensorXf((t / t.mean()).astype(np.float32))
+    npix = float(t.size)
+    levels = level_resolutions(shape, params)
+    lam = float(params.smoothing)
+
+    h_np = np.asarray(state.heightmap, np.float64)
+    it = state.iteration
+    t_start = time.perf_counter() - state.elapsed_s
+    losses = list(state.losses)
+
+    while it < params.iterations:
+        level = level_of(it, params)
+        grid = levels[level]
+        if h_np.shape != grid:
+            h_np = resample_heightmap(h_np, *grid)
+        lo, hi = height_bounds(shape, grid, params.max_displacement_mm)
+        h_np = np.clip(h_np, lo, hi)
+        lo_t, hi_t = mi.TensorXf(lo.astype(np.float32)), mi.TensorXf(hi.astype(np.float32))
+        opt = mi.ad.Adam(lr=params.learning_rate)
+        opt["h"] = mi.TensorXf(h_np.astype(np.float32))
+        # 5-point Laplacian filter in metres (poster's unit), on the grid as it is.
+        while it < params.iterations and level_of(it, params) == level:
+            if should_cancel is not None and should_cancel():
+                state = State(h_np, it, losses, time.perf_counter() - t_start)
+                if on_checkpoint is not None:
+                    on_checkpoint(state)
+                raise Cancelled("the design was cancelled")
+            h = opt["h"]
+            img = renderer.render(h)
+            mean = dr.maximum(dr.mean(img, axis=None), 1e-30)
+            diff = img / mean - t_unit
+            image_loss = dr.sum(diff * diff, axis=None) / npix
+            if lam > 0:
+                hm = h * 1e-3
+                lap = (hm[2:, 1:-1] + hm[:-2, 1:-1] + hm[1:-1, 2:] + hm[1:-1, :-2]
+                       - 4.0 * hm[1:-1, 1:-1])
+                smooth_loss = lam * dr.sum(lap * lap, axis=None) / npix
+                loss = image_loss + smooth_loss
+            else:
+                smooth_loss = None
+                loss = image_loss
+            dr.backward(loss)
+            opt.step()
+            opt["h"] = dr.clip(opt["h"], lo_t, hi_t)
+            it += 1
+            li = float(image_loss.array[0])
+            ls = float(smooth_loss.array[0]) if smooth_loss is not None else 0.0
+            if not math.isfinite(li + ls):
+                raise RuntimeError("the optimisation diverged (loss is not finite)")
+            losses.append((it, li + ls, li))
+            h_np = opt["h"].numpy().astype(np.float64)
+            if on_step is not None:
+                detached = dr.detach(img)
+                on_step(Step(it, params.iterations, level, li + ls, li, ls,
+                             time.perf_counter() - t_start,
+                             lambda d=detached: d.numpy().astype(np.float64)))
+            if on_checkpoint is not None and it % params.checkpoint_every == 0:
+                on_checkpoint(State(h_np, it, losses, time.perf_counter() - t_start))
+        del opt
+    final_grid = levels[-1]
+    if h_np.shape != final_grid:
+        h_np = resample_heightmap(h_np, *final_grid)
+    return State(h_np, it, losses, time.perf_counter() - t_start)
+
+
+def laplacian_energy(h: np.ndarray) -> float:
+    """Sum of squared 5-point Laplacians of a heightmap in mm (for tests and reports)."""
+    h = np.asarray(h, np.float64)
+    lap = h[2:, 1:-1] + h[:-2, 1:-1] + h[1:-1, 2:] + h[1:-1, :-2] - 4.0 * h[1:-1, 1:-1]
+    return float((lap * lap).sum())
