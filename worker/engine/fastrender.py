@@ -1,0 +1,274 @@
+"""A fast differentiable caustic renderer (one refraction, no BVH) written as a Dr.Jit kernel.
+
+Transport: an isotropic point light of 1 W/sr at L = (0, 0, light_height_mm) lights the
+jelly's displaced top ``P = S + fade * h * n`` (see ``shapes``). Each sample of the footprint
+carries the flux ``I * max(0, -(P - L) . N) / |P - L|^3 * dx dy`` with ``N = P_x x P_y``
+(the incident irradiance times the surface's area element), times the unpolarized Fresnel
+transmittance; it refracts once (exact vector Snell; total internal reflection cannot happen
+entering a denser medium and would be dropped) and travels straight to the plate z = 0, where
+a bilinear (tent) splat deposits it into the extent image. The jelly shapes are convex, so a
+straight path from the top to a point of the extent stays inside the jelly; rays that would
+leave through a side wall land outside the footprint and so outside the extent, and are
+dropped.
+
+The heightmap is interpolated with Catmull-Rom splines (C1, and interpolating, so the surface
+goes through the grid values that the exported mesh uses). Everything that does not depend on
+``h`` is precomputed once in numpy (per heightmap size for the spline indices).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+
+import numpy as np
+
+from .backend import init_mitsuba
+from .shapes import Shape
+
+INTENSITY_W_PER_SR = 1.0
+
+
+def _catmull_rom(t):
+    """Catmull-Rom weights and their derivatives for fractional position t (Dr.Jit or numpy)."""
+    t2 = t * t
+    t3 = t2 * t
+    w = (0.5 * (-t3 + 2.0 * t2 - t), 0.5 * (3.0 * t3 - 5.0 * t2 + 2.0),
+         0.5 * (-3.0 * t3 + 4.0 * t2 + t), 0.5 * (t3 - t2))
+    d = (0.5 * (-3.0 * t2 + 4.0 * t - 1.0), 0.5 * (9.0 * t2 - 10.0 * t),
+         0.5 * (-9.0 * t2 + 8.0 * t + 1.0), 0.5 * (3.0 * t2 - 2.0 * t))
+    return w, d
+
+
+def top_geometry(shape: Shape, x: np.ndarray, y: np.ndarray) -> dict[str, np.ndarray]:
+    """S, n, their x/y derivatives, fade and its derivatives at (x, y) (float64 numpy).
+
+    Keys: S, Sx, Sy, n, nx, ny (each (..., 3)), fade, fade_x, fade_y (each (...)).
+    The slope of a curved top is clamped near the rim (where it is infinite); the light
+    grazes or misses those points, so their flux is zero either way.
+    """
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    z0, n = shape.top(x, y)
+    zeros = np.zeros_like(x)
+    ones = np.ones_like(x)
+    r = shape.radius_mm
+    if shape.flat_top:
+        zx = zy = zeros
+    elif shape.kind == "hemisphere":
+        zc = np.maximum(z0, 1e-4 * r)
+        zx, zy = -x / zc, -y / zc
+    else:  # half_cylinder, axis along x
+        zc = np.maximum(z0, 1e-4 * r)
+        zx, zy = zeros, -np.clip(y, -r, r) / zc
+    S = np.stack([x, y, z0], -1)
+    Sx = np.stack([ones, zeros, zx], -1)
+    Sy = np.stack([zeros, ones, zy], -1)
+    if shape.flat_top:
+        nx_ = np.zeros_like(S)
+        ny_ = np.zeros_like(S)
+    elif shape.kind == "hemisphere":  # n = S / r
+        nx_, ny_ = Sx / r, Sy / r
+    else:  # n = (0, y, z0) / r
+        nx_ = np.zeros_like(S)
+        ny_ = Sy / r
+    # fade = smoothstep(bd / m) and its gradient
+    m = shape.fade_margin_mm
+    hx, hy = shape.half_extents
+    bd = shape.boundary_distance(x, y)
+    if shape.kind == "hemisphere":
+        rho = np.maximum(np.hypot(x, y), 1e-12)
+        bdx, bdy = -x / rho, -y / rho
+    else:
+        use_x = (hx - np.abs(x)) <= (hy - np.abs(y))
+        bdx = np.where(use_x, -np.sign(x), 0.0)
+        bdy = np.where(use_x, 0.0, -np.sign(y))
+    t = bd / m
+    inside = (t > 0) & (t < 1)
+    dfade = np.where(inside, 6.0 * t * (1.0 - t) / m, 0.0)
+    return dict(S=S, Sx=Sx, Sy=Sy, n=n, nx=nx_, ny=ny_, fade=shape.fade(x, y),
+                fade_x=dfade * bdx, fade_y=dfade * bdy)
+
+
+class FastRenderer:
+    """Differentiable caustic of the displaced top on the plate z = 0.
+
+    ``spp`` samples per image pixel are spread over the footprint on a regular sub-grid
+    (about ``spp * H * W`` samples in the footprint's bounding box; those outside the
+    footprint are dropped once), jittered inside their cells from ``seed`` when ``jitter``.
+    """
+
+    def __init__(self, shape: Shape, light_height_mm: float, ior: float,
+                 extent_mm: tuple[float, float], image_hw: tuple[int, int], spp: int,
+                 seed: int = 0, jitter: bool = True):
+        mi = init_mitsuba()
+        import drjit as dr
+
+        self.mi, self.dr = mi, dr
+        self._ArrayXf = sys.modules[type(mi.Float(0)).__module__].ArrayXf
+        self.shape = shape
+        self.light_height_mm = float(light_height_mm)
+        self.ior = float(ior)
+        self.extent_mm = (float(extent_mm[0]), float(extent_mm[1]))
+        self.image_hw = (int(image_hw[0]), int(image_hw[1]))
+        self.spp = int(spp)
+        if not self.light_height_mm > shape.height_mm:
+            raise ValueError(f"the light ({self.light_height_mm:g} mm) must be above the "
+                             f"jelly's top ({shape.height_mm:g} mm)")
+        if not self.ior >= 1.0:
+            raise ValueError("ior must be >= 1")
+        H, W = self.image_hw
+        hx, hy = shape.half_extents
+        n_total = max(4, self.spp * H * W)
+        nsx = max(2, round(math.sqrt(n_total * hx / hy)))
+        nsy = max(2, round(n_total / nsx))
+        dx, dy = 2 * hx / nsx, 2 * hy / nsy
+        jj, ii = np.meshgrid(np.arange(nsx), np.arange(nsy))
+        if jitter:
+            rng = np.random.default_rng(seed)
+            u, v = rng.random(jj.shape), rng.random(jj.shape)
+        else:
+            u = v = np.full(jj.shape, 0.5)
+        x = (-hx + (jj + u) * dx).ravel()
+        y = (hy - (ii + v) * dy).ravel()
+        keep = shape.contains(x, y)
+        x, y = x[keep], y[keep]
+        self._x, self._y = x, y
+        self.n_samples = int(x.size)
+        self._dA = dx * dy
+        g = top_geometry(shape, x, y)
+        self._geom_np = g
+
+        # incident flux (h = 0) in float64, from the same samples
+        D = g["S"] - np.array([0.0, 0.0, self.light_height_mm])
+        N0 = np.cross(g["Sx"], g["Sy"])
+        dist = np.linalg.norm(D, axis=-1)
+        cosN = np.maximum(-np.einsum("...k,...k", D, N0), 0.0)
+        self._incident = float(np.sum(INTENSITY_W_PER_SR * cosN / dist**3) * self._dA)
+
+        F = mi.Float
+        V = mi.Vector3f
+
+        def vec(a):
+            return V(F(a[:, 0]), F(a[:, 1]), F(a[:, 2]))
+
+        if shape.flat_top:  # constants: keep them out of memory traffic
+            self._S = V(F(x), F(y), float(shape.height_mm))
+            self._n = self._Sx = self._Sy = self._nx = self._ny = None
+        else:
+            self._S, self._n = vec(g["S"]), vec(g["n"])
+            self._Sx, self._Sy = vec(g["Sx"]), vec(g["Sy"])
+            self._nx, self._ny = vec(g["nx"]), vec(g["ny"])
+        self._fade = F(g["fade"])
+        self._fade_x = F(g["fade_x"])
+        self._fade_y = F(g["fade_y"])
+        dr.eval(self._S, self._n, self._Sx, self._Sy, self._nx, self._ny, self._fade,
+                self._fade_x, self._fade_y)
+        self._grid_cache: dict[tuple[int, int], tuple] = {}
+
+    # ------------------------------------------------------------------------------------
+    def incident_flux(self) -> float:
+        """Flux (W) from the light striking the jelly's top (the undisplaced one; the
+        displacement fades to zero at the rim, so the subtended solid angle is unchanged)."""
+        return self._incident
+
+    def _grid(self, ny: int, nx: int):
+        key = (ny, nx)
+        if key not in self._grid_cache:
+            mi, dr = self.mi, self.dr
+            hx, hy = self.shape.half_extents
+            col = (self._x + hx) / (2 * hx) * (nx - 1)
+            row = (hy - self._y) / (2 * hy) * (ny - 1)
+            cf = np.clip(np.minimum(np.floor(col), nx - 2), 0, nx - 2)
+            rf = np.clip(np.minimum(np.floor(row), ny - 2), 0, ny - 2)
+            tx = np.clip(col - cf, 0.0, 1.0)
+            ty = np.clip(row - rf, 0.0, 1.0)
+            cell = (rf * (nx - 1) + cf).astype(np.uint32)
+            # packed[cell, 4a + b] = h[clamp(r0 + a - 1), clamp(c0 + b - 1)]
+            r0, c0 = np.meshgrid(np.arange(ny - 1), np.arange(nx - 1), indexing="ij")
+            a = np.arange(4)
+            rr = np.clip(r0[..., None, None] + a[:, None] - 1, 0, ny - 1)
+            cc = np.clip(c0[..., None, None] + a[None, :] - 1, 0, nx - 1)
+            pack = (rr * nx + cc).astype(np.uint32).ravel()
+            entry = (mi.UInt32(cell), mi.Float(tx), mi.Float(ty), mi.UInt32(pack))
+            dr.eval(*entry)
+            self._grid_cache[key] = entry
+        return self._grid_cache[key]
+
+    def render(self, h):
+        """(H, W) flux (W) landing in each extent pixel for heights ``h`` ((ny, nx) mm)."""
+        mi, dr = self.mi, self.dr
+        if not isinstance(h, mi.TensorXf):
+            h = mi.TensorXf(np.asarray(h, dtype=np.float32))
+        ny, nx = h.shape
+        hxm, hym = self.shape.half_extents
+        cell, tx, ty, pack = self._grid(ny, nx)
+        packed = dr.gather(mi.Float, h.array, pack)
+        g = dr.gather(self._ArrayXf, packed, cell, shape=(16, self.n_samples))
+        wx, dwx = _catmull_rom(tx)
+        wy, dwy = _catmull_rom(ty)
+        hv = hdx = hdy = 0.0
+        for a in range(4):
+            rv = wx[0] * g[4 * a] + wx[1] * g[4 * a + 1] + wx[2] * g[4 * a + 2] \
+                + wx[3] * g[4 * a + 3]
+            rd = dwx[0] * g[4 * a] + dwx[1] * g[4 * a + 1] + dwx[2] * g[4 * a + 2] \
+                + dwx[3] * g[4 * a + 3]
+            hv = hv + wy[a] * rv
+            hdx = hdx + wy[a] * rd
+            hdy = hdy + dwy[a] * rv
+        hdx = hdx * ((nx - 1) / (2 * hxm))
+        hdy = hdy * (-(ny - 1) / (2 * hym))
+
+        V = mi.Vector3f
+        fade = self._fade
+        Fv = fade * hv
+        Fx = self._fade_x * hv + fade * hdx
+        Fy = self._fade_y * hv + fade * hdy
+        if self._n is None:  # flat top: n = z, S_x = x, S_y = y, n_x = n_y = 0
+            P = V(self._S.x, self._S.y, self._S.z + Fv)
+            Px = V(1.0, 0.0, Fx)
+            Py = V(0.0, 1.0, Fy)
+        else:
+            n = self._n
+            P = self._S + Fv * n
+            Px = self._Sx + Fx * n + Fv * self._nx
+            Py = self._Sy + Fy * n + Fv * self._ny
+        N = dr.cross(Px, Py)
+        D = P - V(0.0, 0.0, self.light_height_mm)
+        dist2 = dr.squared_norm(D)
+        dist = dr.sqrt(dist2)
+        cosN = -dr.dot(D, N)
+        lenN = dr.norm(N)
+        front = cosN > 0.0
+        nn = N / dr.maximum(lenN, 1e-20)
+        d = D / dist
+        cos_i = dr.clip(cosN / dr.maximum(lenN * dist, 1e-20), 0.0, 1.0)
+        eta = self.ior
+        sin2t = (1.0 - cos_i * cos_i) / (eta * eta)
+        cos_t = dr.safe_sqrt(1.0 - sin2t)
+        rs = (cos_i - eta * cos_t) / (cos_i + eta * cos_t)
+        rp = (eta * cos_i - cos_t) / (eta * cos_i + cos_t)
+        T = 1.0 - 0.5 * (rs * rs + rp * rp)
+        flux = (INTENSITY_W_PER_SR * self._dA) * dr.maximum(cosN, 0.0) / (dist2 * dist) * T
+        t = d * (1.0 / eta) + (cos_i * (1.0 / eta) - cos_t) * nn
+        ok = front & (t.z < -1e-6) & (sin2t < 1.0)
+        s = -P.z / dr.select(ok, t.z, -1.0)
+        lx = P.x + s * t.x
+        ly = P.y + s * t.y
+
+        H, W = self.image_hw
+        ex, ey = self.extent_mm
+        u = (lx + 0.5 * ex) * (W / ex) - 0.5
+        v = (0.5 * ey - ly) * (H / ey) - 0.5
+        uf, vf = dr.floor(u), dr.floor(v)
+        fu, fv = u - uf, v - vf
+        iu, iv = mi.Int32(uf), mi.Int32(vf)
+        ok &= (iu >= -1) & (iu < W) & (iv >= -1) & (iv < H)
+        flux = dr.select(ok, flux, 0.0)
+        img = dr.zeros(mi.Float, H * W)
+        for du, dv, wgt in ((0, 0, (1.0 - fu) * (1.0 - fv)), (1, 0, fu * (1.0 - fv)),
+                            (0, 1, (1.0 - fu) * fv), (1, 1, fu * fv)):
+            cu, cv = iu + du, iv + dv
+            m = ok & (cu >= 0) & (cu < W) & (cv >= 0) & (cv < H)
+            idx = mi.UInt32(dr.select(m, cv * W + cu, 0))
+            dr.scatter_reduce(dr.ReduceOp.Add, img, flux * wgt, idx, m)
+        return mi.TensorXf(img, shape=(H, W))
