@@ -1,0 +1,408 @@
+"""One design, from a target image to a printable mold: the engine's entry point.
+
+``design(target, params, out_dir, on_progress, should_cancel)`` knows nothing of HTTP or
+Redis; it writes only into ``out_dir`` and imports Mitsuba lazily (inside the call), so a
+forking worker stays safe.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import platform
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import images
+from .metrics import fidelity, pearson
+from .optimize import Cancelled, State, Step, level_resolutions, optimize
+from .params import DesignParams
+from .shapes import Shape
+
+__all__ = ["design", "plan", "Plan", "Progress", "Cancelled", "PRINTER_BED_MM"]
+
+PRINTER_BED_MM = (220.0, 220.0, 250.0)  # the poster's Creality Ender-3 S1 Pro
+RESULT_VERSION = 1
+
+FILES = {
+    "jelly": "jelly.stl",
+    "mold": "mold.stl",
+    "heightmap_png": "heightmap.png",
+    "heightmap_npy": "heightmap.npy",
+    "caustic": "caustic.png",
+    "caustic_npy": "caustic.npy",
+    "target": "target.png",
+    "preview": "preview.png",
+    "loss_csv": "loss.csv",
+    "loss_png": "loss.png",
+    "recipe": "recipe.md",
+    "result": "result.json",
+}
+CHECKPOINT = "checkpoint.npz"
+
+
+@dataclass
+class Progress:
+    """Progress of a design, for a terminal bar or a job's status."""
+
+    stage: str  # start | init | optimize | verify | export | done
+    iteration: int
+    iterations: int
+    loss: float | None
+    elapsed_s: float
+    eta_s: float | None
+    preview_path: Path | None = None
+
+    @property
+    def fraction(self) -> float:
+        """0..1 overall, with the optimisation as the first 85 %."""
+        if self.stage == "done":
+            return 1.0
+        opt = self.iteration / self.iterations if self.iterations else 1.0
+        base = {"start": 0.0, "init": 0.02, "optimize": 0.05, "verify": 0.9, "export": 0.95}
+        if self.stage == "optimize":
+            return 0.05 + 0.85 * opt
+        return base.get(self.stage, 0.0)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A validated design request: everything decided before any heavy work."""
+
+    params: DesignParams
+    shape: Shape
+    extent_mm: tuple[float, float]
+    image_hw: tuple[int, int]
+    target: np.ndarray  # (H, W) float64 in [0, 1], resized to image_hw
+    fingerprint: str
+
+
+def _image_hw(extent: tuple[float, float], long_side: int) -> tuple[int, int]:
+    ex, ey = extent
+    if ex >= ey:
+        return max(8, round(long_side * ey / ex)), long_side
+    return long_side, max(8, round(long_side * ex / ey))
+
+
+def plan(target: np.ndarray, params: DesignParams) -> Plan:
+    """Validate a request and fix its geometry; raises ValueError with what is wrong."""
+    target = np.asarray(target, np.float64)
+    if target.ndim != 2 or min(target.shape) < 8:
+        raise ValueError("the target must be a grayscale image of at least 8 x 8 pixels")
+    if not np.isfinite(target).all() or target.min() < 0:
+        raise ValueError("the target has invalid pixel values")
+    if target.max() <= 0:
+        raise ValueError("the target image is completely black: there is no picture to form")
+    shape = Shape.make(params.shape, params.size_mm)
+    h_px, w_px = target.shape
+    extent = params.extent_mm or shape.default_extent(w_px / h_px)
+    ex, ey = (float(v) for v in extent)
+    if not (ex > 0 and ey > 0):
+        raise ValueError("the caustic extent must be positive in both directions")
+    inside = shape.contains(np.array([ex / 2, -ex / 2]), np.array([ey / 2, -ey / 2])).all()
+    if not inside:
+        raise ValueError(
+            f"the caustic extent {ex:g} x {ey:g} mm does not fit inside the jelly's footprint "
+            f"({shape.width_mm:g} x {shape.depth_mm:g} mm, {shape.kind}); the light passes "
+            "through the jelly, so the picture must lie under it"
+        )
+    _check_bed(shape, params)
+    if params.light_height_mm <= shape.height_mm + params.max_displacement_mm + 10:
+        raise ValueError(
+            f"the light at {params.light_height_mm:g} mm is not above the jelly "
+            f"({shape.height_mm:g} mm tall); raise it"
+        )
+    image_hw = _image_hw((ex, ey), params.render_res)
+    tgt = images.resize_target(target, max(image_hw))
+    if tgt.shape != image_hw:  # extent with another aspect than the image: stretch to it
+        from PIL import Image
+
+        img = Image.fromarray(target.astype(np.float32))
+        tgt = np.asarray(img.resize((image_hw[1], image_hw[0]), Image.Resampling.BICUBIC),
+                         np.float64)
+    tgt = np.clip(tgt, 0.0, 1.0)
+    digest = hashlib.sha256()
+    digest.update(params.model_dump_json().encode())
+    digest.update(np.ascontiguousarray(tgt, np.float32).tobytes())
+    return Plan(params, shape, (ex, ey), image_hw, tgt, digest.hexdigest()[:16])
+
+
+def _check_bed(shape: Shape, params: DesignParams) -> None:
+    wall = params.mold_wall_mm
+    size = (shape.width_mm + 2 * wall, shape.depth_mm + 2 * wall,
+            shape.height_mm + params.max_displacement_mm + wall)
+    if any(s > b for s, b in zip(size, PRINTER_BED_MM)):
+        raise ValueError(
+            f"the mold would be up to {size[0]:.0f} x {size[1]:.0f} x {size[2]:.0f} mm, larger "
+            f"than the {PRINTER_BED_MM[0]:.0f} x {PRINTER_BED_MM[1]:.0f} x "
+            f"{PRINTER_BED_MM[2]:.0f} mm printer bed; choose a smaller jelly"
+        )
+
+
+def make_renderer(p: Plan) -> Any:
+    """The differentiable renderer the preset asks for."""
+    prm = p.params
+    if prm.renderer == "fast":
+        from .fastrender import FastRenderer
+
+        return FastRenderer(p.shape, prm.light_height_mm, prm.ior, p.extent_mm, p.image_hw,
+                            prm.spp, seed=prm.seed)
+    from .mitsuba_render import MitsubaRenderer
+
+    return MitsubaRenderer(p.shape, prm.light_height_mm, prm.ior, p.extent_mm, p.image_hw,
+                           prm.spp, prm.mesh_res, seed=prm.seed)
+
+
+def _save_checkpoint(out: Path, fingerprint: str, st: State) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=".checkpoint-", suffix=".npz", dir=out)
+    os.close(fd)
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, heightmap=st.heightmap, iteration=st.iteration,
+                     losses=np.array(st.losses, np.float64).reshape(-1, 3),
+                     elapsed_s=st.elapsed_s, fingerprint=fingerprint)
+        os.replace(tmp, out / CHECKPOINT)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _load_checkpoint(out: Path, fingerprint: str) -> State | None:
+    path = out / CHECKPOINT
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path) as z:
+            if str(z["fingerprint"]) != fingerprint:
+                return None
+            losses = [tuple(float(v) for v in row) for row in z["losses"]]
+            return State(np.array(z["heightmap"], np.float64), int(z["iteration"]),
+                         losses, float(z["elapsed_s"]))  # type: ignore[arg-type]
+    except (OSError, KeyError, ValueError):
+        return None
+
+
+def _write_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}-", dir=path.parent)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def _loss_png(losses: list[tuple[float, float, float]], path: Path) -> None:
+    """A small loss-curve plot (log scale), drawn with Pillow."""
+    from PIL import Image, ImageDraw
+
+    w, h, m = 480, 240, 36
+    img = Image.new("RGB", (w, h), "white")
+    d = ImageDraw.Draw(img)
+    d.rectangle([m, 8, w - 8, h - m], outline=(180, 180, 180))
+    vals = [v for _, v, _ in losses if v > 0]
+    if len(vals) >= 2:
+        lo, hi = math.log10(min(vals)), math.log10(max(vals))
+        hi = hi if hi > lo else lo + 1
+        n = len(losses)
+
+        def xy(i: int, v: float) -> tuple[float, float]:
+            return (m + (w - 8 - m) * i / max(1, n - 1),
+                    h - m - (h - m - 8) * (math.log10(max(v, 1e-30)) - lo) / (hi - lo))
+
+        pts = [xy(i, v) for i, (_, v, _) in enumerate(losses)]
+        d.line(pts, fill=(200, 60, 40), width=2)
+        d.text((m + 4, 10), f"{max(vals):.3g}", fill="black")
+        d.text((m + 4, h - m - 14), f"{min(vals):.3g}", fill="black")
+    d.text((m, h - m + 6), "iteration", fill="black")
+    d.text((4, 10), "loss", fill="black")
+    fd, tmp = tempfile.mkstemp(prefix=".loss-", suffix=".png", dir=path.parent)
+    os.close(fd)
+    img.save(tmp, format="PNG")
+    os.replace(tmp, path)
+
+
+def design(
+    target: np.ndarray,
+    params: DesignParams,
+    out_dir: Path | str,
+    on_progress: Callable[[Progress], None] | None = None,
+    should_cancel: Callable[[], bool] | None = None,
+) -> dict[str, Any]:
+    """Design a jelly for ``target`` ((H, W) grayscale in [0, 1]) and write its files.
+
+    Resumes from ``out_dir/checkpoint.npz`` when it belongs to the same request. Raises
+    ValueError for requests that cannot be made (with a message for the user) and
+    Cancelled when ``should_cancel()`` turns true between iterations.
+    Returns the dict written to result.json.
+    """
+    p = plan(target, params)
+    prm = p.params
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    report = on_progress or (lambda _p: None)
+
+    def progress(stage: str, it: int, loss: float | None, eta: float | None,
+                 preview: Path | None = None) -> None:
+        report(Progress(stage, it, prm.iterations, loss, time.perf_counter() - t0, eta, preview))
+
+    progress("start", 0, None, None)
+    images.save_gray_png(p.target, out / FILES["target"])
+    from .backend import init_mitsuba
+
+    mi = init_mitsuba()
+    seconds: dict[str, float] = {}
+
+    # --- start: a checkpoint of this very request, the optimal-transport start, or flat ----
+    levels = level_resolutions(p.shape, prm)
+    state = _load_checkpoint(out, p.fingerprint)
+    resumed_from = state.iteration if state is not None else None
+    detail = None
+    t = time.perf_counter()
+    if prm.init == "ot":
+        progress("init", 0, None, None)
+        from .ot import ot_initial_heightmap
+
+        detail = np.asarray(ot_initial_heightmap(p.shape, prm.light_height_mm, prm.ior,
+                                                 p.extent_mm, p.target, levels[-1]), np.float64)
+    if state is None:
+        state = State(detail if detail is not None else np.zeros(levels[0]))
+    seconds["init"] = time.perf_counter() - t
+
+    # --- optimise ----------------------------------------------------------------------
+    renderer = make_renderer(p)
+    t_opt = time.perf_counter()
+    preview_path = out / FILES["preview"]
+    last_image: dict[str, np.ndarray] = {}
+
+    def on_step(s: Step) -> None:
+        done = s.iteration - (resumed_from or 0)
+        per_it = (time.perf_counter() - t_opt) / max(1, done)
+        eta = per_it * (s.iterations - s.iteration) + 0.1 * per_it * s.iterations
+        shown = None
+        if s.iteration == 1 or s.iteration % prm.preview_every == 0 or s.iteration == s.iterations:
+            img = s.image()
+            last_image["img"] = img
+            images.save_caustic_png(img, preview_path)
+            shown = preview_path
+        progress("optimize", s.iteration, s.loss, eta, shown)
+
+    state = optimize(renderer, p.target, p.shape, prm, state, on_step=on_step,
+                     should_cancel=should_cancel,
+                     on_checkpoint=lambda st: _save_checkpoint(out, p.fingerprint, st),
+                     detail=detail)
+    seconds["optimize"] = time.perf_counter() - t_opt
+    _save_checkpoint(out, p.fingerprint, state)
+    if should_cancel is not None and should_cancel():
+        raise Cancelled("the design was cancelled")
+    heightmap = state.heightmap
+
+    # --- the optimiser's own view of the final heightmap --------------------------------
+    internal = renderer.render(mi.TensorXf(heightmap.astype(np.float32))).numpy()
+    internal = np.asarray(internal, np.float64)
+
+    # --- export the jelly and read it back: what is printed is what we verify -------------
+    progress("export", prm.iterations, state.losses[-1][1] if state.losses else None, None)
+    t = time.perf_counter()
+    import trimesh
+
+    from .mesh import build_jelly_mesh, mesh_report, write_stl
+    from .mold import build_mold
+    from .recipe import recipe, recipe_markdown
+
+    jelly = build_jelly_mesh(p.shape, heightmap, prm.mesh_res)
+    write_stl(jelly, out / FILES["jelly"])
+    mold = build_mold(jelly, wall_mm=prm.mold_wall_mm, bed_mm=PRINTER_BED_MM)
+    write_stl(mold, out / FILES["mold"])
+    seconds["export"] = time.perf_counter() - t
+
+    progress("verify", prm.iterations, None, None)
+    t = time.perf_counter()
+    from .mitsuba_render import render_mesh_caustic
+
+    printed = trimesh.load(out / FILES["jelly"], force="mesh")
+    verify = render_mesh_caustic(np.asarray(printed.vertices), np.asarray(printed.faces),
+                                 prm.light_height_mm, prm.ior, p.extent_mm, p.image_hw,
+                                 prm.verify_spp, seed=prm.seed + 1)
+    seconds["verify"] = time.perf_counter() - t
+    caustic = np.asarray(verify.image, np.float64)
+    images.save_caustic_png(caustic, out / FILES["caustic"])
+    np.save(out / FILES["caustic_npy"], caustic.astype(np.float32))
+    images.save_caustic_png(caustic, preview_path)
+
+    # --- the rest of the files ----------------------------------------------------------
+    lo, hi = images.save_heightmap_png(heightmap, out / FILES["heightmap_png"])
+    np.save(out / FILES["heightmap_npy"], heightmap.astype(np.float32))
+    _write_text(out / FILES["loss_csv"], "iteration,loss,image_loss\n" + "".join(
+        f"{int(i)},{v:.8g},{iv:.8g}\n" for i, v, iv in state.losses))
+    _loss_png(state.losses, out / FILES["loss_png"])
+    jelly_info = mesh_report(jelly)
+    mold_info = mesh_report(mold)
+    rec = recipe(jelly_info["volume_ml"])
+    _write_text(out / FILES["recipe"], recipe_markdown(rec))
+
+    fid = fidelity(caustic, p.target)
+    fid_blur = fidelity(caustic, p.target, blur_px=1.0)
+    incident = float(verify.incident_flux)
+    result: dict[str, Any] = {
+        "version": RESULT_VERSION,
+        "units": "millimetres, z up, light at (0, 0, light_height_mm), screen z = 0",
+        "shape": {"kind": p.shape.kind, "size_mm": [p.shape.width_mm, p.shape.depth_mm,
+                                                    p.shape.height_mm]},
+        "light_position_mm": [0.0, 0.0, prm.light_height_mm],
+        "ior": prm.ior,
+        "extent_mm": list(p.extent_mm),
+        "preset": prm.preset,
+        "params": json.loads(prm.model_dump_json()),
+        "resolutions": {"render": list(p.image_hw), "heightmap_levels": [list(g) for g in levels],
+                        "mesh": prm.mesh_res},
+        "rays": {"optimizer_spp": prm.spp, "verify_rays_per_pixel": prm.verify_spp,
+                 "verify_rays": int(verify.rays)},
+        "lambda": prm.smoothing,
+        "iterations": state.iteration,
+        "resumed_from_iteration": resumed_from,
+        "seconds": {**{k: round(v, 3) for k, v in seconds.items()},
+                    "total": round(time.perf_counter() - t0, 3)},
+        "seconds_per_iteration": round(seconds["optimize"] / max(1, state.iteration
+                                                                  - (resumed_from or 0)), 4),
+        "final_loss": state.losses[-1][1] if state.losses else None,
+        "final_image_loss": state.losses[-1][2] if state.losses else None,
+        "fidelity": {
+            "ssim": round(fid["ssim"], 4),
+            "correlation": round(fid["correlation"], 4),
+            "ssim_blur1px": round(fid_blur["ssim"], 4),
+            "correlation_blur1px": round(fid_blur["correlation"], 4),
+            "fraction_in_extent": round(verify.flux_in_extent / incident, 4) if incident else 0,
+            "fraction_on_plate": round(verify.flux_on_plate / incident, 4) if incident else 0,
+            "rendered_from": FILES["jelly"],
+        },
+        "optimizer_vs_mesh": {
+            "correlation": round(pearson(internal, caustic), 4),
+            "optimizer_fidelity": {k: round(v, 4) for k, v in fidelity(internal, p.target).items()},
+        },
+        "heightmap_range_mm": [lo, hi],
+        "jelly": jelly_info,
+        "mold": mold_info,
+        "recipe": rec,
+        "files": {k: v for k, v in FILES.items() if (out / v).exists() or k == "result"},
+        "engine": {"variant": mi.variant(), "python": platform.python_version()},
+    }
+    _write_text(out / FILES["result"], json.dumps(result, indent=2, default=_json_default))
+    progress("done", prm.iterations, result["final_loss"], 0.0, out / FILES["caustic"])
+    return result
+
+
+def _json_default(o: object) -> object:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"cannot serialise {type(o).__name__}")
