@@ -98,11 +98,17 @@ def optimize(
     on_step: Callable[[Step], None] | None = None,
     should_cancel: Callable[[], bool] | None = None,
     on_checkpoint: Callable[[State], None] | None = None,
+    detail: np.ndarray | None = None,
 ) -> State:
     """Run the remaining iterations of ``state`` and return the final state.
 
     ``target`` is (H, W) of the renderer's image size. ``state.heightmap`` may be of any level's
     size: it is resampled to the level of ``state.iteration`` first.
+
+    ``detail`` (a fine heightmap, e.g. the optimal-transport start) puts back, at each step up
+    to a finer level, the band of detail that the coarser level could not hold:
+    ``h_k = up(h_{k-1}) + detail_k - up(detail_{k-1})``. Without it, a fine start would be
+    blurred away by the coarse levels.
     """
     from .backend import init_mitsuba
 
@@ -126,7 +132,11 @@ def optimize(
         level = level_of(it, params)
         grid = levels[level]
         if h_np.shape != grid:
+            prev = h_np.shape
             h_np = resample_heightmap(h_np, *grid)
+            if detail is not None and prev != detail.shape:
+                h_np += resample_heightmap(detail, *grid) - resample_heightmap(
+                    resample_heightmap(detail, *prev), *grid)
         lo, hi = height_bounds(shape, grid, params.max_displacement_mm)
         h_np = np.clip(h_np, lo, hi)
         lo_t, hi_t = mi.TensorXf(lo.astype(np.float32)), mi.TensorXf(hi.astype(np.float32))
