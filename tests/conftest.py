@@ -1,0 +1,123 @@
+"""Fixtures for the API and browser tiers: a real Redis (DB 15, flushed per test), storage in
+tmp_path, real worker processes started as subprocesses. Every wait is bounded."""
+
+from __future__ import annotations
+
+import io
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+TEST_REDIS_URL = os.environ.get("EDIBLE_CAUSTICS_TEST_REDIS_URL", "redis://127.0.0.1:6379/15")
+
+
+def _redis():
+    from redis import Redis
+
+    return Redis.from_url(TEST_REDIS_URL, socket_connect_timeout=2)
+
+
+@pytest.fixture
+def redis_conn():
+    from redis.exceptions import ConnectionError as RedisConnectionError
+
+    conn = _redis()
+    try:
+        conn.ping()
+    except (RedisConnectionError, OSError) as exc:
+        # CI starts redis-server before the tests (.ci/run); this only fires elsewhere.
+        pytest.skip(f"no Redis server at {TEST_REDIS_URL}: {exc}")
+    conn.flushdb()
+    yield conn
+    conn.flushdb()
+
+
+@pytest.fixture
+def settings(tmp_path, redis_conn, monkeypatch):
+    from app.core.config import Settings, get_settings
+
+    env = {"REDIS_URL": TEST_REDIS_URL, "EDIBLE_CAUSTICS_STORAGE_DIR": str(tmp_path / "storage"),
+           "EDIBLE_CAUSTICS_QUEUE_NAME": "test-designs"}
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    get_settings.cache_clear()
+    s = Settings()
+    s.storage_dir.mkdir(parents=True)
+    yield s
+    get_settings.cache_clear()
+
+
+@pytest.fixture
+def client(settings):
+    from fastapi.testclient import TestClient
+
+    from app.core.config import get_settings
+    from app.main import create_app
+
+    app = create_app()
+    app.dependency_overrides[get_settings] = lambda: settings
+    with TestClient(app) as c:
+        yield c
+
+
+def worker_env(settings) -> dict[str, str]:
+    env = dict(os.environ)
+    env.update(REDIS_URL=TEST_REDIS_URL, EDIBLE_CAUSTICS_STORAGE_DIR=str(settings.storage_dir),
+               EDIBLE_CAUSTICS_QUEUE_NAME=settings.queue_name, PYTHONUNBUFFERED="1")
+    return env
+
+
+@pytest.fixture
+def start_worker(settings, tmp_path) -> Iterator[Callable[..., subprocess.Popen]]:
+    """Start `python -m worker.service worker [--burst]`; all are stopped after the test."""
+    procs: list[subprocess.Popen] = []
+
+    def start(burst: bool = True) -> subprocess.Popen:
+        log = open(tmp_path / f"worker-{len(procs)}.log", "wb")
+        cmd = [sys.executable, "-m", "worker.service", "worker"] + (["--burst"] if burst else [])
+        p = subprocess.Popen(cmd, cwd=ROOT, env=worker_env(settings), stdout=log,
+                             stderr=subprocess.STDOUT, start_new_session=True)
+        procs.append(p)
+        return p
+
+    yield start
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+    for f in sorted(tmp_path.glob("worker-*.log")):
+        sys.stderr.write(f"--- {f.name} (tail) ---\n{f.read_text(errors='replace')[-3000:]}\n")
+
+
+def wait_for(predicate: Callable[[], object], timeout_s: float, interval_s: float = 0.25,
+             what: str = "condition"):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(interval_s)
+    raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+
+
+def target_png(size: int = 96) -> bytes:
+    """A small grayscale target: a bright ring on a dark background."""
+    import numpy as np
+    from PIL import Image
+
+    yy, xx = np.mgrid[:size, :size]
+    r = np.hypot(xx - size / 2, yy - size / 2) / (size / 2)
+    img = (np.clip(1.0 - np.abs(r - 0.55) / 0.2, 0, 1) * 220 + 20).astype("uint8")
+    buf = io.BytesIO()
+    Image.fromarray(img, mode="L").save(buf, format="PNG")
+    return buf.getvalue()
