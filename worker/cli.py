@@ -32,7 +32,9 @@ def _pydantic_message(exc: ValidationError) -> str:
     lines = []
     for err in exc.errors():
         loc = ".".join(str(p) for p in err.get("loc", ())) or "parameters"
-        lines.append(f"{loc}: {err.get('msg', 'invalid')}")
+
+        msg = str(err.get("msg", "invalid")).removeprefix("Value error, ")
+        lines.append(msg if loc == "parameters" else f"{loc}: {msg}")
     return "; ".join(lines)
 
 

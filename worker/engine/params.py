@@ -25,10 +25,11 @@ class DesignParams(BaseModel):
 
     # --- the jelly and the scene -------------------------------------------------------
     shape: ShapeKind = "hemisphere"
-    size_mm: tuple[float, float, float] | None = Field(
-        default=None,
-        description="Bounding box (width x, depth y, height z) in mm; None takes the shape's "
-        "default for about 300 ml. See shapes.resolve_size for what each shape accepts.",
+    size_mm: tuple[float, ...] | None = Field(
+        default=None, min_length=1, max_length=3,
+        description="Size in mm: hemisphere (diameter), cube (edge), half_cylinder (length, "
+        "diameter), rectangular_prism (width x, depth y, height z); a full (w, d, h) triple is "
+        "accepted when it fits the shape. None takes the shape's default for about 300 ml.",
     )
     light_height_mm: float = Field(300.0, ge=30.0, le=5000.0)
     ior: float = Field(1.35, ge=1.05, le=2.5, description="Refractive index of the jelly.")
@@ -67,6 +68,9 @@ class DesignParams(BaseModel):
 
     @model_validator(mode="after")
     def _check(self) -> DesignParams:
+        from .shapes import resolve_size
+
+        resolve_size(self.shape, self.size_mm)  # raises ValueError saying what does not fit
         if self.heightmap_res >> self.upsampling_steps < 4:
             raise ValueError(
                 f"heightmap_res {self.heightmap_res} with {self.upsampling_steps} upsampling "

@@ -39,7 +39,7 @@ DEFAULT_SIZES_MM: dict[str, tuple[float, float, float]] = {
     "rectangular_prism": (100.0, 60.0, 50.0),  # 300 ml
 }
 MIN_SIZE_MM = 20.0
-MAX_SIZE_MM = 200.0
+MAX_SIZE_MM = 250.0
 
 
 def resolve_size(kind: str, size_mm: tuple[float, ...] | None) -> tuple[float, float, float]:
