@@ -86,7 +86,7 @@ def _ring_xy(r: float, n: int) -> np.ndarray:
 
 
 def _fan(corner: int, chain: np.ndarray) -> np.ndarray:
-    """Fan from ``corner`` over the chain of vertices ``chain`` (corner, c0, c1), (corner, c1, c2)..."""
+    """Fan from ``corner`` over a chain: (corner, c0, c1), (corner, c1, c2), ..."""
     return np.stack([np.full(len(chain) - 1, corner), chain[:-1], chain[1:]], 1)
 
 
