@@ -140,7 +140,7 @@ def optimize(
         lo, hi = height_bounds(shape, grid, params.max_displacement_mm)
         h_np = np.clip(h_np, lo, hi)
         lo_t, hi_t = mi.TensorXf(lo.astype(np.float32)), mi.TensorXf(hi.astype(np.float32))
-        opt = mi.ad.Adam(lr=params.learning_rate)
+        opt = mi.ad.Adam(lr=params.learning_rate * params.level_lr_scale ** level)
         opt["h"] = mi.TensorXf(h_np.astype(np.float32))
         # 5-point Laplacian filter in metres (poster's unit), on the grid as it is.
         while it < params.iterations and level_of(it, params) == level:

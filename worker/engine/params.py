@@ -48,7 +48,12 @@ class DesignParams(BaseModel):
         3, ge=0, le=6, description="Coarse-to-fine levels after the first; each doubles the res."
     )
     iterations: int = Field(200, ge=0, le=100_000)
-    learning_rate: float = Field(0.02, gt=0.0, le=100.0)
+    learning_rate: float = Field(0.02, gt=0.0, le=100.0, description="Adam step, mm.")
+    level_lr_scale: float = Field(
+        0.5, gt=0.0, le=1.0,
+        description="Learning rate factor per finer level (0.5 keeps the slope step constant "
+        "as the cells halve; 1.0 keeps the step in mm constant, as the poster).",
+    )
     spp: int = Field(16, ge=1, le=4096, description="Rays per caustic pixel per iteration.")
     smoothing: float = Field(
         1.0, ge=0.0, le=1e12, description="Lambda of the Laplacian term; 0 switches it off."
@@ -107,7 +112,7 @@ PRESETS: dict[str, dict[str, object]] = {
     ),
     "paper": dict(
         renderer="mitsuba", render_res=256, heightmap_res=256, upsampling_steps=3,
-        iterations=1000, learning_rate=3.0e-5, spp=256, smoothing=1.0e7, init="flat",
+        iterations=1000, learning_rate=0.03, level_lr_scale=1.0, spp=256, smoothing=1.0e7, init="flat",
         mesh_res=256, verify_spp=256, preview_every=10, checkpoint_every=25,
     ),
 }
