@@ -112,7 +112,7 @@ PRESETS: dict[str, dict[str, object]] = {
     ),
     "paper": dict(
         renderer="mitsuba", render_res=256, heightmap_res=256, upsampling_steps=3,
-        iterations=1000, learning_rate=0.03, level_lr_scale=1.0, spp=256, smoothing=1.0e7, init="flat",
-        mesh_res=256, verify_spp=256, preview_every=10, checkpoint_every=25,
+        iterations=1000, learning_rate=0.03, level_lr_scale=1.0, spp=256, smoothing=1.0e7,
+        init="flat", mesh_res=256, verify_spp=256, preview_every=10, checkpoint_every=25,
     ),
 }
