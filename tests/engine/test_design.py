@@ -1,0 +1,126 @@
+"""The engine end to end on the CPU: real Dr.Jit/Mitsuba renders at tiny settings."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from worker.engine.design import Cancelled, Progress, design, make_renderer, plan
+from worker.engine.optimize import State, laplacian_energy, level_resolutions, optimize
+from worker.engine.params import DesignParams
+
+
+def ring_target(n: int = 64) -> np.ndarray:
+    """A bright ring on black: simple line art with a known shape."""
+    y, x = np.mgrid[0:n, 0:n] / (n - 1) - 0.5
+    r = np.hypot(x, y)
+    return np.clip(1.0 - np.abs(r - 0.28) / 0.07, 0.0, 1.0) * 0.95 + 0.05
+
+
+def tiny(**kw) -> DesignParams:
+    base = dict(shape="cube", render_res=48, heightmap_res=48, upsampling_steps=1,
+                iterations=30, spp=4, mesh_res=64, verify_spp=16, preview_every=5,
+                checkpoint_every=10, learning_rate=0.1)
+    base.update(kw)
+    return DesignParams.from_preset("draft", **base)
+
+
+def run_optimizer(params: DesignParams, target: np.ndarray):
+    p = plan(target, params)
+    renderer = make_renderer(p)
+    losses: list[float] = []
+    st = optimize(renderer, p.target, p.shape, params,
+                  State(np.zeros(level_resolutions(p.shape, params)[0])),
+                  on_step=lambda s: losses.append(s.image_loss))
+    return p, renderer, st, losses
+
+
+def test_optimising_from_flat_lowers_the_loss_and_matches_the_target():
+    params = tiny(init="flat", iterations=40)
+    p, renderer, st, losses = run_optimizer(params, ring_target())
+    assert losses[-1] < 0.4 * losses[0], losses[:: max(1, len(losses) // 8)]
+    import mitsuba as mi
+
+    img = renderer.render(mi.TensorXf(st.heightmap.astype(np.float32))).numpy()
+    r = np.corrcoef(img.ravel(), p.target.ravel())[0, 1]
+    assert r > 0.8, r
+
+
+def test_smoothing_term_lowers_laplacian_energy():
+    target = ring_target()
+    _, _, rough, _ = run_optimizer(tiny(init="flat", smoothing=0.0), target)
+    _, _, smooth, _ = run_optimizer(tiny(init="flat", smoothing=3e8), target)
+    e_rough, e_smooth = laplacian_energy(rough.heightmap), laplacian_energy(smooth.heightmap)
+    assert e_smooth < 0.7 * e_rough, (e_smooth, e_rough)
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    out = tmp_path_factory.mktemp("design")
+    events: list[Progress] = []
+    result = design(ring_target(), tiny(shape="hemisphere"), out, on_progress=events.append)
+    return out, result, events
+
+
+def test_design_writes_every_file_and_figure(finished):
+    out, result, events = finished
+    for name in result["files"].values():
+        assert (out / name).is_file(), name
+    saved = json.loads((out / "result.json").read_text())
+    assert saved["shape"]["kind"] == "hemisphere"
+    assert saved["light_position_mm"] == [0.0, 0.0, 300.0]
+    assert saved["iterations"] == 30 and saved["ior"] == 1.35
+    for key in ("ssim", "correlation", "fraction_in_extent"):
+        assert np.isfinite(saved["fidelity"][key])
+    assert saved["recipe"]["agar_g"] == pytest.approx(12 * saved["jelly"]["volume_ml"] / 300,
+                                                      abs=0.1)
+    stages = [e.stage for e in events]
+    assert stages[0] == "start" and stages[-1] == "done" and "verify" in stages
+    its = [e.iteration for e in events if e.stage == "optimize"]
+    assert its == sorted(its) and its[-1] == 30
+    assert any(e.preview_path is not None for e in events if e.stage == "optimize")
+    assert all(0.0 <= e.fraction <= 1.0 for e in events)
+
+
+def test_exported_jelly_and_mold_are_watertight_and_agree(finished):
+    out, result, _ = finished
+    jelly = trimesh.load(out / "jelly.stl", force="mesh")
+    mold = trimesh.load(out / "mold.stl", force="mesh")
+    for m in (jelly, mold):
+        assert m.is_watertight and m.is_volume
+        assert len(m.split(only_watertight=False)) == 1
+    assert abs(jelly.bounds[0][2]) < 1e-6  # base on z = 0
+    assert np.allclose(jelly.bounds.mean(axis=0)[:2], 0.0, atol=0.5)
+    box = np.prod(mold.bounds[1] - mold.bounds[0])
+    cavity = box - mold.volume
+    assert cavity == pytest.approx(jelly.volume, rel=0.005)
+
+
+def test_caustic_of_the_exported_mesh_shows_the_target(finished):
+    """The caustic that counts is jelly.stl's under full transport, not the optimiser's."""
+    _, result, _ = finished
+    assert result["fidelity"]["rendered_from"] == "jelly.stl"
+    assert result["fidelity"]["correlation_blur1px"] > 0.6, result["fidelity"]
+    assert result["optimizer_vs_mesh"]["correlation"] > 0.6, result["optimizer_vs_mesh"]
+
+
+def test_cancel_then_resume_from_checkpoint(tmp_path):
+    params = tiny(iterations=20, checkpoint_every=5)
+    calls = {"n": 0}
+
+    def cancel_after_12() -> bool:
+        calls["n"] += 1
+        return calls["n"] > 12
+
+    with pytest.raises(Cancelled):
+        design(ring_target(), params, tmp_path, should_cancel=cancel_after_12)
+    assert (tmp_path / "checkpoint.npz").is_file()
+    assert not (tmp_path / "result.json").exists()
+    with np.load(tmp_path / "checkpoint.npz") as z:
+        assert int(z["iteration"]) == 12
+    result = design(ring_target(), params, tmp_path)
+    assert result["resumed_from_iteration"] == 12
+    assert result["iterations"] == 20
