@@ -1,0 +1,268 @@
+"""A starting heightmap from the target by optimal-transport-like mass transport.
+
+1. Source: the light's flux over the footprint, per heightmap vertex the undisplaced top's
+   irradiance times its area element (as seen from the light; zero outside the footprint and
+   where the light grazes or misses the top).
+2. Target: the image's brightness over the extent, plus a floor of ``floor`` (default 2 %) of
+   its mean, normalised to the source's total. The floor keeps the map from tearing in black
+   regions (a density of zero would need infinite compression); the price is that dark
+   regions receive that floor's share of light (about ``floor / (1 + floor)`` of the mean).
+3. Map: an initial diffeomorphism of the footprint onto the extent (a scaling; for the disk
+   of the hemisphere the elliptical disk-to-square map), then a few passes of the
+   Dacorogna-Moser flow: push the source through the current map (splat), solve one Neumann
+   Poisson problem ``-L phi = tau - sigma'`` on the image grid by DCT, move the points along
+   ``v_t = grad(phi) / ((1 - t) sigma' + t tau)`` for t in [0, 1] (RK2). Each pass is exact
+   in the continuum; repeating it removes splatting/discretisation error.
+4. Normals by Snell (``n ~ d_in - ior * d_out``), converted to a target gradient of the top's
+   height field, tapered by ``fade`` (and zero outside the footprint, which extends the
+   heights smoothly across the hemisphere's corners), integrated by a least-squares Neumann
+   Poisson solve (the discrete divergence of any edge field sums to zero, so the right-hand
+   side is consistent). The flow's map is not a gradient map: the curl part that the
+   least-squares fit drops is lost, so the realised caustic is a smoothed version of the map.
+5. The height change is turned into the contract's normal displacement (first order:
+   ``dz = fade * h * n_z``), with its constant chosen so that it is zero along the rim band;
+   two fixed-point passes re-evaluate the normals at the displaced points.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import fft, ndimage
+
+from .fastrender import top_geometry
+from .shapes import Shape
+
+
+def _poisson_neumann(rhs: np.ndarray, wy: float = 1.0, wx: float = 1.0) -> np.ndarray:
+    """Solve (wy Dy^T Dy + wx Dx^T Dx) z = rhs on a grid (path-graph Laplacian, Neumann).
+
+    The right-hand side's mean is removed (it must sum to zero); the solution has zero mean.
+    """
+    ny, nx = rhs.shape
+    r = fft.dctn(rhs - rhs.mean(), type=2, norm="ortho")
+    ly = 2.0 - 2.0 * np.cos(np.pi * np.arange(ny) / ny)
+    lx = 2.0 - 2.0 * np.cos(np.pi * np.arange(nx) / nx)
+    lam = wy * ly[:, None] + wx * lx[None, :]
+    lam[0, 0] = 1.0
+    r = r / lam
+    r[0, 0] = 0.0
+    return fft.idctn(r, type=2, norm="ortho")
+
+
+def _disk_to_square(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Elliptical grid mapping of the unit disk onto [-1, 1]^2 (smooth inside the disk)."""
+    s2 = 2.0 * np.sqrt(2.0)
+    a = 2.0 + u * u - v * v
+    b = 2.0 - u * u + v * v
+    x = 0.5 * np.sqrt(np.maximum(a + s2 * u, 0)) - 0.5 * np.sqrt(np.maximum(a - s2 * u, 0))
+    y = 0.5 * np.sqrt(np.maximum(b + s2 * v, 0)) - 0.5 * np.sqrt(np.maximum(b - s2 * v, 0))
+    return np.clip(x, -1, 1), np.clip(y, -1, 1)
+
+
+def _splat(r: np.ndarray, c: np.ndarray, m: np.ndarray, H: int, W: int) -> np.ndarray:
+    """Bilinear splat of masses m at pixel coordinates (r, c) (centres at integers)."""
+    r = np.clip(r, 0, H - 1)
+    c = np.clip(c, 0, W - 1)
+    r0 = np.minimum(np.floor(r).astype(int), H - 2)
+    c0 = np.minimum(np.floor(c).astype(int), W - 2)
+    fr, fc = r - r0, c - c0
+    out = np.zeros(H * W)
+    for dr_, dc_, w in ((0, 0, (1 - fr) * (1 - fc)), (0, 1, (1 - fr) * fc),
+                        (1, 0, fr * (1 - fc)), (1, 1, fr * fc)):
+        out += np.bincount((r0 + dr_) * W + c0 + dc_, weights=m * w, minlength=H * W)
+    return out.reshape(H, W)
+
+
+def _moser_pass(r, c, m, tau, steps: int):
+    """Move points (r, c) of masses m so that their splatted density becomes tau."""
+    H, W = tau.shape
+    sig = ndimage.gaussian_filter(_splat(r, c, m, H, W), 0.7, mode="nearest")
+    sig *= tau.sum() / max(sig.sum(), 1e-300)
+    phi = _poisson_neumann(sig - tau)  # L phi = sig - tau  <=>  Laplace(phi) = tau - sig
+    # grad of the continuum phi with Laplace(phi) = sig - tau is -grad(this phi)
+    gr, gc = np.gradient(-phi)
+    floor = 1e-3 * tau.mean()
+
+    def vel(rr, cc, t):
+        pts = [rr, cc]
+        rho = (1 - t) * ndimage.map_coordinates(sig, pts, order=1, mode="nearest") \
+            + t * ndimage.map_coordinates(tau, pts, order=1, mode="nearest")
+        rho = np.maximum(rho, floor)
+        return (ndimage.map_coordinates(gr, pts, order=1, mode="nearest") / rho,
+                ndimage.map_coordinates(gc, pts, order=1, mode="nearest") / rho)
+
+    dt = 1.0 / steps
+    for k in range(steps):
+        t = k * dt
+        vr, vc = vel(r, c, t)
+        rm = np.clip(r + 0.5 * dt * vr, 0, H - 1)
+        cm = np.clip(c + 0.5 * dt * vc, 0, W - 1)
+        vr, vc = vel(rm, cm, t + 0.5 * dt)
+        r = np.clip(r + dt * vr, -0.5, H - 0.5)
+        c = np.clip(c + dt * vc, -0.5, W - 0.5)
+    return r, c
+
+
+def source_flux(shape: Shape, light_height_mm: float, x: np.ndarray, y: np.ndarray
+                ) -> np.ndarray:
+    """Flux density (W per mm^2 of footprint, for 1 W/sr) of the light on the undisplaced top."""
+    g = top_geometry(shape, x, y)
+    D = g["S"] - np.array([0.0, 0.0, light_height_mm])
+    N = np.cross(g["Sx"], g["Sy"])
+    dist = np.linalg.norm(D, axis=-1)
+    s = np.maximum(-np.einsum("...k,...k", D, N), 0.0) / dist**3
+    return np.where(shape.contains(x, y), s, 0.0)
+
+
+def ot_transport_map(shape: Shape, light_height_mm: float, extent_mm: tuple[float, float],
+                     target: np.ndarray, grid_hw: tuple[int, int], floor: float = 0.02,
+                     passes: int = 4, steps: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """Screen points (X, Y) in mm, each (ny, nx), where each heightmap vertex should send
+    its light."""
+    ny, nx = grid_hw
+    x, y = shape.grid_xy(ny, nx)
+    hx, hy = shape.half_extents
+    ex, ey = extent_mm
+    t = np.asarray(target, float)
+    if t.ndim == 3:
+        t = t[..., :3].mean(axis=-1)
+    t = np.nan_to_num(np.maximum(t, 0.0))
+    long_side = max(max(t.shape), 1)
+    cap = max(64, max(ny, nx))
+    if long_side > cap:
+        from skimage.transform import resize
+
+        H, W = (max(4, round(t.shape[0] * cap / long_side)),
+                max(4, round(t.shape[1] * cap / long_side)))
+        t = resize(t, (H, W), anti_aliasing=True)
+    H, W = t.shape
+    mean = t.mean()
+    t = t / mean if mean > 0 else np.ones_like(t)
+    tau = t + floor
+
+    # the source, 2x supersampled over the vertex grid (cell-centred sub-points)
+    xs = np.linspace(-hx, hx, 2 * nx) if nx > 1 else np.zeros(1)
+    ys = np.linspace(hy, -hy, 2 * ny) if ny > 1 else np.zeros(1)
+    X2, Y2 = np.meshgrid(xs, ys)
+    m2 = source_flux(shape, light_height_mm, X2, Y2)
+
+    def initial(px, py):
+        if shape.kind == "hemisphere":
+            u, v = px / hx, py / hy
+            rho = np.hypot(u, v)
+            s = np.where(rho > 1, 1 / np.maximum(rho, 1e-12), 1.0)
+            return _disk_to_square(u * s, v * s)
+        return px / hx, py / hy
+
+    def to_pix(qx, qy):
+        return (1 - qy) / 2 * H - 0.5, (qx + 1) / 2 * W - 0.5
+
+    keep = m2 > 0
+    r2, c2 = to_pix(*initial(X2[keep], Y2[keep]))
+    rv, cv = to_pix(*initial(x.ravel(), y.ravel()))
+    tau = tau * (m2.sum() / tau.sum())
+    # follow the vertices with the sub-points: flow both sets together
+    n2 = r2.size
+    rr = np.concatenate([r2, rv])
+    cc = np.concatenate([c2, cv])
+    mm = np.concatenate([m2[keep], np.zeros(rv.size)])
+    for _ in range(passes):
+        rr, cc = _moser_pass(rr, cc, mm, tau, steps)
+    rv, cv = rr[n2:], cc[n2:]
+    X = -ex / 2 + (cv + 0.5) * ex / W
+    Y = ey / 2 - (rv + 0.5) * ey / H
+    return X.reshape(ny, nx), Y.reshape(ny, nx)
+
+
+def ot_initial_heightmap(shape: Shape, light_height_mm: float, ior: float,
+                         extent_mm: tuple[float, float], target: np.ndarray,
+                         grid_hw: tuple[int, int], floor: float = 0.02,
+                         fixed_point_passes: int = 2, max_abs_mm: float | None = None
+                         ) -> np.ndarray:
+    """(ny, nx) heights in mm on the contract's grid whose caustic approximates ``target``."""
+    TX, TY = ot_transport_map(shape, light_height_mm, extent_mm, target, grid_hw, floor)
+    limit = max_abs_mm if max_abs_mm is not None else min(25.0, 0.3 * shape.height_mm)
+    # Low index contrast needs steep slopes: a full transport can need more displacement than
+    # allowed. Then blend the map with the undisplaced top's own map (alpha < 1: a partial
+    # morph of the flat caustic towards the target) instead of clipping a structureless
+    # plateau.
+    FX, FY = flat_landing(shape, light_height_mm, ior, grid_hw)
+    inside = shape.contains(*shape.grid_xy(*grid_hw))
+    if not shape.flat_top:
+        # on a curved top the normal displacement also moves P sideways; the first-order
+        # fixed point then overshoots (it diverged in tests), so take a single pass
+        fixed_point_passes = 1
+    alpha = 1.0
+    for _ in range(4):
+        h = heights_from_map(shape, light_height_mm, ior, FX + alpha * (TX - FX),
+                             FY + alpha * (TY - FY), fixed_point_passes, max_abs_mm=1e9)
+        big = float(np.percentile(np.abs(h[inside]), 99.5)) if inside.any() else 0.0
+        if big <= limit * 1.02:
+            break
+        alpha *= 0.95 * limit / big
+    return np.clip(h, -limit, limit)
+
+
+def flat_landing(shape: Shape, light_height_mm: float, ior: float, grid_hw: tuple[int, int]
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Where the undisplaced top sends each vertex's light on z = 0 (X, Y), each (ny, nx)."""
+    x, y = shape.grid_xy(*grid_hw)
+    z0, n = shape.top(x, y)
+    S = np.stack([x, y, z0], -1)
+    d = S - np.array([0.0, 0.0, light_height_mm])
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    ci = np.clip(-(d * n).sum(-1), 0.0, 1.0)
+    ct = np.sqrt(np.maximum(0.0, 1.0 - (1.0 - ci**2) / ior**2))
+    t = d / ior + (ci / ior - ct)[..., None] * n
+    s = -S[..., 2] / np.minimum(t[..., 2], -1e-9)
+    return x + s * t[..., 0], y + s * t[..., 1]
+
+
+def heights_from_map(shape: Shape, light_height_mm: float, ior: float, TX: np.ndarray,
+                     TY: np.ndarray, fixed_point_passes: int = 2,
+                     max_abs_mm: float | None = None) -> np.ndarray:
+    """Heights (ny, nx) whose refraction sends each vertex's light towards (TX, TY, 0)."""
+    ny, nx = TX.shape
+    x, y = shape.grid_xy(ny, nx)
+    hx, hy = shape.half_extents
+    dx = 2 * hx / (nx - 1)
+    dy = 2 * hy / (ny - 1)
+    g = top_geometry(shape, x, y)
+    z0x, z0y = g["Sx"][..., 2], g["Sy"][..., 2]
+    nz = g["n"][..., 2]
+    fade = g["fade"]
+    inside = shape.contains(x, y)
+    # the prescribed slope change is tapered to zero before the fade band's outer half, where
+    # the displacement cannot follow it: the height change is then constant there (= 0)
+    ramp = np.clip((fade - 0.5) / 0.5, 0.0, 1.0)
+    mask = np.where(inside, ramp * ramp * (3 - 2 * ramp), 0.0)
+    rim = inside & (fade < 0.5)
+    if not rim.any():
+        rim = inside
+    w = fade * nz
+    L = np.array([0.0, 0.0, light_height_mm])
+    Q = np.stack([TX, TY, np.zeros_like(TX)], -1)
+    limit = max_abs_mm if max_abs_mm is not None else min(25.0, 0.3 * shape.height_mm)
+    h = np.zeros((ny, nx))
+    for _ in range(max(1, fixed_point_passes)):
+        P = shape.displaced_top(x, y, h)
+        din = P - L
+        din /= np.linalg.norm(din, axis=-1, keepdims=True)
+        dout = Q - P
+        dout /= np.maximum(np.linalg.norm(dout, axis=-1, keepdims=True), 1e-12)
+        nv = din - ior * dout
+        nzv = np.maximum(nv[..., 2], 1e-6)
+        gx = np.clip(-nv[..., 0] / nzv - z0x, -2.0, 2.0) * mask
+        gy = np.clip(-nv[..., 1] / nzv - z0y, -2.0, 2.0) * mask
+        # edge differences along columns (x) and rows (rows run towards -y)
+        bx = 0.5 * (gx[:, 1:] + gx[:, :-1]) * dx
+        by = -0.5 * (gy[1:, :] + gy[:-1, :]) * dy
+        rhs = np.zeros((ny, nx))
+        rhs[:, :-1] -= bx
+        rhs[:, 1:] += bx
+        rhs[:-1, :] -= by
+        rhs[1:, :] += by
+        dz = _poisson_neumann(rhs)
+        dz -= np.median(dz[rim])
+        h = np.clip(dz / np.maximum(w, 0.25), -limit, limit)
+    return h
