@@ -119,7 +119,8 @@ def run_design(job_dir: str) -> dict[str, Any]:
         from worker.engine.images import load_target
         from worker.engine.params import DesignParams
 
-        params = DesignParams.model_validate(json.loads((folder / PARAMS_FILE).read_text()))
+        stored = json.loads((folder / PARAMS_FILE).read_text())
+        params = DesignParams.model_validate(stored["params"])
         target = load_target(find_upload(folder))
         if should_cancel():
             return finish("cancelled")

@@ -1,0 +1,38 @@
+"""What the upload form offers: shapes with their default sizes, presets, limits."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from app.api.deps import SettingsDep
+from worker.engine.params import PRESETS, SHAPES, DesignParams
+from worker.engine.shapes import DEFAULT_SIZES_MM
+
+router = APIRouter(prefix="/api", tags=["options"])
+
+SIZE_HINTS = {
+    "hemisphere": "diameter, e.g. 104",
+    "cube": "edge, e.g. 67",
+    "half_cylinder": "length x diameter, e.g. 94x90",
+    "rectangular_prism": "width x depth x height, e.g. 100x60x50",
+}
+
+
+def _default_size_text(kind: str) -> str:
+    w, d, h = DEFAULT_SIZES_MM[kind]
+    given = {"hemisphere": (w,), "cube": (w,), "half_cylinder": (w, d)}.get(kind, (w, d, h))
+    return "x".join(f"{v:g}" for v in given)
+
+
+@router.get("/options", summary="Shapes, default sizes, presets and upload limits")
+def options(settings: SettingsDep) -> dict:
+    return {
+        "shapes": {k: {"default_size_mm": list(DEFAULT_SIZES_MM[k]),
+                       "default_size": _default_size_text(k), "size_hint": SIZE_HINTS[k]}
+                   for k in SHAPES},
+        "presets": {name: DesignParams.from_preset(name).model_dump(mode="json")
+                    for name in PRESETS},
+        "defaults": DesignParams().model_dump(mode="json"),
+        "limits": {"max_upload_bytes": settings.max_upload_bytes,
+                   "max_image_px": settings.max_image_px, "min_image_px": settings.min_image_px},
+    }
