@@ -265,4 +265,7 @@ def heights_from_map(shape: Shape, light_height_mm: float, ior: float, TX: np.nd
         dz = _poisson_neumann(rhs)
         dz -= np.median(dz[rim])
         h = np.clip(dz / np.maximum(w, 0.25), -limit, limit)
+        # the Neumann fit leaves the rim free (its height varies along the rim where the map
+        # has curl); taper the heights to zero across the fade band so they vanish there
+        h = h * np.where(inside, fade, 0.0)
     return h

@@ -1,0 +1,108 @@
+"""FastRenderer against analytic flat-slab flux, energy, focusing, finite differences."""
+
+import numpy as np
+import pytest
+
+from worker.engine.backend import init_mitsuba
+from worker.engine.shapes import Shape
+
+mi = init_mitsuba()
+import drjit as dr  # noqa: E402
+
+from worker.engine.fastrender import FastRenderer  # noqa: E402
+
+LIGHT, IOR = 300.0, 1.35
+
+
+def analytic_flat_flux_in_extent(shape: Shape, extent, n=1200) -> float:
+    """Flux landing in the extent from a flat top: fine quadrature over the top (numpy)."""
+    hx, hy = shape.half_extents
+    xs = np.linspace(-hx, hx, n, endpoint=False) + hx / n
+    x, y = np.meshgrid(xs, xs * hy / hx)
+    H = shape.height_mm
+    D = np.stack([x, y, np.full_like(x, H - LIGHT)], -1)
+    dist = np.linalg.norm(D, axis=-1)
+    ci = (LIGHT - H) / dist
+    ct = np.sqrt(1 - (1 - ci**2) / IOR**2)
+    rs = (ci - IOR * ct) / (ci + IOR * ct)
+    rp = (IOR * ci - ct) / (IOR * ci + ct)
+    T = 1 - 0.5 * (rs**2 + rp**2)
+    flux = ci / dist**2 * T * (2 * hx / n) * (2 * hy / n)
+    tan_t = np.sqrt(1 - ct**2) / ct
+    rho = np.hypot(x, y)
+    scale = 1 + H * tan_t / np.maximum(rho, 1e-12)
+    X, Y = x * scale, y * scale
+    inside = (np.abs(X) <= extent[0] / 2) & (np.abs(Y) <= extent[1] / 2)
+    return float(flux[inside].sum())
+
+
+@pytest.fixture(scope="module")
+def cube():
+    return Shape.make("cube")
+
+
+def test_flat_slab_matches_analytic_and_energy(cube):
+    ext = (60.0, 60.0)
+    fr = FastRenderer(cube, LIGHT, IOR, ext, (32, 32), 16, seed=1)
+    img = fr.render(mi.TensorXf(np.zeros((16, 16), np.float32))).numpy()
+    want = analytic_flat_flux_in_extent(cube, ext)
+    assert img.sum() == pytest.approx(want, rel=0.02)
+    assert img.sum() <= fr.incident_flux()
+    # a 67 mm flat top covers a 60 mm extent completely: near uniform (cos^3-like falloff)
+    blocks = img.reshape(8, 4, 8, 4).sum(axis=(1, 3))
+    assert blocks.min() > 0.8 * blocks.max()
+    # incident flux = solid angle of the top seen from the light (rectangle formula)
+    a, b, d = cube.half_extents[0], cube.half_extents[1], LIGHT - cube.height_mm
+    omega = 4 * np.arcsin(a * b / np.sqrt((a * a + d * d) * (b * b + d * d)))
+    assert fr.incident_flux() == pytest.approx(omega, rel=1e-3)
+    # deterministic for a seed
+    img2 = fr.render(mi.TensorXf(np.zeros((16, 16), np.float32))).numpy()
+    np.testing.assert_allclose(img, img2, rtol=1e-5, atol=1e-12)
+
+
+def _dome(ny, nx, shape, amp):
+    x, y = shape.grid_xy(ny, nx)
+    return (amp * np.exp(-(x**2 + y**2) / (2 * 12.0**2))).astype(np.float32)
+
+
+def test_dome_focuses_and_coarse_to_fine(cube):
+    fr = FastRenderer(cube, LIGHT, IOR, (60.0, 60.0), (24, 24), 16)
+    flat = fr.render(mi.TensorXf(np.zeros((12, 12), np.float32))).numpy()
+    dome = fr.render(mi.TensorXf(_dome(12, 12, cube, 3.0))).numpy()
+    c = slice(10, 14)
+    assert dome[c, c].sum() > 1.3 * flat[c, c].sum()
+    dome2 = fr.render(mi.TensorXf(_dome(25, 25, cube, 3.0))).numpy()  # another grid size
+    assert dome2[c, c].sum() == pytest.approx(dome[c, c].sum(), rel=0.1)
+    assert dome2.sum() <= fr.incident_flux()
+
+
+def test_hemisphere_energy():
+    sh = Shape.make("hemisphere")
+    fr = FastRenderer(sh, LIGHT, IOR, sh.default_extent(1.0), (16, 16), 8)
+    img = fr.render(mi.TensorXf(np.zeros((16, 16), np.float32))).numpy()
+    assert np.isfinite(img).all()
+    assert 0.5 * fr.incident_flux() < img.sum() <= fr.incident_flux()
+
+
+def test_gradient_matches_finite_differences(cube):
+    fr = FastRenderer(cube, LIGHT, IOR, (60.0, 60.0), (16, 16), 64, seed=3)
+    h0 = _dome(8, 8, cube, 2.0)
+    r, cc = np.meshgrid(np.arange(16), np.arange(16), indexing="ij")
+    wimg = mi.TensorXf(np.exp(-((r - 5.0) ** 2 + (cc - 9.0) ** 2) / 18.0).astype(np.float32))
+
+    def loss(hn):
+        return dr.sum(fr.render(hn) * wimg, axis=None)
+
+    h = mi.TensorXf(h0)
+    dr.enable_grad(h)
+    lv = loss(h)
+    dr.backward(lv)
+    grad = dr.grad(h).numpy()
+    eps = 0.05
+    for i, j in ((2, 5), (3, 3), (4, 4)):
+        hp, hm = h0.copy(), h0.copy()
+        hp[i, j] += eps
+        hm[i, j] -= eps
+        fd = (loss(mi.TensorXf(hp)).numpy().item() - loss(mi.TensorXf(hm)).numpy().item()) \
+            / (2 * eps)
+        assert grad[i, j] == pytest.approx(fd, rel=0.05), (i, j, grad[i, j], fd)

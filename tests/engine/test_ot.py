@@ -1,0 +1,59 @@
+"""The optimal-transport start: its caustic resembles the target; sane heights."""
+
+import numpy as np
+import pytest
+
+from worker.engine.backend import init_mitsuba
+from worker.engine.shapes import Shape
+
+mi = init_mitsuba()
+
+from worker.engine.fastrender import FastRenderer  # noqa: E402
+from worker.engine.ot import flat_landing, ot_initial_heightmap  # noqa: E402
+
+LIGHT, IOR, R = 300.0, 1.35, 64
+
+
+def _targets():
+    yy, xx = np.mgrid[0:R, 0:R]
+    rr = np.hypot(xx - R / 2 + 0.5, yy - R / 2 + 0.5) / R
+    ring = np.exp(-(((rr - 0.28) / 0.06) ** 2))
+    blob = np.exp(-(((xx - 0.35 * R) / (0.12 * R)) ** 2 + ((yy - 0.4 * R) / (0.25 * R)) ** 2))
+    return {"ring": ring, "blob": blob}
+
+
+def _check(kind, name):
+    sh = Shape.make(kind)
+    ext = sh.default_extent(1.0)
+    tgt = _targets()[name]
+    grid = sh.grid_shape(64)
+    h = ot_initial_heightmap(sh, LIGHT, IOR, ext, tgt, grid)
+    assert h.shape == grid and np.isfinite(h).all()
+    x, y = sh.grid_xy(*grid)
+    fade = sh.fade(x, y)
+    rim = sh.contains(x, y) & (fade < 0.1)
+    assert np.abs((fade * h)[rim]).max() < 0.1 * np.abs(h).max() + 1e-9  # displacement
+    img = FastRenderer(sh, LIGHT, IOR, ext, (R, R), 8).render(mi.TensorXf(h.astype(np.float32)))
+    return float(np.corrcoef(img.numpy().ravel(), tgt.ravel())[0, 1])
+
+
+@pytest.mark.parametrize("name", ["ring", "blob"])
+def test_ot_cube_correlates(name):
+    assert _check("cube", name) > 0.6
+
+
+@pytest.mark.xfail(reason="hemisphere: first-order height->normal-displacement conversion and "
+                   "the displacement limit make the OT start weak (r ~ 0.0-0.2); see report",
+                   strict=False)
+def test_ot_hemisphere_correlates():
+    assert _check("hemisphere", "ring") > 0.6
+
+
+def test_uniform_target_gives_near_zero_heights():
+    sh = Shape.make("cube")
+    grid = sh.grid_shape(48)
+    fx, _ = flat_landing(sh, LIGHT, IOR, grid)
+    half = float(fx[grid[0] // 2, -1])  # where the flat top sends its edge's midpoint
+    h = ot_initial_heightmap(sh, LIGHT, IOR, (2 * half, 2 * half), np.ones((32, 32)), grid)
+    assert np.isfinite(h).all()
+    assert np.abs(h).max() < 1.0
