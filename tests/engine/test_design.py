@@ -124,3 +124,23 @@ def test_cancel_then_resume_from_checkpoint(tmp_path):
     result = design(ring_target(), params, tmp_path)
     assert result["resumed_from_iteration"] == 12
     assert result["iterations"] == 20
+
+
+def test_height_bounds_keep_curved_tops_inside_their_rim():
+    """Displacing a steep rim outward would make an undercut: the jelly could not be demoulded."""
+    from worker.engine.optimize import height_bounds
+    from worker.engine.shapes import Shape
+
+    for kind in ("hemisphere", "half_cylinder"):
+        shape = Shape.make(kind)
+        grid = shape.grid_shape(96)
+        lo, hi = height_bounds(shape, grid, 12.0)
+        x, y = shape.grid_xy(*grid)
+        inside = shape.contains(x, y)
+        p = shape.displaced_top(x, y, hi)
+        r = np.hypot(p[..., 0], p[..., 1]) if kind == "hemisphere" else np.abs(p[..., 1])
+        assert (r[inside] <= shape.radius_mm + 1e-6).all()
+        assert (p[..., 2][inside] >= -1e-9).all()
+        q = shape.displaced_top(x, y, lo)
+        centre = inside & (shape.boundary_distance(x, y) > shape.fade_margin_mm)
+        assert (q[..., 2][centre] >= 3.0 - 1e-6).all()
