@@ -23,8 +23,13 @@ Two renderers share one light-tracing loop (``_trace``):
   half of that light comes back to the plate by (total) internal reflection at the top, so
   the recorded image would carry a large spurious background that the verification render
   (and the printed jelly on a dark plate) does not have, and its depth limit cannot tell the
-  two kinds of path apart. Tracing the light paths directly gives the irradiance at the base
-  in physical units (W per pixel for 1 W/sr) with the same transport as the verification.
+  two kinds of path apart. The ptracer also cannot use an ``orthographic`` sensor
+  ("Endpoint::sample_direction(): not implemented"); with a ``perspective`` sensor inside
+  the jelly looking down at a diffuse receiver, a probe on the flat 60x60x30 mm slab gave
+  10 % less flux in the extent than the analytic value, which we did not resolve. Tracing
+  the light paths directly gives the irradiance at the base in physical units (W per pixel
+  for 1 W/sr) with the same transport as the verification (they agree to < 1 % on a slab
+  and on a displaced hemisphere).
 
 Units: mm, z up; images follow the contract of ``shapes.py`` (row 0 = +y edge, column 0 =
 -x edge, pixel-centred over the extent).
