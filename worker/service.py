@@ -118,6 +118,10 @@ class _WorkerKeeper:
         _stop(self.proc, "worker")
 
 
+def _exit_on_signal(signum: int, _frame: object) -> None:
+    raise SystemExit(128 + signum)
+
+
 def serve(host: str = "127.0.0.1", port: int = 8000) -> None:
     """Run the whole service in the foreground until Ctrl-C or SIGTERM."""
     import uvicorn
@@ -134,7 +138,9 @@ def serve(host: str = "127.0.0.1", port: int = 8000) -> None:
         get_settings.cache_clear()
         log.info("embedded Redis at %s (data in %s)", url, settings.storage_dir / "redis")
     keeper = _WorkerKeeper(env)
-    # uvicorn turns SIGTERM into a clean exit, as it does Ctrl-C.
+    # uvicorn shuts down on SIGINT/SIGTERM, then re-raises the signal with the handler it
+    # found: this one turns it into SystemExit, so the children are stopped below.
+    signal.signal(signal.SIGTERM, _exit_on_signal)
     try:
         keeper.start()
         uvicorn.run("app.main:app", host=host, port=port, log_level="info")
