@@ -89,9 +89,9 @@ def start_worker(settings, tmp_path) -> Iterator[Callable[..., subprocess.Popen]
     yield start
     for p in procs:
         if p.poll() is None:
-            p.terminate()
+            p.terminate()  # an idle worker may sit in its blocking dequeue: don't wait long
             try:
-                p.wait(10)
+                p.wait(3)
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait(5)
