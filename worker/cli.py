@@ -74,8 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--quiet", action="store_true", help="no progress bar")
 
     s = sub.add_parser("serve", help="run the web service (API, a worker, embedded Redis)")
-    s.add_argument("--host", default=None)
-    s.add_argument("--port", type=int, default=None)
+    s.add_argument("--host", default="127.0.0.1")
+    s.add_argument("--port", type=int, default=8000)
 
     w = sub.add_parser("worker", help="run an RQ worker for design jobs")
     w.add_argument("--burst", action="store_true", help="exit when the queue is empty")
@@ -169,11 +169,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "serve":
         from worker.service import serve
 
-        return serve(host=args.host, port=args.port) or 0
+        serve(args.host, args.port)
+        return 0
     if args.command == "worker":
         from worker.service import run_worker
 
-        return run_worker(burst=args.burst) or 0
+        run_worker(burst=args.burst)
+        return 0
     return EXIT_USAGE
 
 

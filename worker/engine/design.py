@@ -25,7 +25,7 @@ from . import images
 from .metrics import fidelity, pearson
 from .optimize import Cancelled, State, Step, level_resolutions, optimize
 from .params import DesignParams
-from .shapes import Shape
+from .shapes import Shape, resample_heightmap
 
 __all__ = ["design", "plan", "Plan", "Progress", "Cancelled", "PRINTER_BED_MM"]
 
@@ -47,6 +47,7 @@ FILES = {
     "result": "result.json",
 }
 CHECKPOINT = "checkpoint.npz"
+OT_MAX_RES = 128
 
 
 @dataclass
@@ -269,8 +270,12 @@ def design(
         progress("init", 0, None, None)
         from .ot import ot_initial_heightmap
 
-        detail = np.asarray(ot_initial_heightmap(p.shape, prm.light_height_mm, prm.ior,
-                                                 p.extent_mm, p.target, levels[-1]), np.float64)
+        # The transport map is smooth at the scale of the target's features; solving it on a
+        # grid of at most OT_MAX_RES and resampling costs a fraction of the full-size solve.
+        ot_grid = p.shape.grid_shape(min(OT_MAX_RES, max(levels[-1])))
+        start = ot_initial_heightmap(p.shape, prm.light_height_mm, prm.ior, p.extent_mm,
+                                     p.target, ot_grid, max_abs_mm=prm.max_displacement_mm)
+        detail = resample_heightmap(np.asarray(start, np.float64), *levels[-1])
     if state is None:
         state = State(detail if detail is not None else np.zeros(levels[0]))
     seconds["init"] = time.perf_counter() - t
@@ -327,6 +332,7 @@ def design(
     from .mitsuba_render import render_mesh_caustic
 
     printed = trimesh.load(out / FILES["jelly"], force="mesh")
+    printed_mold = trimesh.load(out / FILES["mold"], force="mesh")
     verify = render_mesh_caustic(np.asarray(printed.vertices), np.asarray(printed.faces),
                                  prm.light_height_mm, prm.ior, p.extent_mm, p.image_hw,
                                  prm.verify_spp, seed=prm.seed + 1)
@@ -342,8 +348,8 @@ def design(
     _write_text(out / FILES["loss_csv"], "iteration,loss,image_loss\n" + "".join(
         f"{int(i)},{v:.8g},{iv:.8g}\n" for i, v, iv in state.losses))
     _loss_png(state.losses, out / FILES["loss_png"])
-    jelly_info = mesh_report(jelly)
-    mold_info = mesh_report(mold)
+    jelly_info = mesh_report(printed)  # the files as a slicer reads them
+    mold_info = mesh_report(printed_mold)
     rec = recipe(jelly_info["volume_ml"])
     _write_text(out / FILES["recipe"], recipe_markdown(rec))
 

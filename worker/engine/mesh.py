@@ -12,6 +12,7 @@ all faces are wound counter-clockwise seen from outside (outward normals).
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import tempfile
@@ -256,11 +257,37 @@ def build_jelly_mesh(shape: Shape, heightmap: np.ndarray, mesh_res: int) -> trim
 
 
 # --- output ----------------------------------------------------------------------------------
+def as_stored_in_stl(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """The mesh as a slicer will read it back from binary STL.
+
+    STL keeps float32 corner positions and no shared vertices, so a reader merges corners by
+    position. Two vertices of a boolean's output that coincide in float32 then become one, and
+    the sliver faces between them collapse to faces with a repeated corner. Those are removed
+    here (they carry no area), so what we check is what gets printed.
+    """
+    v = np.asarray(mesh.vertices, np.float32).astype(np.float64)
+    out = trimesh.Trimesh(v, np.asarray(mesh.faces), process=True)  # merges equal corners
+    f = np.asarray(out.faces)
+    keep = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
+    if not keep.all():
+        out.update_faces(keep)
+        out.remove_unreferenced_vertices()
+    return out
+
+
 def write_stl(mesh: trimesh.Trimesh, path: str | os.PathLike[str]) -> Path:
-    """Write ``mesh`` as binary STL to ``path`` atomically (temporary file, then rename)."""
+    """Write ``mesh`` as binary STL to ``path`` atomically (temporary file, then rename).
+
+    The written file is read back and must be one watertight solid; else ValueError.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    mesh = as_stored_in_stl(mesh)
     data = mesh.export(file_type="stl")
+    back = trimesh.load(io.BytesIO(data), file_type="stl", force="mesh")
+    if not (back.is_watertight and back.is_volume):
+        raise ValueError(f"{path.name} would not be a closed watertight solid; "
+                         "try a smoother design (a larger lambda) or another mesh resolution")
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
