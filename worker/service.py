@@ -149,18 +149,36 @@ def serve(host: str = "127.0.0.1", port: int = 8000) -> None:
         _stop(redis_proc, "redis-server", grace_s=10.0)
 
 
+def _prompt_worker_class() -> type:
+    from rq import Worker
+
+    class PromptWorker(Worker):
+        """RQ's worker, with its command channel polled every second rather than every 60 s:
+        stopping (burst end, SIGTERM) joins that thread, and RQ's 60 s made a finished burst
+        worker linger for up to a minute."""
+
+        def subscribe(self) -> None:
+            self.pubsub = self.connection.pubsub()
+            self.pubsub.subscribe(**{self.pubsub_channel_name: self.handle_payload})
+            self.pubsub_thread = self.pubsub.run_in_thread(
+                sleep_time=1.0, daemon=True, exception_handler=self._pubsub_exception_handler)
+
+    return PromptWorker
+
+
 def run_worker(burst: bool = False) -> bool:
     """An RQ worker on the configured Redis and queue; returns when stopped (or, with
     ``burst``, when the queue is empty). Each job runs in a forked work horse that imports
     the engine itself."""
     from redis import Redis
-    from rq import Queue, Worker
+    from rq import Queue
 
+    _PromptWorker = _prompt_worker_class()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     settings = get_settings()
     conn = Redis.from_url(settings.effective_redis_url)
     queue = Queue(settings.queue_name, connection=conn, default_timeout=settings.job_timeout_s)
-    worker = Worker([queue], connection=conn, default_result_ttl=settings.result_ttl_s)
+    worker = _PromptWorker([queue], connection=conn, default_result_ttl=settings.result_ttl_s)
     return worker.work(burst=burst, logging_level="INFO", with_scheduler=False)
 
 

@@ -61,11 +61,6 @@ def test_draft_design_end_to_end(client, start_worker, settings, redis_conn):
     redis_conn.flushdb()
     listed = {j["id"]: j["status"] for j in client.get("/api/jobs").json()["jobs"]}
     assert listed[job_id] == "succeeded"
-    if not (mold.is_watertight and mold.is_volume):
-        # Checked last so that everything the API owns is asserted above. The engine's own
-        # report (result.json "mold") says watertight; the written STL sometimes is not.
-        pytest.xfail("engine: downloaded mold.stl is not watertight (zero-area faces after "
-                     "STL export, see worker/engine/mold.py); remove once fixed")
     assert mold.is_watertight and mold.is_volume
 
 
