@@ -24,9 +24,10 @@ if [ $want_test = 1 ]; then
   command -v chromium >/dev/null || need+=(chromium)
   command -v redis-server >/dev/null || need+=(redis-server)
 fi
+PY=${PYTHON:-python3}
+if ! "$PY" -c "import venv, ensurepip" >/dev/null 2>&1; then need+=(python3-venv); fi
 if [ ${#need[@]} -gt 0 ]; then apt_install "${need[@]}"; fi
 
-PY=${PYTHON:-python3}
 if [ ! -x .venv/bin/python ]; then "$PY" -m venv .venv; fi
 stamp=.venv/.installed-$(cat pyproject.toml | sha1sum | cut -c1-12)$want_test
 if [ ! -f "$stamp" ]; then
