@@ -56,7 +56,7 @@ class DesignParams(BaseModel):
     )
     spp: int = Field(16, ge=1, le=4096, description="Rays per caustic pixel per iteration.")
     smoothing: float = Field(
-        1.0, ge=0.0, le=1e12, description="Lambda of the Laplacian term; 0 switches it off."
+        1.0e7, ge=0.0, le=1e12, description="Lambda of the Laplacian term; 0 switches it off."
     )
     init: InitKind = "ot"
     max_displacement_mm: float = Field(
@@ -97,17 +97,17 @@ class DesignParams(BaseModel):
 PRESETS: dict[str, dict[str, object]] = {
     "draft": dict(
         renderer="fast", render_res=64, heightmap_res=64, upsampling_steps=2, iterations=40,
-        learning_rate=0.05, spp=4, smoothing=1.0, init="ot", mesh_res=96, verify_spp=8,
+        learning_rate=0.05, spp=4, smoothing=1.0e7, init="ot", mesh_res=96, verify_spp=8,
         preview_every=10, checkpoint_every=20,
     ),
     "standard": dict(
-        renderer="fast", render_res=256, heightmap_res=256, upsampling_steps=3, iterations=200,
-        learning_rate=0.02, spp=16, smoothing=1.0, init="ot", mesh_res=384, verify_spp=64,
+        renderer="fast", render_res=256, heightmap_res=256, upsampling_steps=3, iterations=400,
+        learning_rate=0.02, spp=16, smoothing=1.0e7, init="ot", mesh_res=512, verify_spp=64,
         preview_every=10, checkpoint_every=25,
     ),
     "fine": dict(
         renderer="fast", render_res=512, heightmap_res=512, upsampling_steps=4, iterations=300,
-        learning_rate=0.02, spp=16, smoothing=1.0, init="ot", mesh_res=640, verify_spp=64,
+        learning_rate=0.02, spp=16, smoothing=1.0e7, init="ot", mesh_res=640, verify_spp=64,
         preview_every=10, checkpoint_every=25,
     ),
     "paper": dict(
