@@ -71,14 +71,12 @@ class Browser:
         self.wait(lambda: self.eval("document.readyState") == "complete", timeout_s, "page load")
 
     def wait(self, predicate, timeout_s: float, what: str, interval_s: float = 0.25):
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            value = predicate()
-            if value:
-                return value
-            time.sleep(interval_s)
-        raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}; console: "
-                             f"{self.console[-5:]}")
+        from tests.conftest import wait_for
+
+        try:
+            return wait_for(predicate, timeout_s, interval_s, what=what)
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}; console: {self.console[-5:]}") from None
 
     def set_file(self, selector: str, path: Path) -> None:
         root = self.send("DOM.getDocument")["root"]["nodeId"]
