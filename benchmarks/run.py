@@ -138,6 +138,8 @@ def run_one(a: argparse.Namespace) -> None:
         "engine_fidelity": result["fidelity"],
         "optimizer_vs_mesh": result["optimizer_vs_mesh"],
         "variant": result["engine"]["variant"],
+        "engine_commit": a.commit,
+        "params": result["params"],
         "out_dir": str(out),
     }
     Path(a.result).write_text(json.dumps(row, indent=2))
@@ -166,6 +168,18 @@ def machine_info() -> dict:
             "load_avg_at_start": [round(x, 2) for x in os.getloadavg()]}
 
 
+def engine_commit() -> str:
+    """HEAD, with '+dirty' when worker/ differs from it (others edit the tree meanwhile)."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
+                              capture_output=True, text=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "worker"], cwd=ROOT,
+                               capture_output=True, text=True).stdout.strip()
+        return head + ("+dirty" if dirty else "") if head else "unknown"
+    except OSError:
+        return "unknown"
+
+
 def spawn(target: str, preset: str, a: argparse.Namespace, work: Path) -> dict:
     if a.quick:
         base, overrides = QUICK[preset]
@@ -182,7 +196,7 @@ def spawn(target: str, preset: str, a: argparse.Namespace, work: Path) -> dict:
     cmd = [sys.executable, str(Path(__file__).resolve()), "_one", "--target", target,
            "--preset", preset, "--base-preset", base, "--overrides", json.dumps(overrides),
            "--shape", a.shape, "--verify-rays", str(a.verify_rays), "--out", str(out),
-           "--result", str(res)]
+           "--result", str(res), "--commit", engine_commit()]
     print(f"  -> {target:8s} {preset:8s} ...", end="", flush=True)
     t = time.perf_counter()
     with open(out / "bench_log.txt", "w") as log:
@@ -285,7 +299,8 @@ def evaluate(rows: dict, targets: list[str], presets: list[str], quick: bool) ->
                                  f"{ratio:.0f}x ({full:.0f} s vs {wall:.1f} s)"))
             if t in LINE_ART:
                 a, b = s["fidelity"]["ssim"], s["fidelity"]["correlation"]
-                out.append(check(f"{t}: standard SSIM >= 0.6", a >= 0.6, f"{a:.3f} ({a - 0.6:+.3f})"))
+                out.append(check(f"{t}: standard SSIM >= 0.6", a >= 0.6,
+                                 f"{a:.3f} ({a - 0.6:+.3f})"))
                 out.append(check(f"{t}: standard correlation >= 0.9", b >= 0.9,
                                  f"{b:.3f} ({b - 0.9:+.3f})"))
             if t == "photo":
@@ -428,9 +443,11 @@ def main(argv: list[str] | None = None) -> int:
         elif t in paper_ref:
             ref = paper_ref[t]
             w = r["wall_s"]["design_total"]
+            pp_it = rows.get((t, "paper"), {}).get("seconds_per_iteration",
+                                                   ref / PAPER_FULL_ITERATIONS)
             print(f"  {t:8s} {p:8s}: {w:.1f} s wall = {ref / w:.0f}x faster than paper; "
                   f"{r['seconds_per_iteration']:.3f} s/it = "
-                  f"{rows.get((t, 'paper'), {}).get('seconds_per_iteration', ref / PAPER_FULL_ITERATIONS) / r['seconds_per_iteration']:.0f}x"
+                  f"{pp_it / r['seconds_per_iteration']:.0f}x"
                   f" faster per iteration; outer {r['wall_s']['outer']:.1f} s = "
                   f"{ref / r['wall_s']['outer']:.0f}x")
 
@@ -446,10 +463,10 @@ def main(argv: list[str] | None = None) -> int:
     info["benchmark_wall_s"] = round(total, 1)
     table = fmt_table(rows, targets, presets, paper_ref)
     md = [
-        f"# Benchmark{' (--quick smoke test: draft-sized, figures not meaningful)' if a.quick else ''}",
+        "# Benchmark" + (" (--quick smoke test: draft-sized, figures not meaningful)"
+                         if a.quick else ""),
         "",
-        f"`python benchmarks/run.py {' '.join(sys.argv[1:])}`".replace("`python benchmarks/run.py `",
-                                                                     "`python benchmarks/run.py`"),
+        "`" + " ".join(["python benchmarks/run.py", *sys.argv[1:]]) + "`",
         "",
         f"- machine: {info['cpu']}, {info['cores']} cores, {info['memory_gb']} GB RAM, "
         f"{info['platform']}, Python {info['python']}",
@@ -499,7 +516,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def child_main(argv: list[str]) -> None:
     ap = argparse.ArgumentParser()
-    for k in ("target", "preset", "base-preset", "overrides", "shape", "out", "result"):
+    for k in ("target", "preset", "base-preset", "overrides", "shape", "out", "result",
+              "commit"):
         ap.add_argument(f"--{k}", required=True)
     ap.add_argument("--verify-rays", type=int, required=True)
     run_one(ap.parse_args(argv))
