@@ -23,13 +23,14 @@ import numpy as np
 
 from . import images
 from .metrics import fidelity, pearson
+from .mold import BED_MM
 from .optimize import Cancelled, State, Step, level_resolutions, optimize
 from .params import DesignParams
 from .shapes import Shape, resample_heightmap
 
 __all__ = ["design", "plan", "Plan", "Progress", "Cancelled", "PRINTER_BED_MM"]
 
-PRINTER_BED_MM = (220.0, 220.0, 250.0)  # the poster's Creality Ender-3 S1 Pro
+PRINTER_BED_MM = BED_MM  # the poster's Creality Ender-3 S1 Pro
 RESULT_VERSION = 1
 
 FILES = {
@@ -137,15 +138,12 @@ def plan(target: np.ndarray, params: DesignParams) -> Plan:
 
 
 def _check_bed(shape: Shape, params: DesignParams) -> None:
+    """Refuse, before any optimisation, a jelly whose mold could outgrow the printer bed."""
+    from .mold import check_fits_bed
+
     wall = params.mold_wall_mm
-    size = (shape.width_mm + 2 * wall, shape.depth_mm + 2 * wall,
-            shape.height_mm + params.max_displacement_mm + wall)
-    if any(s > b for s, b in zip(size, PRINTER_BED_MM)):
-        raise ValueError(
-            f"the mold would be up to {size[0]:.0f} x {size[1]:.0f} x {size[2]:.0f} mm, larger "
-            f"than the {PRINTER_BED_MM[0]:.0f} x {PRINTER_BED_MM[1]:.0f} x "
-            f"{PRINTER_BED_MM[2]:.0f} mm printer bed; choose a smaller jelly"
-        )
+    check_fits_bed((shape.width_mm + 2 * wall, shape.depth_mm + 2 * wall,
+                    shape.height_mm + params.max_displacement_mm + wall), PRINTER_BED_MM)
 
 
 def make_renderer(p: Plan) -> Any:
