@@ -55,9 +55,12 @@ def test_flat_slab_matches_analytic_and_energy(cube):
     a, b, d = cube.half_extents[0], cube.half_extents[1], LIGHT - cube.height_mm
     omega = 4 * np.arcsin(a * b / np.sqrt((a * a + d * d) * (b * b + d * d)))
     assert fr.incident_flux() == pytest.approx(omega, rel=1e-3)
-    # deterministic for a seed
-    img2 = fr.render(mi.TensorXf(np.zeros((16, 16), np.float32))).numpy()
-    np.testing.assert_allclose(img, img2, rtol=1e-5, atol=1e-12)
+    # deterministic for a seed and sample set; the next call uses another jittered set
+    again = fr.render(mi.TensorXf(np.zeros((16, 16), np.float32)), sample_set=0).numpy()
+    np.testing.assert_allclose(img, again, rtol=1e-5, atol=1e-12)
+    other = fr.render(mi.TensorXf(np.zeros((16, 16), np.float32))).numpy()
+    assert not np.allclose(img, other, rtol=1e-6)
+    assert other.sum() == pytest.approx(img.sum(), rel=0.01)
 
 
 def _dome(ny, nx, shape, amp):
@@ -91,7 +94,7 @@ def test_gradient_matches_finite_differences(cube):
     wimg = mi.TensorXf(np.exp(-((r - 5.0) ** 2 + (cc - 9.0) ** 2) / 18.0).astype(np.float32))
 
     def loss(hn):
-        return dr.sum(fr.render(hn) * wimg, axis=None)
+        return dr.sum(fr.render(hn, sample_set=0) * wimg, axis=None)
 
     h = mi.TensorXf(h0)
     dr.enable_grad(h)

@@ -89,6 +89,17 @@ def top_geometry(shape: Shape, x: np.ndarray, y: np.ndarray) -> dict[str, np.nda
                 fade_x=dfade * bdx, fade_y=dfade * bdy)
 
 
+class _SampleSet:
+    """One stratified, jittered set of footprint samples and what does not depend on h."""
+
+    x: np.ndarray
+    y: np.ndarray
+    n: int
+    dA: float
+    incident: float
+    grids: dict
+
+
 class FastRenderer:
     """Differentiable caustic of the displaced top on the plate z = 0.
 
@@ -99,7 +110,7 @@ class FastRenderer:
 
     def __init__(self, shape: Shape, light_height_mm: float, ior: float,
                  extent_mm: tuple[float, float], image_hw: tuple[int, int], spp: int,
-                 seed: int = 0, jitter: bool = True):
+                 seed: int = 0, jitter: bool = True, n_sets: int = 4):
         mi = init_mitsuba()
         import drjit as dr
 
@@ -116,6 +127,21 @@ class FastRenderer:
                              f"jelly's top ({shape.height_mm:g} mm)")
         if not self.ior >= 1.0:
             raise ValueError("ior must be >= 1")
+        self._jitter = bool(jitter)
+        self.n_sets = max(1, int(n_sets)) if jitter else 1
+        self._seed = int(seed)
+        self._sets: dict[int, _SampleSet] = {}
+        self._calls = 0
+        first = self._sample_set(0)
+        self.n_samples = first.n
+        self._incident = first.incident
+
+    def _sample_set(self, k: int) -> _SampleSet:
+        """The k-th set of stratified samples (jittered from seed + k), built once."""
+        if k in self._sets:
+            return self._sets[k]
+        mi, dr = self.mi, self.dr
+        shape = self.shape
         H, W = self.image_hw
         hx, hy = shape.half_extents
         n_total = max(4, self.spp * H * W)
@@ -123,8 +149,8 @@ class FastRenderer:
         nsy = max(2, round(n_total / nsx))
         dx, dy = 2 * hx / nsx, 2 * hy / nsy
         jj, ii = np.meshgrid(np.arange(nsx), np.arange(nsy))
-        if jitter:
-            rng = np.random.default_rng(seed)
+        if self._jitter:
+            rng = np.random.default_rng(self._seed + 7919 * k)
             u, v = rng.random(jj.shape), rng.random(jj.shape)
         else:
             u = v = np.full(jj.shape, 0.5)
@@ -132,18 +158,16 @@ class FastRenderer:
         y = (hy - (ii + v) * dy).ravel()
         keep = shape.contains(x, y)
         x, y = x[keep], y[keep]
-        self._x, self._y = x, y
-        self.n_samples = int(x.size)
-        self._dA = dx * dy
         g = top_geometry(shape, x, y)
-        self._geom_np = g
+        ss = _SampleSet()
+        ss.x, ss.y, ss.n, ss.dA = x, y, int(x.size), dx * dy
 
         # incident flux (h = 0) in float64, from the same samples
         D = g["S"] - np.array([0.0, 0.0, self.light_height_mm])
         N0 = np.cross(g["Sx"], g["Sy"])
         dist = np.linalg.norm(D, axis=-1)
         cosN = np.maximum(-np.einsum("...k,...k", D, N0), 0.0)
-        self._incident = float(np.sum(INTENSITY_W_PER_SR * cosN / dist**3) * self._dA)
+        ss.incident = float(np.sum(INTENSITY_W_PER_SR * cosN / dist**3) * ss.dA)
 
         F = mi.Float
         V = mi.Vector3f
@@ -152,18 +176,17 @@ class FastRenderer:
             return V(F(a[:, 0]), F(a[:, 1]), F(a[:, 2]))
 
         if shape.flat_top:  # constants: keep them out of memory traffic
-            self._S = V(F(x), F(y), float(shape.height_mm))
-            self._n = self._Sx = self._Sy = self._nx = self._ny = None
+            ss.S = V(F(x), F(y), float(shape.height_mm))
+            ss.n = ss.Sx = ss.Sy = ss.nx = ss.ny = None
         else:
-            self._S, self._n = vec(g["S"]), vec(g["n"])
-            self._Sx, self._Sy = vec(g["Sx"]), vec(g["Sy"])
-            self._nx, self._ny = vec(g["nx"]), vec(g["ny"])
-        self._fade = F(g["fade"])
-        self._fade_x = F(g["fade_x"])
-        self._fade_y = F(g["fade_y"])
-        dr.eval(self._S, self._n, self._Sx, self._Sy, self._nx, self._ny, self._fade,
-                self._fade_x, self._fade_y)
-        self._grid_cache: dict[tuple[int, int], tuple] = {}
+            ss.S, ss.n = vec(g["S"]), vec(g["n"])
+            ss.Sx, ss.Sy = vec(g["Sx"]), vec(g["Sy"])
+            ss.nx, ss.ny = vec(g["nx"]), vec(g["ny"])
+        ss.fade, ss.fade_x, ss.fade_y = F(g["fade"]), F(g["fade_x"]), F(g["fade_y"])
+        dr.eval(ss.S, ss.n, ss.Sx, ss.Sy, ss.nx, ss.ny, ss.fade, ss.fade_x, ss.fade_y)
+        ss.grids = {}
+        self._sets[k] = ss
+        return ss
 
     # ------------------------------------------------------------------------------------
     def incident_flux(self) -> float:
@@ -171,13 +194,13 @@ class FastRenderer:
         displacement fades to zero at the rim, so the subtended solid angle is unchanged)."""
         return self._incident
 
-    def _grid(self, ny: int, nx: int):
+    def _grid(self, ss: _SampleSet, ny: int, nx: int):
         key = (ny, nx)
-        if key not in self._grid_cache:
+        if key not in ss.grids:
             mi, dr = self.mi, self.dr
             hx, hy = self.shape.half_extents
-            col = (self._x + hx) / (2 * hx) * (nx - 1)
-            row = (hy - self._y) / (2 * hy) * (ny - 1)
+            col = (ss.x + hx) / (2 * hx) * (nx - 1)
+            row = (hy - ss.y) / (2 * hy) * (ny - 1)
             cf = np.clip(np.minimum(np.floor(col), nx - 2), 0, nx - 2)
             rf = np.clip(np.minimum(np.floor(row), ny - 2), 0, ny - 2)
             tx = np.clip(col - cf, 0.0, 1.0)
@@ -191,19 +214,29 @@ class FastRenderer:
             pack = (rr * nx + cc).astype(np.uint32).ravel()
             entry = (mi.UInt32(cell), mi.Float(tx), mi.Float(ty), mi.UInt32(pack))
             dr.eval(*entry)
-            self._grid_cache[key] = entry
-        return self._grid_cache[key]
+            ss.grids[key] = entry
+        return ss.grids[key]
 
-    def render(self, h):
-        """(H, W) flux (W) landing in each extent pixel for heights ``h`` ((ny, nx) mm)."""
+    def render(self, h, sample_set: int | None = None):
+        """(H, W) flux (W) landing in each extent pixel for heights ``h`` ((ny, nx) mm).
+
+        Successive calls cycle through ``n_sets`` independently jittered sample sets, so an
+        optimiser cannot fit the heightmap to one fixed set of rays (it would, and the
+        printed surface, lit by all the other rays, would show speckle). ``sample_set``
+        picks one set explicitly (0 is the set ``incident_flux`` was computed from).
+        """
         mi, dr = self.mi, self.dr
         if not isinstance(h, mi.TensorXf):
             h = mi.TensorXf(np.asarray(h, dtype=np.float32))
+        if sample_set is None:
+            sample_set = self._calls % self.n_sets
+            self._calls += 1
+        ss = self._sample_set(int(sample_set))
         ny, nx = h.shape
         hxm, hym = self.shape.half_extents
-        cell, tx, ty, pack = self._grid(ny, nx)
+        cell, tx, ty, pack = self._grid(ss, ny, nx)
         packed = dr.gather(mi.Float, h.array, pack)
-        g = dr.gather(self._ArrayXf, packed, cell, shape=(16, self.n_samples))
+        g = dr.gather(self._ArrayXf, packed, cell, shape=(16, ss.n))
         wx, dwx = _catmull_rom(tx)
         wy, dwy = _catmull_rom(ty)
         hv = hdx = hdy = 0.0
@@ -219,19 +252,19 @@ class FastRenderer:
         hdy = hdy * (-(ny - 1) / (2 * hym))
 
         V = mi.Vector3f
-        fade = self._fade
+        fade = ss.fade
         Fv = fade * hv
-        Fx = self._fade_x * hv + fade * hdx
-        Fy = self._fade_y * hv + fade * hdy
-        if self._n is None:  # flat top: n = z, S_x = x, S_y = y, n_x = n_y = 0
-            P = V(self._S.x, self._S.y, self._S.z + Fv)
+        Fx = ss.fade_x * hv + fade * hdx
+        Fy = ss.fade_y * hv + fade * hdy
+        if ss.n is None:  # flat top: n = z, S_x = x, S_y = y, n_x = n_y = 0
+            P = V(ss.S.x, ss.S.y, ss.S.z + Fv)
             Px = V(1.0, 0.0, Fx)
             Py = V(0.0, 1.0, Fy)
         else:
-            n = self._n
-            P = self._S + Fv * n
-            Px = self._Sx + Fx * n + Fv * self._nx
-            Py = self._Sy + Fy * n + Fv * self._ny
+            n = ss.n
+            P = ss.S + Fv * n
+            Px = ss.Sx + Fx * n + Fv * ss.nx
+            Py = ss.Sy + Fy * n + Fv * ss.ny
         N = dr.cross(Px, Py)
         D = P - V(0.0, 0.0, self.light_height_mm)
         dist2 = dr.squared_norm(D)
@@ -248,7 +281,7 @@ class FastRenderer:
         rs = (cos_i - eta * cos_t) / (cos_i + eta * cos_t)
         rp = (eta * cos_i - cos_t) / (eta * cos_i + cos_t)
         T = 1.0 - 0.5 * (rs * rs + rp * rp)
-        flux = (INTENSITY_W_PER_SR * self._dA) * dr.maximum(cosN, 0.0) / (dist2 * dist) * T
+        flux = (INTENSITY_W_PER_SR * ss.dA) * dr.maximum(cosN, 0.0) / (dist2 * dist) * T
         t = d * (1.0 / eta) + (cos_i * (1.0 / eta) - cos_t) * nn
         ok = front & (t.z < -1e-6) & (sin2t < 1.0)
         s = -P.z / dr.select(ok, t.z, -1.0)

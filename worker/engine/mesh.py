@@ -108,7 +108,7 @@ def _displace(shape: Shape, h: np.ndarray, x: np.ndarray, y: np.ndarray,
 
     Raises ValueError where the top would come closer than MIN_THICKNESS_MM to the base.
     """
-    heights = sample_heightmap(h, shape, x, y, order=3)
+    heights = sample_heightmap(h, shape, x, y)  # Catmull-Rom: the optimiser's surface
     p = shape.displaced_top(x, y, heights)
     z0 = shape.top(x, y)[0]
     # exactly the undisplaced rim (fade is 0 there, up to rounding of the boundary distance)

@@ -217,14 +217,40 @@ class Shape:
         return aspect * ey, ey
 
 
+def catmull_rom_weights(t: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The four Catmull-Rom weights at fractional position t in [0, 1]."""
+    t2, t3 = t * t, t * t * t
+    return (0.5 * (-t3 + 2.0 * t2 - t), 0.5 * (3.0 * t3 - 5.0 * t2 + 2.0),
+            0.5 * (-3.0 * t3 + 4.0 * t2 + t), 0.5 * (t3 - t2))
+
+
 def sample_heightmap(h: np.ndarray, shape: Shape, x: np.ndarray, y: np.ndarray,
-                     order: int = 1) -> np.ndarray:
-    """Heights at points (x, y) in mm, interpolated from the grid (order 1 bilinear, 3 cubic)."""
+                     order: int | str = "catmull-rom") -> np.ndarray:
+    """Heights at points (x, y) in mm, interpolated from the grid.
+
+    The default, Catmull-Rom (C1, interpolating, clamped at the border), is the surface the
+    optimiser's fast renderer sees, so an exported mesh sampled with it is that surface.
+    ``order`` 1 or 3 gives scipy's bilinear or cubic-spline interpolation instead.
+    """
+    h = np.asarray(h, float)
     ny, nx = h.shape
     hx, hy = shape.half_extents
     col = (np.asarray(x, float) + hx) / (2 * hx) * (nx - 1)
     row = (hy - np.asarray(y, float)) / (2 * hy) * (ny - 1)
-    return ndimage.map_coordinates(h, [row, col], order=order, mode="nearest", prefilter=order > 1)
+    if order != "catmull-rom":
+        return ndimage.map_coordinates(h, [row, col], order=int(order), mode="nearest",
+                                       prefilter=int(order) > 1)
+    c0 = np.clip(np.floor(col), 0, nx - 2)
+    r0 = np.clip(np.floor(row), 0, ny - 2)
+    wx = catmull_rom_weights(np.clip(col - c0, 0.0, 1.0))
+    wy = catmull_rom_weights(np.clip(row - r0, 0.0, 1.0))
+    c0, r0 = c0.astype(np.int64), r0.astype(np.int64)
+    out = np.zeros(np.shape(col))
+    for a in range(4):
+        rr = np.clip(r0 + a - 1, 0, ny - 1)
+        line = sum(wx[b] * h[rr, np.clip(c0 + b - 1, 0, nx - 1)] for b in range(4))
+        out += wy[a] * line
+    return out
 
 
 def resample_heightmap(h: np.ndarray, ny: int, nx: int) -> np.ndarray:
