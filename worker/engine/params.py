@@ -102,7 +102,7 @@ PRESETS: dict[str, dict[str, object]] = {
     ),
     "standard": dict(
         renderer="fast", render_res=256, heightmap_res=256, upsampling_steps=3, iterations=400,
-        learning_rate=0.02, spp=16, smoothing=1.0e7, init="ot", mesh_res=512, verify_spp=64,
+        learning_rate=0.05, spp=16, smoothing=1.0e7, init="ot", mesh_res=512, verify_spp=64,
         preview_every=10, checkpoint_every=25,
     ),
     "fine": dict(
