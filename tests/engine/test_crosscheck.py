@@ -82,3 +82,16 @@ def test_displaced_hemisphere_agrees():
     fb, rb = ndimage.gaussian_filter(fast, 1.5), ndimage.gaussian_filter(ref, 1.5)
     assert np.corrcoef(fb.ravel(), rb.ravel())[0, 1] > 0.9
     assert fast.sum() == pytest.approx(ref.sum(), rel=0.06)
+
+
+def test_side_wall_reflections_agree():
+    """Over the whole footprint of a box, light refracted towards a side wall is totally
+    reflected back in: both renderers brighten the outer band by the same amount."""
+    cube = Shape.make("cube", (60,))
+    h = np.zeros(cube.grid_shape(64))
+    fast, ref, _, _ = both(cube, h, (60.0, 60.0))
+    assert fast.sum() == pytest.approx(ref.sum(), rel=0.03)
+    band_fast = fast[:, :3].mean() / fast[16:32, 16:32].mean()
+    band_ref = ref[:, :3].mean() / ref[16:32, 16:32].mean()
+    assert band_ref > 1.1  # the walls' light is really there
+    assert band_fast == pytest.approx(band_ref, rel=0.1)

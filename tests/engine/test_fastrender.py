@@ -15,7 +15,8 @@ LIGHT, IOR = 300.0, 1.35
 
 
 def analytic_flat_flux_in_extent(shape: Shape, extent, n=1200) -> float:
-    """Flux landing in the extent from a flat top: fine quadrature over the top (numpy)."""
+    """Flux landing in the extent from a flat top with vertical side walls: fine quadrature
+    over the top (numpy)."""
     hx, hy = shape.half_extents
     xs = np.linspace(-hx, hx, n, endpoint=False) + hx / n
     x, y = np.meshgrid(xs, xs * hy / hx)
@@ -32,6 +33,9 @@ def analytic_flat_flux_in_extent(shape: Shape, extent, n=1200) -> float:
     rho = np.hypot(x, y)
     scale = 1 + H * tan_t / np.maximum(rho, 1e-12)
     X, Y = x * scale, y * scale
+    # rays that reach a side wall first are totally reflected back in (mirror about the wall)
+    X = np.where(np.abs(X) > hx, np.sign(X) * (2 * hx - np.abs(X)), X)
+    Y = np.where(np.abs(Y) > hy, np.sign(Y) * (2 * hy - np.abs(Y)), Y)
     inside = (np.abs(X) <= extent[0] / 2) & (np.abs(Y) <= extent[1] / 2)
     return float(flux[inside].sum())
 
@@ -48,9 +52,12 @@ def test_flat_slab_matches_analytic_and_energy(cube):
     want = analytic_flat_flux_in_extent(cube, ext)
     assert img.sum() == pytest.approx(want, rel=0.02)
     assert img.sum() <= fr.incident_flux()
-    # a 67 mm flat top covers a 60 mm extent completely: near uniform (cos^3-like falloff)
+    # a 67 mm flat top covers a 60 mm extent: near uniform inside (cos^3-like falloff)
     blocks = img.reshape(8, 4, 8, 4).sum(axis=(1, 3))
-    assert blocks.min() > 0.8 * blocks.max()
+    inner = blocks[1:-1, 1:-1]
+    assert inner.min() > 0.8 * inner.max()
+    # the outer ring also gets the light totally reflected by the side walls
+    assert blocks[0, 1:-1].mean() > 1.2 * inner.mean()
     # incident flux = solid angle of the top seen from the light (rectangle formula)
     a, b, d = cube.half_extents[0], cube.half_extents[1], LIGHT - cube.height_mm
     omega = 4 * np.arcsin(a * b / np.sqrt((a * a + d * d) * (b * b + d * d)))

@@ -7,9 +7,9 @@ carries the flux ``I * max(0, -(P - L) . N) / |P - L|^3 * dx dy`` with ``N = P_x
 transmittance; it refracts once (exact vector Snell; total internal reflection cannot happen
 entering a denser medium and would be dropped) and travels straight to the plate z = 0, where
 a bilinear (tent) splat deposits it into the extent image. The jelly shapes are convex, so a
-straight path from the top to a point of the extent stays inside the jelly; rays that would
-leave through a side wall land outside the footprint and so outside the extent, and are
-dropped.
+straight path from the top to a point of the extent stays inside the jelly. A ray that would
+land beyond a vertical side wall (box shapes, the half-cylinder's end caps) meets the wall at
+grazing incidence and is totally reflected: its landing point is folded back about the wall.
 
 The heightmap is interpolated with Catmull-Rom splines (C1, and interpolating, so the surface
 goes through the grid values that the exported mesh uses). Everything that does not depend on
@@ -287,6 +287,15 @@ class FastRenderer:
         s = -P.z / dr.select(ok, t.z, -1.0)
         lx = P.x + s * t.x
         ly = P.y + s * t.y
+        # Vertical side walls (box shapes; the half-cylinder's end caps): a ray that would
+        # land beyond a wall meets it first, at grazing incidence (|t.x| < 0.67 = cos of the
+        # critical angle for ior >= 1.35 is always true here), and is totally reflected back
+        # in. Folding the landing point about the wall is that mirror path exactly.
+        hxw, hyw = self.shape.half_extents
+        if self.shape.kind != "hemisphere":
+            lx = dr.select(lx > hxw, 2.0 * hxw - lx, dr.select(lx < -hxw, -2.0 * hxw - lx, lx))
+        if self.shape.flat_top:
+            ly = dr.select(ly > hyw, 2.0 * hyw - ly, dr.select(ly < -hyw, -2.0 * hyw - ly, ly))
 
         H, W = self.image_hw
         ex, ey = self.extent_mm
