@@ -42,11 +42,19 @@ def test_ot_cube_correlates(name):
     assert _check("cube", name) > 0.6
 
 
-@pytest.mark.xfail(reason="hemisphere: first-order height->normal-displacement conversion and "
-                   "the displacement limit make the OT start weak (r ~ 0.0-0.2); see report",
-                   strict=False)
 def test_ot_hemisphere_correlates():
     assert _check("hemisphere", "ring") > 0.6
+
+
+def test_ot_respects_height_bounds():
+    from worker.engine.optimize import height_bounds
+
+    sh = Shape.make("hemisphere")
+    grid = sh.grid_shape(48)
+    h = ot_initial_heightmap(sh, LIGHT, IOR, sh.default_extent(1.0), _targets()["blob"], grid,
+                             max_abs_mm=12.0)
+    lo, hi = height_bounds(sh, grid, 12.0)
+    assert np.all(h >= lo - 1e-4) and np.all(h <= hi + 1e-4)
 
 
 def test_uniform_target_gives_near_zero_heights():
@@ -54,6 +62,11 @@ def test_uniform_target_gives_near_zero_heights():
     grid = sh.grid_shape(48)
     fx, _ = flat_landing(sh, LIGHT, IOR, grid)
     half = float(fx[grid[0] // 2, -1])  # where the flat top sends its edge's midpoint
-    h = ot_initial_heightmap(sh, LIGHT, IOR, (2 * half, 2 * half), np.ones((32, 32)), grid)
+    ext, flat = (2 * half, 2 * half), np.ones((32, 32))
+    h = ot_initial_heightmap(sh, LIGHT, IOR, ext, flat, grid, refine_steps=0)
     assert np.isfinite(h).all()
     assert np.abs(h).max() < 1.0
+    # the image refinement may correct the flat top's own falloff (and adds some sampling
+    # noise), but stays small
+    h = ot_initial_heightmap(sh, LIGHT, IOR, ext, flat, grid)
+    assert np.isfinite(h).all() and np.abs(h).max() < 2.0

@@ -21,7 +21,13 @@
    least-squares fit drops is lost, so the realised caustic is a smoothed version of the map.
 5. The height change is turned into the contract's normal displacement (first order:
    ``dz = fade * h * n_z``), with its constant chosen so that it is zero along the rim band;
-   two fixed-point passes re-evaluate the normals at the displaced points.
+   two fixed-point passes re-evaluate the normals at the displaced points (one on curved tops,
+   where that first-order step is poor: it ignores that moving along n also moves P sideways).
+6. Curved tops: a few projected Levenberg-Marquardt steps fit h directly to the map through
+   the contract's displaced surface (the landing residual, exact in h), on a grid of at most
+   ``FIT_MAX_RES``, within ``optimize.height_bounds``.
+7. A few dozen projected Adam steps on the fast renderer's image loss (kept only if they lower
+   the loss over all its sample sets).
 """
 
 from __future__ import annotations
@@ -30,7 +36,9 @@ import numpy as np
 from scipy import fft, ndimage
 
 from .fastrender import top_geometry
-from .shapes import Shape
+from .shapes import Shape, resample_heightmap
+
+FIT_MAX_RES = 64  # long side of the grid of the landing fit
 
 
 def _poisson_neumann(rhs: np.ndarray, wy: float = 1.0, wx: float = 1.0) -> np.ndarray:
@@ -177,11 +185,22 @@ def ot_transport_map(shape: Shape, light_height_mm: float, extent_mm: tuple[floa
 def ot_initial_heightmap(shape: Shape, light_height_mm: float, ior: float,
                          extent_mm: tuple[float, float], target: np.ndarray,
                          grid_hw: tuple[int, int], floor: float = 0.02,
-                         fixed_point_passes: int = 2, max_abs_mm: float | None = None
+                         fixed_point_passes: int = 2, max_abs_mm: float | None = None,
+                         fit_iterations: int = 4, refine_steps: int = 30
                          ) -> np.ndarray:
-    """(ny, nx) heights in mm on the contract's grid whose caustic approximates ``target``."""
+    """(ny, nx) heights in mm on the contract's grid whose caustic approximates ``target``.
+
+    The heights respect ``optimize.height_bounds`` with ``max_abs_mm`` (default
+    ``min(25, 0.3 * height)``): a curved top never bulges past its rim and the top stays
+    3 mm above the base. ``fit_iterations`` Gauss-Newton steps on the landing residual (curved
+    tops only) and ``refine_steps`` Adam steps on the fast renderer's image loss follow the
+    first-order solution; 0 switches either off.
+    """
+    from .optimize import height_bounds
+
     TX, TY = ot_transport_map(shape, light_height_mm, extent_mm, target, grid_hw, floor)
     limit = max_abs_mm if max_abs_mm is not None else min(25.0, 0.3 * shape.height_mm)
+    lo, hi = height_bounds(shape, grid_hw, limit)
     # Low index contrast needs steep slopes: a full transport can need more displacement than
     # allowed. Then blend the map with the undisplaced top's own map (alpha < 1: a partial
     # morph of the flat caustic towards the target) instead of clipping a structureless
@@ -190,7 +209,8 @@ def ot_initial_heightmap(shape: Shape, light_height_mm: float, ior: float,
     inside = shape.contains(*shape.grid_xy(*grid_hw))
     if not shape.flat_top:
         # on a curved top the normal displacement also moves P sideways; the first-order
-        # fixed point then overshoots (it diverged in tests), so take a single pass
+        # fixed point then overshoots (it diverged in tests), so take a single pass (the
+        # Gauss-Newton fit below accounts for the sideways motion exactly)
         fixed_point_passes = 1
     alpha = 1.0
     for _ in range(4):
@@ -200,7 +220,27 @@ def ot_initial_heightmap(shape: Shape, light_height_mm: float, ior: float,
         if big <= limit * 1.02:
             break
         alpha *= 0.95 * limit / big
-    return np.clip(h, -limit, limit)
+    h = np.clip(h, lo, hi)
+    if not shape.flat_top and fit_iterations > 0:
+        # the first-order conversion is poor on curved tops: fit the full transport map
+        # through the contract's displaced surface, within the bounds
+        # (on a grid of at most FIT_MAX_RES: the sparse solves dominate the cost, and the
+        # image refinement below restores the finer detail)
+        fit_hw = shape.grid_shape(min(FIT_MAX_RES, max(grid_hw)))
+        if fit_hw != tuple(grid_hw):
+            cTX, cTY, ch = (resample_heightmap(a, *fit_hw) for a in (TX, TY, h))
+            clo, chi = height_bounds(shape, fit_hw, limit)
+        else:
+            cTX, cTY, ch, clo, chi = TX, TY, h, lo, hi
+        w = source_flux(shape, light_height_mm, *shape.grid_xy(*fit_hw))
+        h = fit_landing(shape, light_height_mm, ior, cTX, cTY, w, clo, chi, h0=ch,
+                        iterations=fit_iterations)
+        if fit_hw != tuple(grid_hw):
+            h = np.clip(resample_heightmap(h, *grid_hw), lo, hi)
+    if refine_steps > 0:
+        h = refine_image(shape, light_height_mm, ior, extent_mm, target, h, lo, hi,
+                         steps=refine_steps)
+    return h
 
 
 def flat_landing(shape: Shape, light_height_mm: float, ior: float, grid_hw: tuple[int, int]
@@ -269,3 +309,162 @@ def heights_from_map(shape: Shape, light_height_mm: float, ior: float, TX: np.nd
         # has curl); taper the heights to zero across the fade band so they vanish there
         h = h * np.where(inside, fade, 0.0)
     return h
+
+
+def _difference_ops(ny: int, nx: int, dx: float, dy: float):
+    """Sparse d/dx, d/dy (central, one-sided at the ends; rows run towards -y) and the
+    5-point Laplacian (Neumann, in grid units) on the flattened (ny, nx) grid."""
+    from scipy import sparse
+
+    def d1(n: int, step: float):
+        d = sparse.diags([np.full(n - 1, -0.5), np.zeros(n), np.full(n - 1, 0.5)],
+                         [-1, 0, 1], format="lil")
+        d[0, 0], d[0, 1] = -1.0, 1.0
+        d[n - 1, n - 2], d[n - 1, n - 1] = -1.0, 1.0
+        return d.tocsr() / step
+
+    def lap1(n: int):
+        d = sparse.diags([np.ones(n - 1), np.full(n, -2.0), np.ones(n - 1)], [-1, 0, 1],
+                         format="lil")
+        d[0, 0] = d[n - 1, n - 1] = -1.0
+        return d.tocsr()
+
+    ix, iy = sparse.identity(nx, format="csr"), sparse.identity(ny, format="csr")
+    return (sparse.kron(iy, d1(nx, dx), format="csr"),
+            -sparse.kron(d1(ny, dy), ix, format="csr"),
+            (sparse.kron(iy, lap1(nx)) + sparse.kron(lap1(ny), ix)).tocsr())
+
+
+def _landing(g: dict, light_height_mm: float, ior: float, h, hdx, hdy):
+    """Where the displaced top (heights h, slopes hdx, hdy at the points of ``g``, a flattened
+    ``top_geometry``) sends the light on z = 0: (X, Y), exactly as the fast renderer does."""
+    f, n = g["fade"], g["n"]
+    fh = (f * h)[..., None]
+    P = g["S"] + fh * n
+    Fx = g["fade_x"] * h + f * hdx
+    Fy = g["fade_y"] * h + f * hdy
+    N = np.cross(g["Sx"] + Fx[..., None] * n + fh * g["nx"],
+                 g["Sy"] + Fy[..., None] * n + fh * g["ny"])
+    N /= np.maximum(np.linalg.norm(N, axis=-1, keepdims=True), 1e-20)
+    d = P - np.array([0.0, 0.0, light_height_mm])
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    ci = np.clip(-(d * N).sum(-1), 0.0, 1.0)
+    ct = np.sqrt(np.maximum(0.0, 1.0 - (1.0 - ci**2) / ior**2))
+    t = d / ior + (ci / ior - ct)[..., None] * N
+    s = -P[..., 2] / np.minimum(t[..., 2], -1e-3)
+    return P[..., 0] + s * t[..., 0], P[..., 1] + s * t[..., 1]
+
+
+def fit_landing(shape: Shape, light_height_mm: float, ior: float, TX: np.ndarray,
+                TY: np.ndarray, weight: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                h0: np.ndarray | None = None, iterations: int = 4, smoothing: float = 0.1
+                ) -> np.ndarray:
+    """Heights in [lo, hi] whose displaced top sends each vertex's light closest to (TX, TY).
+
+    Projected Levenberg-Marquardt on ``sum w |landing(h) - T|^2 + smoothing |L h|^2`` (L the
+    5-point Laplacian in grid units, which also removes the checkerboard that central
+    differences do not see). The landing is the fast renderer's (Catmull-Rom slopes at the
+    vertices are central differences); its dependence on (h, h_x, h_y) per vertex is
+    differentiated by forward differences, so the Jacobian is sparse.
+    """
+    from scipy import sparse
+    from scipy.sparse.linalg import spsolve
+
+    ny, nx = TX.shape
+    hx, hy = shape.half_extents
+    g = top_geometry(shape, *shape.grid_xy(ny, nx))
+    g = {k: v.reshape((ny * nx,) + v.shape[2:]) for k, v in g.items()}
+    Dx, Dy, lap = _difference_ops(ny, nx, 2 * hx / (nx - 1), 2 * hy / (ny - 1))
+    reg = (lap.T @ lap) * smoothing
+    tx, ty = TX.ravel(), TY.ravel()
+    w = np.asarray(weight, float).ravel()
+    w = w / max(float(w[w > 0].mean()) if (w > 0).any() else 1.0, 1e-300)
+    lo, hi = np.ravel(lo), np.ravel(hi)
+    h = np.zeros(ny * nx) if h0 is None else np.clip(np.ravel(h0), lo, hi)
+
+    def cost(h):
+        X, Y = _landing(g, light_height_mm, ior, h, Dx @ h, Dy @ h)
+        c = 0.5 * float(np.sum(w * ((X - tx) ** 2 + (Y - ty) ** 2)) + h @ (reg @ h))
+        return c, X, Y
+
+    c, X, Y = cost(h)
+    mu, eps = 1e-3, 1e-4
+    for _ in range(iterations):
+        hdx, hdy = Dx @ h, Dy @ h
+        Xh, Yh = _landing(g, light_height_mm, ior, h + eps, hdx, hdy)
+        Xa, Ya = _landing(g, light_height_mm, ior, h, hdx + eps, hdy)
+        Xb, Yb = _landing(g, light_height_mm, ior, h, hdx, hdy + eps)
+        JX = (sparse.diags((Xh - X) / eps) + sparse.diags((Xa - X) / eps) @ Dx
+              + sparse.diags((Xb - X) / eps) @ Dy)
+        JY = (sparse.diags((Yh - Y) / eps) + sparse.diags((Ya - Y) / eps) @ Dx
+              + sparse.diags((Yb - Y) / eps) @ Dy)
+        W = sparse.diags(w)
+        A = (JX.T @ W @ JX + JY.T @ W @ JY + reg).tocsc()
+        grad = JX.T @ (w * (X - tx)) + JY.T @ (w * (Y - ty)) + reg @ h
+        diag = A.diagonal()
+        while True:
+            dh = spsolve(A + sparse.diags(mu * diag + 1e-9, format="csc"), -grad)
+            hn = np.clip(h + dh, lo, hi)
+            cn, Xn, Yn = cost(hn)
+            if cn < c or mu > 1e3:
+                break
+            mu *= 10.0
+        if not cn < c:
+            break
+        h, c, X, Y = hn, cn, Xn, Yn
+        mu = max(mu / 3.0, 1e-6)
+    return h.reshape(ny, nx)
+
+
+def refine_image(shape: Shape, light_height_mm: float, ior: float,
+                 extent_mm: tuple[float, float], target: np.ndarray, h: np.ndarray,
+                 lo: np.ndarray, hi: np.ndarray, steps: int = 30, lr: float = 0.1,
+                 spp: int = 4, image_max: int = 64) -> np.ndarray:
+    """A few projected Adam steps on the fast renderer's image loss (the optimiser's, without
+    smoothing: unit-mean squared error) against the target resampled to at most
+    ``image_max`` px, heights kept in [lo, hi]."""
+    from .backend import init_mitsuba
+    from .fastrender import FastRenderer
+
+    mi = init_mitsuba()
+    import drjit as dr
+
+    t = np.asarray(target, float)
+    if t.ndim == 3:
+        t = t[..., :3].mean(axis=-1)
+    t = np.nan_to_num(np.maximum(t, 0.0))
+    if t.mean() <= 0:
+        return h
+    H, W = t.shape
+    if max(H, W) > image_max:
+        from skimage.transform import resize
+
+        s = image_max / max(H, W)
+        t = resize(t, (max(4, round(H * s)), max(4, round(W * s))), anti_aliasing=True)
+    renderer = FastRenderer(shape, light_height_mm, ior, extent_mm, t.shape, spp)
+    t_unit = mi.TensorXf((t / t.mean()).astype(np.float32))
+    lo_t = mi.TensorXf(np.asarray(lo, np.float32))
+    hi_t = mi.TensorXf(np.asarray(hi, np.float32))
+    def loss(ht):
+        img = renderer.render(ht)
+        diff = img / dr.maximum(dr.mean(img, axis=None), 1e-30) - t_unit
+        return dr.mean(diff * diff, axis=None)
+
+    def held_out(a):  # the loss over every sample set, without gradients
+        ht = mi.TensorXf(a.astype(np.float32))
+        return sum(float(loss(ht).array[0]) for _ in range(renderer.n_sets))
+
+    h = np.clip(h, lo, hi)
+    opt = mi.ad.Adam(lr=lr)
+    opt["h"] = mi.TensorXf(h.astype(np.float32))
+    for k in range(steps):
+        # Adam's steps do not shrink with the (noisy) gradient: let the rate fall to zero so
+        # that the sampling noise does not random-walk the heights
+        opt.set_learning_rate(lr * (1.0 - k / steps))
+        dr.backward(loss(opt["h"]))
+        opt.step()
+        opt["h"] = dr.clip(opt["h"], lo_t, hi_t)
+    out = opt["h"].numpy().astype(np.float64)
+    if not np.isfinite(out).all() or held_out(out) >= held_out(h):
+        return h
+    return out
