@@ -99,7 +99,9 @@ def test_default_extent_is_largest_inscribed_rectangle():
     hemi = Shape.make("hemisphere")
     ex, ey = hemi.default_extent(2.0)
     assert abs(ex / ey - 2.0) < 1e-9
-    assert abs((ex / 2) ** 2 + (ey / 2) ** 2 - hemi.radius_mm ** 2) < 1e-6  # corners on rim
+    # corners on the rim less the fade band, where no design can steer light
+    reach = hemi.radius_mm - hemi.fade_margin_mm
+    assert abs((ex / 2) ** 2 + (ey / 2) ** 2 - reach ** 2) < 1e-6
     cube = Shape.make("cube")
     assert cube.default_extent(1.0) == (cube.width_mm, cube.width_mm)
 

@@ -206,13 +206,23 @@ class Shape:
         return np.meshgrid(xs, ys)
 
     def default_extent(self, aspect: float) -> tuple[float, float]:
-        """Largest centred rectangle (ex, ey) with ex / ey = aspect inside the footprint."""
+        """Largest centred rectangle (ex, ey) with ex / ey = aspect that the design can light.
+
+        For flat tops that is the footprint itself (light sent towards a side wall is
+        totally reflected back in). A curved top meets the plate at its rim, and within the
+        fade band the displacement vanishes and the light grazes, so no design can steer
+        light into the last ``fade_margin_mm`` before the rim: the rectangle is the largest
+        inside the footprint shrunk by that band (in y only for the half-cylinder).
+        """
         if not (aspect > 0 and math.isfinite(aspect)):
             raise ValueError("aspect ratio must be a positive number")
         hx, hy = self.half_extents
+        m = self.fade_margin_mm
         if self.kind == "hemisphere":
-            ey = 2.0 * hx / math.sqrt(1.0 + aspect * aspect)
+            ey = 2.0 * (hx - m) / math.sqrt(1.0 + aspect * aspect)
             return aspect * ey, ey
+        if self.kind == "half_cylinder":
+            hy = hy - m
         ey = min(2.0 * hy, 2.0 * hx / aspect)
         return aspect * ey, ey
 
