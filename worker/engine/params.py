@@ -106,8 +106,8 @@ PRESETS: dict[str, dict[str, object]] = {
         preview_every=10, checkpoint_every=25,
     ),
     "fine": dict(
-        renderer="fast", render_res=512, heightmap_res=512, upsampling_steps=4, iterations=300,
-        learning_rate=0.02, spp=16, smoothing=1.0e7, init="ot", mesh_res=640, verify_spp=64,
+        renderer="fast", render_res=512, heightmap_res=512, upsampling_steps=4, iterations=400,
+        learning_rate=0.05, spp=16, smoothing=1.0e7, init="ot", mesh_res=640, verify_spp=64,
         preview_every=10, checkpoint_every=25,
     ),
     "paper": dict(
