@@ -101,7 +101,7 @@ PRESETS: dict[str, dict[str, object]] = {
         preview_every=10, checkpoint_every=20,
     ),
     "standard": dict(
-        renderer="fast", render_res=256, heightmap_res=256, upsampling_steps=3, iterations=400,
+        renderer="fast", render_res=256, heightmap_res=256, upsampling_steps=3, iterations=600,
         learning_rate=0.05, spp=16, smoothing=1.0e7, init="ot", mesh_res=512, verify_spp=64,
         preview_every=10, checkpoint_every=25,
     ),
