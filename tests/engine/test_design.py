@@ -39,12 +39,23 @@ def run_optimizer(params: DesignParams, target: np.ndarray):
 
 
 def test_optimising_from_flat_lowers_the_loss_and_matches_the_target():
-    params = tiny(init="flat", iterations=40)
-    p, renderer, st, losses = run_optimizer(params, ring_target())
-    assert losses[-1] < 0.4 * losses[0], losses[:: max(1, len(losses) // 8)]
-    import mitsuba as mi
+    params = tiny(init="flat", iterations=60, spp=16, shape="hemisphere")
+    p, _, st, losses = run_optimizer(params, ring_target())
+    assert np.mean(losses[-5:]) < 0.75 * np.mean(losses[:5]), losses[:: max(1, len(losses) // 8)]
+    # Judge the result with rays the optimiser never saw: a separate renderer, more rays.
+    from worker.engine.fastrender import FastRenderer
 
-    img = renderer.render(mi.TensorXf(st.heightmap.astype(np.float32))).numpy()
+    judge = FastRenderer(p.shape, params.light_height_mm, params.ior, p.extent_mm, p.image_hw,
+                         32, seed=99)
+    t = p.target / p.target.mean()
+
+    def image_loss(h):
+        img = judge.render(h.astype(np.float32), sample_set=0).numpy()
+        return float(np.mean((img / img.mean() - t) ** 2)), img
+
+    start, _ = image_loss(np.zeros(p.shape.grid_shape(params.heightmap_res)))
+    final, img = image_loss(st.heightmap)
+    assert final < 0.5 * start, (final, start)
     r = np.corrcoef(img.ravel(), p.target.ravel())[0, 1]
     assert r > 0.8, r
 
