@@ -49,6 +49,7 @@ FILES = {
 }
 CHECKPOINT = "checkpoint.npz"
 OT_MAX_RES = 128
+MIN_LEVEL_RENDER = 64
 
 
 @dataclass
@@ -158,6 +159,42 @@ def make_renderer(p: Plan) -> Any:
 
     return MitsubaRenderer(p.shape, prm.light_height_mm, prm.ior, p.extent_mm, p.image_hw,
                            prm.spp, prm.mesh_res, seed=prm.seed)
+
+
+def _resize_exact(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """``img`` area-averaged to exactly (H, W) = hw."""
+    from PIL import Image
+
+    out = Image.fromarray(np.asarray(img, np.float32)).resize(
+        (hw[1], hw[0]), Image.Resampling.BOX)
+    return np.clip(np.asarray(out, np.float64), 0.0, None)
+
+
+def _level_views(p: Plan, renderer: Any, levels: list[tuple[int, int]]) -> Any:
+    """Per-level (renderer, target) for the fast renderer: level k renders the caustic at
+    the heightmap level's resolution (at least MIN_LEVEL_RENDER px) with as many rays as the
+    full-size image, so coarse levels see far less noise. None for the Mitsuba renderer."""
+    if p.params.renderer != "fast":
+        return None
+    from .fastrender import FastRenderer
+
+    prm = p.params
+    cache: dict[int, tuple[Any, np.ndarray]] = {}
+
+    def view(level: int) -> tuple[Any, np.ndarray]:
+        if level not in cache:
+            long_side = min(prm.render_res, max(MIN_LEVEL_RENDER, max(levels[level])))
+            hw = _image_hw(p.extent_mm, long_side)
+            if hw == p.image_hw:
+                cache[level] = (renderer, p.target)
+            else:
+                spp = max(1, round(prm.spp * (p.image_hw[0] * p.image_hw[1]) / (hw[0] * hw[1])))
+                cache[level] = (FastRenderer(p.shape, prm.light_height_mm, prm.ior, p.extent_mm,
+                                             hw, spp, seed=prm.seed + 101 * level),
+                                _resize_exact(p.target, hw))
+        return cache[level]
+
+    return view
 
 
 def _save_checkpoint(out: Path, fingerprint: str, st: State) -> None:
@@ -299,7 +336,7 @@ def design(
     state = optimize(renderer, p.target, p.shape, prm, state, on_step=on_step,
                      should_cancel=should_cancel,
                      on_checkpoint=lambda st: _save_checkpoint(out, p.fingerprint, st),
-                     detail=detail)
+                     detail=detail, views=_level_views(p, renderer, levels))
     seconds["optimize"] = time.perf_counter() - t_opt
     _save_checkpoint(out, p.fingerprint, state)
     if should_cancel is not None and should_cancel():

@@ -112,6 +112,7 @@ def optimize(
     should_cancel: Callable[[], bool] | None = None,
     on_checkpoint: Callable[[State], None] | None = None,
     detail: np.ndarray | None = None,
+    views: Callable[[int], tuple[CausticRenderer, np.ndarray]] | None = None,
 ) -> State:
     """Run the remaining iterations of ``state`` and return the final state.
 
@@ -122,17 +123,24 @@ def optimize(
     to a finer level, the band of detail that the coarser level could not hold:
     ``h_k = up(h_{k-1}) + detail_k - up(detail_{k-1})``. Without it, a fine start would be
     blurred away by the coarse levels.
+
+    ``views(level)`` may give each level its own (renderer, target): a coarse heightmap can
+    only shape a coarse caustic, so a coarse level is better served by a coarser image with
+    as many rays (less noise per pixel) than by the full-size one.
     """
     from .backend import init_mitsuba
 
     mi = init_mitsuba()
     import drjit as dr
 
-    t = np.asarray(target, np.float64)
-    if t.mean() <= 0:
-        raise ValueError("the target image is black")
-    t_unit = mi.TensorXf((t / t.mean()).astype(np.float32))
-    npix = float(t.size)
+    def unit(t: np.ndarray):
+        t = np.asarray(t, np.float64)
+        if t.mean() <= 0:
+            raise ValueError("the target image is black")
+        return mi.TensorXf((t / t.mean()).astype(np.float32)), float(t.size)
+
+    t_unit, npix = unit(target)
+    npix_final = npix  # the smoothing term keeps Eq. (1)'s weight on every level
     levels = level_resolutions(shape, params)
     lam = float(params.smoothing)
 
@@ -153,6 +161,11 @@ def optimize(
         lo, hi = height_bounds(shape, grid, params.max_displacement_mm)
         h_np = np.clip(h_np, lo, hi)
         lo_t, hi_t = mi.TensorXf(lo.astype(np.float32)), mi.TensorXf(hi.astype(np.float32))
+        if views is not None:
+            level_renderer, level_target = views(level)
+            t_unit, npix = unit(level_target)
+        else:
+            level_renderer = renderer
         opt = mi.ad.Adam(lr=params.learning_rate * params.level_lr_scale ** level)
         opt["h"] = mi.TensorXf(h_np.astype(np.float32))
         # 5-point Laplacian filter in metres (poster's unit), on the grid as it is.
@@ -163,7 +176,7 @@ def optimize(
                     on_checkpoint(state)
                 raise Cancelled("the design was cancelled")
             h = opt["h"]
-            img = renderer.render(h)
+            img = level_renderer.render(h)
             mean = dr.maximum(dr.mean(img, axis=None), 1e-30)
             diff = img / mean - t_unit
             image_loss = dr.sum(diff * diff, axis=None) / npix
@@ -171,7 +184,7 @@ def optimize(
                 hm = h * 1e-3
                 lap = (hm[2:, 1:-1] + hm[:-2, 1:-1] + hm[1:-1, 2:] + hm[1:-1, :-2]
                        - 4.0 * hm[1:-1, 1:-1])
-                smooth_loss = lam * dr.sum(lap * lap, axis=None) / npix
+                smooth_loss = lam * dr.sum(lap * lap, axis=None) / npix_final
                 loss = image_loss + smooth_loss
             else:
                 smooth_loss = None
