@@ -183,6 +183,7 @@ def _level_views(p: Plan, renderer: Any, levels: list[tuple[int, int]]) -> Any:
 
     def view(level: int) -> tuple[Any, np.ndarray]:
         if level not in cache:
+            cache.clear()  # levels only go up: free the coarser level's rays
             long_side = min(prm.render_res, max(MIN_LEVEL_RENDER, max(levels[level])))
             hw = _image_hw(p.extent_mm, long_side)
             if hw == p.image_hw:
@@ -319,7 +320,6 @@ def design(
     renderer = make_renderer(p)
     t_opt = time.perf_counter()
     preview_path = out / FILES["preview"]
-    last_image: dict[str, np.ndarray] = {}
 
     def on_step(s: Step) -> None:
         done = s.iteration - (resumed_from or 0)
@@ -328,7 +328,6 @@ def design(
         shown = None
         if s.iteration == 1 or s.iteration % prm.preview_every == 0 or s.iteration == s.iterations:
             img = s.image()
-            last_image["img"] = img
             images.save_caustic_png(img, preview_path)
             shown = preview_path
         progress("optimize", s.iteration, s.loss, eta, shown)
