@@ -124,14 +124,8 @@ def plan(target: np.ndarray, params: DesignParams) -> Plan:
             f"({shape.height_mm:g} mm tall); raise it"
         )
     image_hw = _image_hw((ex, ey), params.render_res)
-    tgt = images.resize_target(target, max(image_hw))
-    if tgt.shape != image_hw:  # extent with another aspect than the image: stretch to it
-        from PIL import Image
-
-        img = Image.fromarray(target.astype(np.float32))
-        tgt = np.asarray(img.resize((image_hw[1], image_hw[0]), Image.Resampling.BICUBIC),
-                         np.float64)
-    tgt = np.clip(tgt, 0.0, 1.0)
+    # (an extent of another aspect than the image stretches the image to it)
+    tgt = np.clip(images.resize_to(target, image_hw), 0.0, 1.0)
     digest = hashlib.sha256()
     digest.update(params.model_dump_json().encode())
     digest.update(np.ascontiguousarray(tgt, np.float32).tobytes())
@@ -147,27 +141,22 @@ def _check_bed(shape: Shape, params: DesignParams) -> None:
                     shape.height_mm + params.max_displacement_mm + wall), PRINTER_BED_MM)
 
 
-def make_renderer(p: Plan) -> Any:
-    """The differentiable renderer the preset asks for."""
+def make_renderer(p: Plan, image_hw: tuple[int, int] | None = None, spp: int | None = None,
+                  seed_offset: int = 0) -> Any:
+    """The differentiable renderer the preset asks for (by default at the plan's image size
+    and the preset's rays per pixel)."""
     prm = p.params
+    hw = image_hw or p.image_hw
+    spp = spp or prm.spp
     if prm.renderer == "fast":
         from .fastrender import FastRenderer
 
-        return FastRenderer(p.shape, prm.light_height_mm, prm.ior, p.extent_mm, p.image_hw,
-                            prm.spp, seed=prm.seed)
+        return FastRenderer(p.shape, prm.light_height_mm, prm.ior, p.extent_mm, hw, spp,
+                            seed=prm.seed + seed_offset)
     from .mitsuba_render import MitsubaRenderer
 
-    return MitsubaRenderer(p.shape, prm.light_height_mm, prm.ior, p.extent_mm, p.image_hw,
-                           prm.spp, prm.mesh_res, seed=prm.seed)
-
-
-def _resize_exact(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
-    """``img`` area-averaged to exactly (H, W) = hw."""
-    from PIL import Image
-
-    out = Image.fromarray(np.asarray(img, np.float32)).resize(
-        (hw[1], hw[0]), Image.Resampling.BOX)
-    return np.clip(np.asarray(out, np.float64), 0.0, None)
+    return MitsubaRenderer(p.shape, prm.light_height_mm, prm.ior, p.extent_mm, hw, spp,
+                           prm.mesh_res, seed=prm.seed + seed_offset)
 
 
 def _level_views(p: Plan, renderer: Any, levels: list[tuple[int, int]]) -> Any:
@@ -176,8 +165,6 @@ def _level_views(p: Plan, renderer: Any, levels: list[tuple[int, int]]) -> Any:
     full-size image, so coarse levels see far less noise. None for the Mitsuba renderer."""
     if p.params.renderer != "fast":
         return None
-    from .fastrender import FastRenderer
-
     prm = p.params
     cache: dict[int, tuple[Any, np.ndarray]] = {}
 
@@ -190,9 +177,8 @@ def _level_views(p: Plan, renderer: Any, levels: list[tuple[int, int]]) -> Any:
                 cache[level] = (renderer, p.target)
             else:
                 spp = max(1, round(prm.spp * (p.image_hw[0] * p.image_hw[1]) / (hw[0] * hw[1])))
-                cache[level] = (FastRenderer(p.shape, prm.light_height_mm, prm.ior, p.extent_mm,
-                                             hw, spp, seed=prm.seed + 101 * level),
-                                _resize_exact(p.target, hw))
+                cache[level] = (make_renderer(p, hw, spp, seed_offset=101 * level),
+                                images.resize_to(p.target, hw))
         return cache[level]
 
     return view

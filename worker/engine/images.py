@@ -90,16 +90,23 @@ def load_target(source: bytes | str | Path, min_px: int = MIN_PX, max_px: int = 
     return gray
 
 
+def resize_to(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """``img`` resampled to exactly (H, W) = hw: area-averaged when it shrinks in width,
+    bicubic when it grows; never negative."""
+    arr = np.asarray(img, np.float32)
+    size = (int(hw[1]), int(hw[0]))
+    shrink = size[0] < arr.shape[1]
+    out = Image.fromarray(arr).resize(
+        size, Image.Resampling.BOX if shrink else Image.Resampling.BICUBIC)
+    return np.clip(np.asarray(out, np.float64), 0.0, None)
+
+
 def resize_target(target: np.ndarray, long_side: int) -> np.ndarray:
-    """The target resampled (area-averaged) to ``long_side`` pixels on its longer side."""
+    """The target resampled to ``long_side`` pixels on its longer side (aspect kept)."""
     h, w = target.shape
     if w >= h:
-        size = (long_side, max(1, round(long_side * h / w)))
-    else:
-        size = (max(1, round(long_side * w / h)), long_side)
-    img = Image.fromarray(np.asarray(target, np.float32))
-    out = img.resize(size, Image.Resampling.BOX if size[0] < w else Image.Resampling.BICUBIC)
-    return np.clip(np.asarray(out, np.float64), 0.0, None)
+        return resize_to(target, (max(1, round(long_side * h / w)), long_side))
+    return resize_to(target, (long_side, max(1, round(long_side * w / h))))
 
 
 def _atomic_save(img: Image.Image, path: Path) -> None:

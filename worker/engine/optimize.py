@@ -171,7 +171,7 @@ def optimize(
         # 5-point Laplacian filter in metres (poster's unit), on the grid as it is.
         while it < params.iterations and level_of(it, params) == level:
             if should_cancel is not None and should_cancel():
-                state = State(h_np, it, losses, time.perf_counter() - t_start)
+                state = State(_host(opt["h"]), it, losses, time.perf_counter() - t_start)
                 if on_checkpoint is not None:
                     on_checkpoint(state)
                 raise Cancelled("the design was cancelled")
@@ -198,19 +198,25 @@ def optimize(
             if not math.isfinite(li + ls):
                 raise RuntimeError("the optimisation diverged (loss is not finite)")
             losses.append((it, li + ls, li))
-            h_np = opt["h"].numpy().astype(np.float64)
             if on_step is not None:
                 detached = dr.detach(img)
                 on_step(Step(it, params.iterations, level, li + ls, li, ls,
                              time.perf_counter() - t_start,
                              lambda d=detached: d.numpy().astype(np.float64)))
             if on_checkpoint is not None and it % params.checkpoint_every == 0:
-                on_checkpoint(State(h_np, it, losses, time.perf_counter() - t_start))
+                on_checkpoint(State(_host(opt["h"]), it, losses,
+                                    time.perf_counter() - t_start))
+        h_np = _host(opt["h"])  # copied to the host once a level, not every iteration
         del opt
     final_grid = levels[-1]
     if h_np.shape != final_grid:
         h_np = resample_heightmap(h_np, *final_grid)
     return State(h_np, it, losses, time.perf_counter() - t_start)
+
+
+def _host(h: Any) -> np.ndarray:
+    """A Dr.Jit heightmap tensor as float64 numpy."""
+    return h.numpy().astype(np.float64)
 
 
 def laplacian_energy(h: np.ndarray) -> float:

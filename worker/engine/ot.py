@@ -248,14 +248,21 @@ def flat_landing(shape: Shape, light_height_mm: float, ior: float, grid_hw: tupl
     """Where the undisplaced top sends each vertex's light on z = 0 (X, Y), each (ny, nx)."""
     x, y = shape.grid_xy(*grid_hw)
     z0, n = shape.top(x, y)
-    S = np.stack([x, y, z0], -1)
-    d = S - np.array([0.0, 0.0, light_height_mm])
+    return _refract_to_plate(np.stack([x, y, z0], -1), n, light_height_mm, ior, 1e-9)
+
+
+def _refract_to_plate(P: np.ndarray, N: np.ndarray, light_height_mm: float, ior: float,
+                      min_down: float) -> tuple[np.ndarray, np.ndarray]:
+    """(X, Y) on z = 0 of the light from (0, 0, light_height_mm) refracted (air to jelly,
+    exact vector Snell) at points P (..., 3) with unit normals N; the downward component of
+    the refracted direction is kept at least ``min_down`` so grazing rays stay finite."""
+    d = P - np.array([0.0, 0.0, light_height_mm])
     d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    ci = np.clip(-(d * n).sum(-1), 0.0, 1.0)
+    ci = np.clip(-(d * N).sum(-1), 0.0, 1.0)
     ct = np.sqrt(np.maximum(0.0, 1.0 - (1.0 - ci**2) / ior**2))
-    t = d / ior + (ci / ior - ct)[..., None] * n
-    s = -S[..., 2] / np.minimum(t[..., 2], -1e-9)
-    return x + s * t[..., 0], y + s * t[..., 1]
+    t = d / ior + (ci / ior - ct)[..., None] * N
+    s = -P[..., 2] / np.minimum(t[..., 2], -min_down)
+    return P[..., 0] + s * t[..., 0], P[..., 1] + s * t[..., 1]
 
 
 def heights_from_map(shape: Shape, light_height_mm: float, ior: float, TX: np.ndarray,
@@ -346,13 +353,7 @@ def _landing(g: dict, light_height_mm: float, ior: float, h, hdx, hdy):
     N = np.cross(g["Sx"] + Fx[..., None] * n + fh * g["nx"],
                  g["Sy"] + Fy[..., None] * n + fh * g["ny"])
     N /= np.maximum(np.linalg.norm(N, axis=-1, keepdims=True), 1e-20)
-    d = P - np.array([0.0, 0.0, light_height_mm])
-    d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    ci = np.clip(-(d * N).sum(-1), 0.0, 1.0)
-    ct = np.sqrt(np.maximum(0.0, 1.0 - (1.0 - ci**2) / ior**2))
-    t = d / ior + (ci / ior - ct)[..., None] * N
-    s = -P[..., 2] / np.minimum(t[..., 2], -1e-3)
-    return P[..., 0] + s * t[..., 0], P[..., 1] + s * t[..., 1]
+    return _refract_to_plate(P, N, light_height_mm, ior, 1e-3)
 
 
 def fit_landing(shape: Shape, light_height_mm: float, ior: float, TX: np.ndarray,
