@@ -142,13 +142,19 @@ def _check_bed(shape: Shape, params: DesignParams) -> None:
 
 
 def make_renderer(p: Plan, image_hw: tuple[int, int] | None = None, spp: int | None = None,
-                  seed_offset: int = 0) -> Any:
+                  seed_offset: int = 0, facets: bool = False) -> Any:
     """The differentiable renderer the preset asks for (by default at the plan's image size
-    and the preset's rays per pixel)."""
+    and the preset's rays per pixel); ``facets`` renders the exported mesh's flat facets
+    (fast renderer only)."""
     prm = p.params
     hw = image_hw or p.image_hw
     spp = spp or prm.spp
     if prm.renderer == "fast":
+        if facets:
+            from .facetrender import FacetRenderer
+
+            return FacetRenderer(p.shape, prm.light_height_mm, prm.ior, p.extent_mm, hw, spp,
+                                 prm.mesh_res, seed=prm.seed + seed_offset)
         from .fastrender import FastRenderer
 
         return FastRenderer(p.shape, prm.light_height_mm, prm.ior, p.extent_mm, hw, spp,
@@ -159,26 +165,30 @@ def make_renderer(p: Plan, image_hw: tuple[int, int] | None = None, spp: int | N
                            prm.mesh_res, seed=prm.seed + seed_offset)
 
 
-def _level_views(p: Plan, renderer: Any, levels: list[tuple[int, int]]) -> Any:
-    """Per-level (renderer, target) for the fast renderer: level k renders the caustic at
-    the heightmap level's resolution (at least MIN_LEVEL_RENDER px) with as many rays as the
-    full-size image, so coarse levels see far less noise. None for the Mitsuba renderer."""
+def _level_views(p: Plan, final: Any, levels: list[tuple[int, int]]) -> Any:
+    """Per-level (renderer, target) for the fast renderer; None for the Mitsuba renderer.
+
+    The last level renders with ``final`` (the full-size image; the mesh's facets when the
+    design is mesh-aware). Coarser levels render the smooth heightmap at the level's own
+    resolution (at least MIN_LEVEL_RENDER px) with as many rays as the full-size image, so
+    they see far less noise."""
     if p.params.renderer != "fast":
         return None
     prm = p.params
+    last = len(levels) - 1
     cache: dict[int, tuple[Any, np.ndarray]] = {}
 
     def view(level: int) -> tuple[Any, np.ndarray]:
+        if level == last:
+            cache.clear()
+            return final, p.target
         if level not in cache:
             cache.clear()  # levels only go up: free the coarser level's rays
             long_side = min(prm.render_res, max(MIN_LEVEL_RENDER, max(levels[level])))
             hw = _image_hw(p.extent_mm, long_side)
-            if hw == p.image_hw:
-                cache[level] = (renderer, p.target)
-            else:
-                spp = max(1, round(prm.spp * (p.image_hw[0] * p.image_hw[1]) / (hw[0] * hw[1])))
-                cache[level] = (make_renderer(p, hw, spp, seed_offset=101 * level),
-                                images.resize_to(p.target, hw))
+            spp = max(1, round(prm.spp * (p.image_hw[0] * p.image_hw[1]) / (hw[0] * hw[1])))
+            cache[level] = (make_renderer(p, hw, spp, seed_offset=101 * level),
+                            images.resize_to(p.target, hw))
         return cache[level]
 
     return view
@@ -303,7 +313,7 @@ def design(
     seconds["init"] = time.perf_counter() - t
 
     # --- optimise ----------------------------------------------------------------------
-    renderer = make_renderer(p)
+    renderer = make_renderer(p, facets=prm.mesh_aware)
     t_opt = time.perf_counter()
     preview_path = out / FILES["preview"]
 

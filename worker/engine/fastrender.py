@@ -265,7 +265,13 @@ class FastRenderer:
             P = ss.S + Fv * n
             Px = ss.Sx + Fx * n + Fv * ss.nx
             Py = ss.Sy + Fy * n + Fv * ss.ny
-        N = dr.cross(Px, Py)
+        return self._transport(P, dr.cross(Px, Py), ss.dA)
+
+    def _transport(self, P, N, weight):
+        """The caustic image of surface samples at ``P`` with area vectors ``N`` (pointing up
+        and out, area per unit of ``weight``): refraction, Fresnel, the walls, the splat."""
+        mi, dr = self.mi, self.dr
+        V = mi.Vector3f
         D = P - V(0.0, 0.0, self.light_height_mm)
         dist2 = dr.squared_norm(D)
         dist = dr.sqrt(dist2)
@@ -281,7 +287,7 @@ class FastRenderer:
         rs = (cos_i - eta * cos_t) / (cos_i + eta * cos_t)
         rp = (eta * cos_i - cos_t) / (eta * cos_i + cos_t)
         T = 1.0 - 0.5 * (rs * rs + rp * rp)
-        flux = (INTENSITY_W_PER_SR * ss.dA) * dr.maximum(cosN, 0.0) / (dist2 * dist) * T
+        flux = (INTENSITY_W_PER_SR * weight) * dr.maximum(cosN, 0.0) / (dist2 * dist) * T
         t = d * (1.0 / eta) + (cos_i * (1.0 / eta) - cos_t) * nn
         ok = front & (t.z < -1e-6) & (sin2t < 1.0)
         s = -P.z / dr.select(ok, t.z, -1.0)

@@ -59,6 +59,11 @@ class DesignParams(BaseModel):
         1.0e7, ge=0.0, le=1e12, description="Lambda of the Laplacian term; 0 switches it off."
     )
     init: InitKind = "ot"
+    mesh_aware: bool = Field(
+        True, description="The last coarse-to-fine level renders the flat facets of the "
+        "exported mesh (mesh_res) instead of the smooth heightmap, so the optimiser fits the "
+        "picture of the jelly that is printed. Fast renderer only.",
+    )
     max_displacement_mm: float = Field(
         12.0, gt=0.0, le=200.0, description="Heights are clipped to +- this after each step."
     )

@@ -1,0 +1,100 @@
+"""The facet renderer: the optimiser's picture of the exported mesh's own flat triangles.
+
+Against Mitsuba's full transport of the very mesh that ``build_jelly_mesh`` exports, it must
+agree where the smooth renderer does not (detail near the mesh's own scale), and its
+gradients must match finite differences.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import numpy as np
+import pytest
+
+from worker.engine.backend import init_mitsuba
+from worker.engine.facetrender import FacetRenderer, mesh_top
+from worker.engine.fastrender import FastRenderer
+from worker.engine.mesh import build_jelly_mesh
+from worker.engine.mitsuba_render import render_mesh_caustic
+from worker.engine.shapes import Shape
+
+mi = init_mitsuba()
+LIGHT_MM = 300.0
+IOR = 1.35
+
+
+def _corr(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.corrcoef(a.ravel(), b.ravel())[0, 1])
+
+
+@pytest.mark.parametrize("kind", ["hemisphere", "cube", "half_cylinder"])
+def test_mesh_top_is_the_displaced_part_of_the_export(kind):
+    shape = Shape.make(kind)
+    xy, tris = mesh_top(shape, 48)
+    assert tris.max() == len(xy) - 1
+    # every top vertex lies in the footprint, and the top's area seen from above is the
+    # footprint's (it covers it once, no base or wall faces among them)
+    assert shape.contains(xy[:, 0] * 0.999, xy[:, 1] * 0.999).all()
+    a, b, c = (xy[tris[:, k]] for k in range(3))
+    area = 0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1])
+                  - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+    assert (area > 0).all()  # all counter-clockwise from above: facing up
+    hx, hy = shape.half_extents
+    footprint = np.pi * shape.radius_mm**2 if kind == "hemisphere" else 4.0 * hx * hy
+    assert area.sum() == pytest.approx(footprint, rel=0.01)
+
+
+def test_facets_match_the_printed_mesh_where_the_smooth_surface_does_not():
+    """Ripples of 1.2 mm on a hemisphere meshed at 0.9 mm: the exported facets cannot follow
+    the smooth surface, and only the facet renderer sees what they do to the picture."""
+    hemi = Shape.make("hemisphere", (80,))
+    grid = hemi.grid_shape(128)
+    x, y = hemi.grid_xy(*grid)
+    h = 0.05 * np.sin(2 * np.pi * x / 1.2) * np.cos(2 * np.pi * y / 1.5) \
+        + 2.0 * np.exp(-((x - 10) ** 2 + (y - 6) ** 2) / 60.0)
+    ext = hemi.default_extent(1.0)
+    mesh_res = 96
+    hw = (48, 48)
+    facets = FacetRenderer(hemi, LIGHT_MM, IOR, ext, hw, 64, mesh_res, seed=1)
+    smooth = FastRenderer(hemi, LIGHT_MM, IOR, ext, hw, 64, seed=1)
+    ht = mi.TensorXf(h.astype(np.float32))
+    img_f = np.asarray(facets.render(ht, sample_set=0).numpy(), np.float64)
+    img_s = np.asarray(smooth.render(ht, sample_set=0).numpy(), np.float64)
+    mesh = build_jelly_mesh(hemi, h, mesh_res)
+    ref = render_mesh_caustic(np.asarray(mesh.vertices), np.asarray(mesh.faces), LIGHT_MM, IOR,
+                              ext, hw, 256, seed=2)
+    c_f, c_s = _corr(img_f, ref.image), _corr(img_s, ref.image)
+    assert c_f > 0.9, c_f
+    assert c_f > c_s + 0.1, (c_f, c_s)
+    # one refraction and Fresnel at the top: the same flux in the extent as the full transport
+    assert img_f.sum() == pytest.approx(ref.image.sum(), rel=0.05)
+    assert facets.incident_flux() == pytest.approx(ref.incident_flux, rel=0.02)
+
+
+def test_facet_gradient_matches_finite_differences():
+    cube = Shape.make("cube", (60,))
+    fr = FacetRenderer(cube, LIGHT_MM, IOR, (60.0, 60.0), (16, 16), 64, 24, seed=3)
+    x, y = cube.grid_xy(8, 8)
+    h0 = (2.0 * np.exp(-(x**2 + y**2) / 300.0)).astype(np.float32)
+    r, cc = np.meshgrid(np.arange(16), np.arange(16), indexing="ij")
+    wimg = mi.TensorXf(np.exp(-((r - 5.0) ** 2 + (cc - 9.0) ** 2) / 18.0).astype(np.float32))
+
+    def loss(hn):
+        return dr.sum(fr.render(hn, sample_set=0) * wimg, axis=None)
+
+    h = mi.TensorXf(h0)
+    dr.enable_grad(h)
+    dr.backward(loss(h))
+    grad = dr.grad(h).numpy()
+    eps = 0.05
+    checked = 0
+    for i, j in ((2, 5), (3, 3), (4, 4), (5, 2)):
+        hp, hm = h0.copy(), h0.copy()
+        hp[i, j] += eps
+        hm[i, j] -= eps
+        fd = (loss(mi.TensorXf(hp)).numpy().item() - loss(mi.TensorXf(hm)).numpy().item()) \
+            / (2 * eps)
+        assert grad[i, j] == pytest.approx(fd, rel=0.05, abs=1e-3 * float(abs(grad).max())), \
+            (i, j, grad[i, j], fd)
+        checked += abs(fd) > 0.05 * abs(grad).max()
+    assert checked >= 2  # the probes are not all where nothing happens

@@ -1,0 +1,165 @@
+"""The fast renderer over the exported mesh's own flat facets.
+
+``FastRenderer`` lights the smooth Catmull-Rom surface of the heightmap. What is printed is
+``jelly.stl``: the same surface sampled at ``mesh_res`` and cut into flat triangles, and a flat
+facet bends all of its light one way. Where the heightmap holds detail near its own grid
+scale, the facets' light lands in a speckle that the smooth surface does not have (measured
+on the photograph, standard preset: correlation 0.88 for the smooth surface, 0.68 for its
+512 mesh, 0.77 at 1024 and 0.80 at 1536).
+
+``FacetRenderer`` renders the top triangles of ``build_jelly_mesh(shape, h, mesh_res)``
+exactly: its vertices are ``S + fade * CR(h) * n`` at the mesh's own vertex positions
+(``CR`` the Catmull-Rom interpolation of ``shapes.sample_heightmap``, linear in ``h``), and
+each facet is sampled at stratified barycentric points, carrying the flux of its own flat
+normal. The transport (Snell, Fresnel, side walls, the tent splat) is ``FastRenderer``'s.
+The optimiser's last level uses it, so the picture it fits is the printed mesh's picture.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .fastrender import INTENSITY_W_PER_SR, FastRenderer, _SampleSet, top_geometry
+from .shapes import Shape, catmull_rom_weights
+
+
+def mesh_top(shape: Shape, mesh_res: int) -> tuple[np.ndarray, np.ndarray]:
+    """(xy of the top vertices (n, 2), top triangles (m, 3) into them) of the exported mesh.
+
+    The top is what ``build_jelly_mesh`` displaces: the faces of the undisplaced solid that
+    face up (the base faces down, the walls sideways).
+    """
+    from .mesh import build_jelly_mesh
+
+    solid = build_jelly_mesh(shape, np.zeros((2, 2)), mesh_res)
+    v = np.asarray(solid.vertices, float)
+    f = np.asarray(solid.faces, np.int64)
+    nz = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])[:, 2]
+    top = f[nz > 1e-12]
+    used, inverse = np.unique(top, return_inverse=True)
+    return v[used, :2], inverse.reshape(top.shape).astype(np.uint32)
+
+
+class FacetRenderer(FastRenderer):
+    """Differentiable caustic of the flat-faceted top of the exported mesh at ``mesh_res``.
+
+    Takes the same heightmaps as ``FastRenderer`` (any grid size) and about ``spp * H * W``
+    samples spread over the facets in proportion to their area seen from above.
+    """
+
+    def __init__(self, shape: Shape, light_height_mm: float, ior: float,
+                 extent_mm: tuple[float, float], image_hw: tuple[int, int], spp: int,
+                 mesh_res: int, seed: int = 0, jitter: bool = True, n_sets: int = 4):
+        xy, tris = mesh_top(shape, mesh_res)
+        self._xy, self._tris = xy, tris
+        self.mesh_res = int(mesh_res)
+        g = top_geometry(shape, xy[:, 0], xy[:, 1])
+        self._S0, self._n0, self._fade0 = g["S"], g["n"], g["fade"]
+        a, b, c = (xy[tris[:, k]] for k in range(3))
+        area = 0.5 * np.abs((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1])
+                            - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+        self._area_xy = area
+        self._vertex_dr = None
+        self._stencils: dict[tuple[int, int], tuple] = {}
+        super().__init__(shape, light_height_mm, ior, extent_mm, image_hw, spp,
+                         seed=seed, jitter=jitter, n_sets=n_sets)
+
+    def _sample_set(self, k: int) -> _SampleSet:
+        if k in self._sets:
+            return self._sets[k]
+        mi, dr = self.mi, self.dr
+        H, W = self.image_hw
+        hx, hy = self.shape.half_extents
+        # as many samples per unit of projected area as the smooth renderer's sub-grid
+        density = max(4, self.spp * H * W) / (4.0 * hx * hy)
+        per_tri = np.maximum(1, np.round(self._area_xy * density)).astype(np.int64)
+        tri = np.repeat(np.arange(len(per_tri)), per_tri)
+        # stratified in each triangle: sample j of k at (j + u) / k along a low-discrepancy
+        # (golden ratio) second coordinate, then folded into the triangle
+        start = np.cumsum(per_tri) - per_tri
+        j = np.arange(tri.size) - start[tri]
+        kk = per_tri[tri]
+        rng = np.random.default_rng(self._seed + 7919 * k)
+        if self._jitter:
+            u1 = (j + rng.random(tri.size)) / kk
+            u2 = np.mod(rng.random(len(per_tri))[tri] + j * 0.6180339887498949, 1.0)
+        else:
+            u1 = (j + 0.5) / kk
+            u2 = np.mod(0.5 + j * 0.6180339887498949, 1.0)
+        s = np.sqrt(u1)
+        b1, b2 = s * (1.0 - u2), s * u2  # uniform over the triangle (v0, v1, v2)
+        ss = _SampleSet()
+        ss.n = int(tri.size)
+        ss.corners = tuple(mi.UInt32(self._tris[tri, c]) for c in range(3))
+        ss.b1, ss.b2 = mi.Float(b1), mi.Float(b2)
+        ss.w = mi.Float(1.0 / kk)
+        # incident flux from the undisplaced facets and these samples
+        v = self._S0
+        t = self._tris
+        p0, p1, p2 = v[t[tri, 0]], v[t[tri, 1]], v[t[tri, 2]]
+        P = p0 + b1[:, None] * (p1 - p0) + b2[:, None] * (p2 - p0)
+        N = 0.5 * np.cross(p1 - p0, p2 - p0)
+        D = P - np.array([0.0, 0.0, self.light_height_mm])
+        cosN = np.maximum(-np.einsum("ij,ij->i", D, N), 0.0)
+        ss.incident = float(np.sum(INTENSITY_W_PER_SR * cosN / kk
+                                   / np.linalg.norm(D, axis=1) ** 3))
+        dr.eval(*ss.corners, ss.b1, ss.b2, ss.w)
+        self._sets[k] = ss
+        return ss
+
+    def _stencil(self, ny: int, nx: int):
+        """Per top vertex: the 16 heightmap indices and Catmull-Rom weights (times fade)."""
+        key = (ny, nx)
+        if key not in self._stencils:
+            mi, dr = self.mi, self.dr
+            hx, hy = self.shape.half_extents
+            x, y = self._xy[:, 0], self._xy[:, 1]
+            col = (x + hx) / (2 * hx) * (nx - 1)
+            row = (hy - y) / (2 * hy) * (ny - 1)
+            c0 = np.clip(np.floor(col), 0, nx - 2)
+            r0 = np.clip(np.floor(row), 0, ny - 2)
+            wx = catmull_rom_weights(np.clip(col - c0, 0.0, 1.0))
+            wy = catmull_rom_weights(np.clip(row - r0, 0.0, 1.0))
+            c0, r0 = c0.astype(np.int64), r0.astype(np.int64)
+            idx, wgt = [], []
+            for a in range(4):
+                rr = np.clip(r0 + a - 1, 0, ny - 1)
+                for b in range(4):
+                    idx.append(mi.UInt32((rr * nx + np.clip(c0 + b - 1, 0, nx - 1))
+                                         .astype(np.uint32)))
+                    wgt.append(mi.Float(wy[a] * wx[b] * self._fade0))
+            dr.eval(*idx, *wgt)
+            self._stencils[key] = (idx, wgt)
+        return self._stencils[key]
+
+    def _vertices(self):
+        if self._vertex_dr is None:
+            mi, dr = self.mi, self.dr
+            S, n = self._S0, self._n0
+            self._vertex_dr = (mi.Vector3f(S[:, 0], S[:, 1], S[:, 2]),
+                               mi.Vector3f(n[:, 0], n[:, 1], n[:, 2]))
+            dr.eval(*self._vertex_dr)
+        return self._vertex_dr
+
+    def render(self, h, sample_set: int | None = None):
+        """(H, W) flux (W) landing in each extent pixel for heights ``h`` ((ny, nx) mm)."""
+        mi, dr = self.mi, self.dr
+        if not isinstance(h, mi.TensorXf):
+            h = mi.TensorXf(np.asarray(h, dtype=np.float32))
+        if sample_set is None:
+            sample_set = self._calls % self.n_sets
+            self._calls += 1
+        ss = self._sample_set(int(sample_set))
+        ny, nx = h.shape
+        idx, wgt = self._stencil(ny, nx)
+        disp = 0.0
+        for i, w in zip(idx, wgt):
+            disp = disp + w * dr.gather(mi.Float, h.array, i)
+        S, n = self._vertices()
+        V = S + disp * n  # displaced top vertices
+        t0, t1, t2 = ss.corners
+        p0 = dr.gather(mi.Vector3f, V, t0)
+        e1 = dr.gather(mi.Vector3f, V, t1) - p0
+        e2 = dr.gather(mi.Vector3f, V, t2) - p0
+        P = p0 + ss.b1 * e1 + ss.b2 * e2
+        return self._transport(P, 0.5 * dr.cross(e1, e2), ss.w)
