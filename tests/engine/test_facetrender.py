@@ -7,7 +7,6 @@ gradients must match finite differences.
 
 from __future__ import annotations
 
-import drjit as dr
 import numpy as np
 import pytest
 
@@ -69,32 +68,3 @@ def test_facets_match_the_printed_mesh_where_the_smooth_surface_does_not():
     # one refraction and Fresnel at the top: the same flux in the extent as the full transport
     assert img_f.sum() == pytest.approx(ref.image.sum(), rel=0.05)
     assert facets.incident_flux() == pytest.approx(ref.incident_flux, rel=0.02)
-
-
-def test_facet_gradient_matches_finite_differences():
-    cube = Shape.make("cube", (60,))
-    fr = FacetRenderer(cube, LIGHT_MM, IOR, (60.0, 60.0), (16, 16), 64, 24, seed=3)
-    x, y = cube.grid_xy(8, 8)
-    h0 = (2.0 * np.exp(-(x**2 + y**2) / 300.0)).astype(np.float32)
-    r, cc = np.meshgrid(np.arange(16), np.arange(16), indexing="ij")
-    wimg = mi.TensorXf(np.exp(-((r - 5.0) ** 2 + (cc - 9.0) ** 2) / 18.0).astype(np.float32))
-
-    def loss(hn):
-        return dr.sum(fr.render(hn, sample_set=0) * wimg, axis=None)
-
-    h = mi.TensorXf(h0)
-    dr.enable_grad(h)
-    dr.backward(loss(h))
-    grad = dr.grad(h).numpy()
-    eps = 0.05
-    checked = 0
-    for i, j in ((2, 5), (3, 3), (4, 4), (5, 2)):
-        hp, hm = h0.copy(), h0.copy()
-        hp[i, j] += eps
-        hm[i, j] -= eps
-        fd = (loss(mi.TensorXf(hp)).numpy().item() - loss(mi.TensorXf(hm)).numpy().item()) \
-            / (2 * eps)
-        assert grad[i, j] == pytest.approx(fd, rel=0.05, abs=1e-3 * float(abs(grad).max())), \
-            (i, j, grad[i, j], fd)
-        checked += abs(fd) > 0.05 * abs(grad).max()
-    assert checked >= 2  # the probes are not all where nothing happens

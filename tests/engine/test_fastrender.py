@@ -9,6 +9,7 @@ from worker.engine.shapes import Shape
 mi = init_mitsuba()
 import drjit as dr  # noqa: E402
 
+from worker.engine.facetrender import FacetRenderer  # noqa: E402
 from worker.engine.fastrender import FastRenderer  # noqa: E402
 
 LIGHT, IOR = 300.0, 1.35
@@ -94,8 +95,12 @@ def test_hemisphere_energy():
     assert 0.5 * fr.incident_flux() < img.sum() <= fr.incident_flux()
 
 
-def test_gradient_matches_finite_differences(cube):
-    fr = FastRenderer(cube, LIGHT, IOR, (60.0, 60.0), (16, 16), 64, seed=3)
+@pytest.mark.parametrize("facets", [False, True], ids=["smooth", "facets"])
+def test_gradient_matches_finite_differences(cube, facets):
+    if facets:  # the exported mesh's flat facets (24 vertices a side) over the same heights
+        fr = FacetRenderer(cube, LIGHT, IOR, (60.0, 60.0), (16, 16), 64, 24, seed=3)
+    else:
+        fr = FastRenderer(cube, LIGHT, IOR, (60.0, 60.0), (16, 16), 64, seed=3)
     h0 = _dome(8, 8, cube, 2.0)
     r, cc = np.meshgrid(np.arange(16), np.arange(16), indexing="ij")
     wimg = mi.TensorXf(np.exp(-((r - 5.0) ** 2 + (cc - 9.0) ** 2) / 18.0).astype(np.float32))

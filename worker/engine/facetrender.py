@@ -144,12 +144,7 @@ class FacetRenderer(FastRenderer):
     def render(self, h, sample_set: int | None = None):
         """(H, W) flux (W) landing in each extent pixel for heights ``h`` ((ny, nx) mm)."""
         mi, dr = self.mi, self.dr
-        if not isinstance(h, mi.TensorXf):
-            h = mi.TensorXf(np.asarray(h, dtype=np.float32))
-        if sample_set is None:
-            sample_set = self._calls % self.n_sets
-            self._calls += 1
-        ss = self._sample_set(int(sample_set))
+        h, ss = self._inputs(h, sample_set)
         ny, nx = h.shape
         idx, wgt = self._stencil(ny, nx)
         disp = 0.0

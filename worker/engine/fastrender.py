@@ -217,6 +217,15 @@ class FastRenderer:
             ss.grids[key] = entry
         return ss.grids[key]
 
+    def _inputs(self, h, sample_set: int | None):
+        """``h`` as a tensor and the sample set of this call (the next in the cycle)."""
+        if not isinstance(h, self.mi.TensorXf):
+            h = self.mi.TensorXf(np.asarray(h, dtype=np.float32))
+        if sample_set is None:
+            sample_set = self._calls % self.n_sets
+            self._calls += 1
+        return h, self._sample_set(int(sample_set))
+
     def render(self, h, sample_set: int | None = None):
         """(H, W) flux (W) landing in each extent pixel for heights ``h`` ((ny, nx) mm).
 
@@ -226,12 +235,7 @@ class FastRenderer:
         picks one set explicitly (0 is the set ``incident_flux`` was computed from).
         """
         mi, dr = self.mi, self.dr
-        if not isinstance(h, mi.TensorXf):
-            h = mi.TensorXf(np.asarray(h, dtype=np.float32))
-        if sample_set is None:
-            sample_set = self._calls % self.n_sets
-            self._calls += 1
-        ss = self._sample_set(int(sample_set))
+        h, ss = self._inputs(h, sample_set)
         ny, nx = h.shape
         hxm, hym = self.shape.half_extents
         cell, tx, ty, pack = self._grid(ss, ny, nx)
