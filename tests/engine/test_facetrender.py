@@ -1,8 +1,8 @@
 """The facet renderer: the optimiser's picture of the exported mesh's own flat triangles.
 
 Against Mitsuba's full transport of the very mesh that ``build_jelly_mesh`` exports, it must
-agree where the smooth renderer does not (detail near the mesh's own scale), and its
-gradients must match finite differences.
+agree where the smooth renderer does not (detail near the mesh's own scale). Its gradients
+are checked beside the smooth renderer's in test_fastrender.py.
 """
 
 from __future__ import annotations
