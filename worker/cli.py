@@ -68,6 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--mesh-res", type=int, dest="mesh_res")
     d.add_argument("--renderer", choices=["fast", "mitsuba"])
     d.add_argument("--init", choices=["flat", "ot"])
+    d.add_argument("--smooth-last-level", action="store_const", const=False, dest="mesh_aware",
+                   help="optimise the last level on the smooth heightmap instead of the "
+                        "exported mesh's flat facets (for comparison)")
     d.add_argument("--wall", type=float, dest="mold_wall_mm", metavar="MM")
     d.add_argument("--seed", type=int)
     d.add_argument("--force", action="store_true", help="replace a finished output folder")
@@ -84,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 OVERRIDES = ("light_height_mm", "ior", "extent_mm", "smoothing", "iterations", "learning_rate",
              "render_res", "heightmap_res", "upsampling_steps", "spp", "verify_spp", "mesh_res",
-             "renderer", "init", "mold_wall_mm", "seed")
+             "renderer", "init", "mesh_aware", "mold_wall_mm", "seed")
 
 
 def cmd_design(args: argparse.Namespace) -> int:
