@@ -68,6 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--mesh-res", type=int, dest="mesh_res")
     d.add_argument("--renderer", choices=["fast", "mitsuba"])
     d.add_argument("--init", choices=["flat", "ot"])
+    d.add_argument("--max-displacement", type=float, dest="max_displacement_mm", metavar="MM",
+                   help="bound on the heightmap's displacement of the top (default 20)")
     d.add_argument("--smooth-last-level", action="store_const", const=False, dest="mesh_aware",
                    help="optimise the last level on the smooth heightmap instead of the "
                         "exported mesh's flat facets (for comparison)")
@@ -87,7 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 OVERRIDES = ("light_height_mm", "ior", "extent_mm", "smoothing", "iterations", "learning_rate",
              "render_res", "heightmap_res", "upsampling_steps", "spp", "verify_spp", "mesh_res",
-             "renderer", "init", "mesh_aware", "mold_wall_mm", "seed")
+             "renderer", "init", "max_displacement_mm", "mesh_aware", "mold_wall_mm", "seed")
 
 
 def cmd_design(args: argparse.Namespace) -> int:

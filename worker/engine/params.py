@@ -65,7 +65,9 @@ class DesignParams(BaseModel):
         "picture of the jelly that is printed. Fast renderer only.",
     )
     max_displacement_mm: float = Field(
-        12.0, gt=0.0, le=200.0, description="Heights are clipped to +- this after each step."
+        20.0, gt=0.0, le=200.0, description="Heights are clipped to +- this after each step "
+        "(and to keep the top 3 mm above the base and inside a curved rim). Line art and text "
+        "need the room: text on the default hemisphere, SSIM 0.40 at 12 mm, 0.66 at 20 mm.",
     )
     mesh_res: int = Field(384, ge=16, le=4096, description="Jelly top surface grid, long side.")
     seed: int = Field(0, ge=0)
