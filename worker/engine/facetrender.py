@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from .fastrender import INTENSITY_W_PER_SR, FastRenderer, _SampleSet, top_geometry
-from .shapes import Shape, catmull_rom_weights
+from .shapes import Shape, catmull_rom_stencil
 
 
 def mesh_top(shape: Shape, mesh_res: int) -> tuple[np.ndarray, np.ndarray]:
@@ -52,17 +52,20 @@ class FacetRenderer(FastRenderer):
                  mesh_res: int, seed: int = 0, jitter: bool = True, n_sets: int = 4):
         xy, tris = mesh_top(shape, mesh_res)
         self._xy, self._tris = xy, tris
-        self.mesh_res = int(mesh_res)
         g = top_geometry(shape, xy[:, 0], xy[:, 1])
         self._S0, self._n0, self._fade0 = g["S"], g["n"], g["fade"]
         a, b, c = (xy[tris[:, k]] for k in range(3))
         area = 0.5 * np.abs((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1])
                             - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
         self._area_xy = area
-        self._vertex_dr = None
         self._stencils: dict[tuple[int, int], tuple] = {}
         super().__init__(shape, light_height_mm, ior, extent_mm, image_hw, spp,
                          seed=seed, jitter=jitter, n_sets=n_sets)
+        V = self.mi.Vector3f
+        S, n = self._S0, self._n0
+        self._S = V(S[:, 0], S[:, 1], S[:, 2])  # the undisplaced top vertices and normals
+        self._n = V(n[:, 0], n[:, 1], n[:, 2])
+        self.dr.eval(self._S, self._n)
 
     def _sample_set(self, k: int) -> _SampleSet:
         if k in self._sets:
@@ -112,34 +115,13 @@ class FacetRenderer(FastRenderer):
         key = (ny, nx)
         if key not in self._stencils:
             mi, dr = self.mi, self.dr
-            hx, hy = self.shape.half_extents
-            x, y = self._xy[:, 0], self._xy[:, 1]
-            col = (x + hx) / (2 * hx) * (nx - 1)
-            row = (hy - y) / (2 * hy) * (ny - 1)
-            c0 = np.clip(np.floor(col), 0, nx - 2)
-            r0 = np.clip(np.floor(row), 0, ny - 2)
-            wx = catmull_rom_weights(np.clip(col - c0, 0.0, 1.0))
-            wy = catmull_rom_weights(np.clip(row - r0, 0.0, 1.0))
-            c0, r0 = c0.astype(np.int64), r0.astype(np.int64)
-            idx, wgt = [], []
-            for a in range(4):
-                rr = np.clip(r0 + a - 1, 0, ny - 1)
-                for b in range(4):
-                    idx.append(mi.UInt32((rr * nx + np.clip(c0 + b - 1, 0, nx - 1))
-                                         .astype(np.uint32)))
-                    wgt.append(mi.Float(wy[a] * wx[b] * self._fade0))
+            index, weight = catmull_rom_stencil(self.shape, (ny, nx), self._xy[:, 0],
+                                                self._xy[:, 1])
+            idx = [mi.UInt32(i.astype(np.uint32)) for i in index]
+            wgt = [mi.Float(w * self._fade0) for w in weight]
             dr.eval(*idx, *wgt)
             self._stencils[key] = (idx, wgt)
         return self._stencils[key]
-
-    def _vertices(self):
-        if self._vertex_dr is None:
-            mi, dr = self.mi, self.dr
-            S, n = self._S0, self._n0
-            self._vertex_dr = (mi.Vector3f(S[:, 0], S[:, 1], S[:, 2]),
-                               mi.Vector3f(n[:, 0], n[:, 1], n[:, 2]))
-            dr.eval(*self._vertex_dr)
-        return self._vertex_dr
 
     def render(self, h, sample_set: int | None = None):
         """(H, W) flux (W) landing in each extent pixel for heights ``h`` ((ny, nx) mm)."""
@@ -150,8 +132,7 @@ class FacetRenderer(FastRenderer):
         disp = 0.0
         for i, w in zip(idx, wgt):
             disp = disp + w * dr.gather(mi.Float, h.array, i)
-        S, n = self._vertices()
-        V = S + disp * n  # displaced top vertices
+        V = self._S + disp * self._n  # displaced top vertices
         t0, t1, t2 = ss.corners
         p0 = dr.gather(mi.Vector3f, V, t0)
         e1 = dr.gather(mi.Vector3f, V, t1) - p0

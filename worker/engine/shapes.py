@@ -244,23 +244,40 @@ def sample_heightmap(h: np.ndarray, shape: Shape, x: np.ndarray, y: np.ndarray,
     """
     h = np.asarray(h, float)
     ny, nx = h.shape
+    x, y = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
+    if order != "catmull-rom":
+        hx, hy = shape.half_extents
+        col = (x + hx) / (2 * hx) * (nx - 1)
+        row = (hy - y) / (2 * hy) * (ny - 1)
+        return ndimage.map_coordinates(h, [row, col], order=int(order), mode="nearest",
+                                       prefilter=int(order) > 1)
+    flat, xf, yf = h.ravel(), x.ravel(), y.ravel()
+    out = np.empty(xf.size)
+    for i in range(0, xf.size, 1 << 20):  # in blocks: the stencil is 16 x the points
+        index, weight = catmull_rom_stencil(shape, (ny, nx), xf[i:i + (1 << 20)],
+                                            yf[i:i + (1 << 20)])
+        out[i:i + (1 << 20)] = np.einsum("kn,kn->n", weight, flat[index])
+    return out.reshape(x.shape)
+
+
+def catmull_rom_stencil(shape: Shape, grid_hw: tuple[int, int], x: np.ndarray, y: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """The Catmull-Rom interpolation at (x, y) as a stencil on a (ny, nx) heightmap:
+    ``(index, weight)``, each (16, ...), with ``h(x, y) = sum_k weight[k] * h.flat[index[k]]``
+    (clamped at the border; the surface of ``sample_heightmap`` and the fast renderers)."""
+    ny, nx = grid_hw
     hx, hy = shape.half_extents
     col = (np.asarray(x, float) + hx) / (2 * hx) * (nx - 1)
     row = (hy - np.asarray(y, float)) / (2 * hy) * (ny - 1)
-    if order != "catmull-rom":
-        return ndimage.map_coordinates(h, [row, col], order=int(order), mode="nearest",
-                                       prefilter=int(order) > 1)
     c0 = np.clip(np.floor(col), 0, nx - 2)
     r0 = np.clip(np.floor(row), 0, ny - 2)
     wx = catmull_rom_weights(np.clip(col - c0, 0.0, 1.0))
     wy = catmull_rom_weights(np.clip(row - r0, 0.0, 1.0))
     c0, r0 = c0.astype(np.int64), r0.astype(np.int64)
-    out = np.zeros(np.shape(col))
-    for a in range(4):
-        rr = np.clip(r0 + a - 1, 0, ny - 1)
-        line = sum(wx[b] * h[rr, np.clip(c0 + b - 1, 0, nx - 1)] for b in range(4))
-        out += wy[a] * line
-    return out
+    index = np.stack([np.clip(r0 + a - 1, 0, ny - 1) * nx + np.clip(c0 + b - 1, 0, nx - 1)
+                      for a in range(4) for b in range(4)])
+    weight = np.stack([wy[a] * wx[b] for a in range(4) for b in range(4)])
+    return index, weight
 
 
 def resample_heightmap(h: np.ndarray, ny: int, nx: int) -> np.ndarray:
