@@ -161,3 +161,35 @@ def test_differentiable_renderer_matches_verification_on_flat_slab():
     dr.backward(dr.sum(dr.square(img.array)) * 1e6)
     g = h.grad.numpy()
     assert np.isfinite(g).all() and np.abs(g).max() > 0
+
+
+def test_one_scene_renders_every_lamp_and_ior_as_a_fresh_one():
+    """The tolerance cases share the jelly's scene: changing the ior or moving the lamp on it
+    gives what a scene built for that case gives, and the ior change takes effect."""
+    from worker.engine.mitsuba_render import MeshScene
+
+    lens = heightfield_solid(lambda x, y: 20 + 10 * np.exp(-(x**2 + y**2) / 60.0), 15, 15, 33)
+    v, f = np.asarray(lens.vertices), np.asarray(lens.faces)
+    ext, hw = (40.0, 40.0), (32, 32)
+    scene = MeshScene(v, f, IOR)
+    nominal = scene.render(LIGHT, ext, hw, 16, seed=5).image
+    denser = scene.render(LIGHT, ext, hw, 16, seed=5, ior=IOR + 0.1).image
+    fresh = MeshScene(v, f, IOR + 0.1).render(LIGHT, ext, hw, 16, seed=5).image
+    assert np.allclose(denser, fresh, rtol=1e-5, atol=1e-12)
+    assert not np.allclose(denser, nominal, rtol=1e-3)  # the lens focuses closer
+    assert np.array_equal(scene.render(LIGHT, ext, hw, 16, seed=5, ior=IOR).image, nominal)
+    # the lamp 5 mm off axis is the jelly 5 mm the other way under a lamp on the axis,
+    # with the picture staying under the jelly
+    moved = scene.render(LIGHT, ext, hw, 16, seed=5, light_offset_mm=(5.0, 0.0)).image
+    shifted = MeshScene(v - np.array([5.0, 0.0, 0.0]), f, IOR)
+    ref = shifted.render(LIGHT, ext, hw, 16, seed=5).image
+    # (that scene's picture window is centred on the lamp's axis: shift it back by 5 mm)
+    px = ext[0] / hw[1]
+    ref = ndimage.shift(ref, (0.0, 5.0 / px), order=1)
+    a, b = ndimage.gaussian_filter(moved, 1.0), ndimage.gaussian_filter(ref, 1.0)
+    assert np.corrcoef(a[:, 6:-6].ravel(), b[:, 6:-6].ravel())[0, 1] > 0.95
+    far = scene.render(LIGHT, ext, hw, 16, seed=5, light_offset_mm=(20.0, 0.0)).image
+    (r0, c0), (r1, c1) = centroid(nominal), centroid(far)
+    # the lamp 20 mm to +x: the focus 20 mm below the lens moves about 20 * 20 / 280 mm
+    # (1.4 mm, 1.1 px) to -x
+    assert c1 < c0 - 0.5 and abs(r1 - r0) < 0.2

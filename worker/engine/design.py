@@ -102,8 +102,11 @@ def _level_views(p: Plan, final: Any, levels: list[tuple[int, int]]) -> Any:
 
     The last level renders with ``final`` (the full-size image; the mesh's facets when the
     design is mesh-aware). Coarser levels render the smooth heightmap at the level's own
-    resolution (at least MIN_LEVEL_RENDER px) with as many rays as the full-size image, so
-    they see far less noise."""
+    resolution (at least MIN_LEVEL_RENDER px) at the preset's rays per pixel. (They used to
+    trace as many rays as the full-size image, for less noise; with a sixteenth of them at
+    64 px the coarse levels cost 0.6 s instead of 4 s each and the standard designs came
+    out as well: text on the cube, judge SSIM 0.659 -> 0.668, the camera photograph on the
+    hemisphere, correlation 0.824 -> 0.822, the ring printed and finished 0.929 -> 0.937.)"""
     if p.params.renderer != "fast":
         return None
     prm = p.params
@@ -118,8 +121,7 @@ def _level_views(p: Plan, final: Any, levels: list[tuple[int, int]]) -> Any:
             cache.clear()  # levels only go up: free the coarser level's rays
             long_side = min(prm.render_res, max(MIN_LEVEL_RENDER, max(levels[level])))
             hw = _image_hw(p.extent_mm, long_side)
-            spp = max(1, round(prm.spp * (p.image_hw[0] * p.image_hw[1]) / (hw[0] * hw[1])))
-            cache[level] = (make_renderer(p, hw, spp, seed_offset=101 * level),
+            cache[level] = (make_renderer(p, hw, prm.spp, seed_offset=101 * level),
                             images.resize_to(p.target, hw))
         return cache[level]
 
@@ -285,13 +287,13 @@ def design(
 
     progress("verify", prm.iterations, None, None)
     t = time.perf_counter()
-    from .mitsuba_render import render_mesh_caustic
+    from .mitsuba_render import MeshScene
 
     printed = trimesh.load(out / FILES["jelly"], force="mesh")
     printed_mold = trimesh.load(out / FILES["mold"], force="mesh")
-    verify = render_mesh_caustic(np.asarray(printed.vertices), np.asarray(printed.faces),
-                                 prm.light_height_mm, prm.ior, p.extent_mm, p.image_hw,
-                                 prm.verify_spp, seed=prm.seed + 1)
+    scene = MeshScene(np.asarray(printed.vertices), np.asarray(printed.faces), prm.ior)
+    verify = scene.render(prm.light_height_mm, p.extent_mm, p.image_hw, prm.verify_spp,
+                          seed=prm.seed + 1)
     caustic = np.asarray(verify.image, np.float64)
     images.save_caustic_png(caustic, out / FILES["caustic"])
     np.save(out / FILES["caustic_npy"], caustic.astype(np.float32))
@@ -324,7 +326,7 @@ def design(
         seconds["dessert"] = time.perf_counter() - t
         check_cancel()
     t = time.perf_counter()
-    tol = tolerance(pv, pf, p, caustic, max(4, prm.verify_spp // 4), seed=prm.seed + 3)
+    tol = tolerance(scene, p, caustic, max(4, prm.verify_spp // 4), seed=prm.seed + 3)
     seconds["tolerance"] = time.perf_counter() - t
     check_cancel()
 

@@ -111,7 +111,7 @@ class _Tracer:
         self.mi, self.scene, self.bsdf = mi, scene, bsdf
         self.light_z = float(light_z)
         self.ex, self.ey = float(extent_mm[0]), float(extent_mm[1])
-        self.cx = self.cy = 0.0  # the extent's centre on the plate (verification renders)
+        self.lx = self.ly = 0.0  # the light's (x, y); it shines from (lx, ly, light_z)
         self.H, self.W = int(image_hw[0]), int(image_hw[1])
         self.base_eps = float(base_eps)
         self.max_depth = int(max_depth)
@@ -125,8 +125,8 @@ class _Tracer:
         import drjit as dr
 
         mi = self.mi
-        fx = (x - self.cx + 0.5 * self.ex) * (self.W / self.ex)
-        fy = (0.5 * self.ey - (y - self.cy)) * (self.H / self.ey)
+        fx = (x + 0.5 * self.ex) * (self.W / self.ex)  # the extent is centred at the origin
+        fy = (0.5 * self.ey - y) * (self.H / self.ey)
         c, r = mi.Int32(dr.floor(fx)), mi.Int32(dr.floor(fy))
         inside = active & (fx >= 0) & (fy >= 0) & (c >= 0) & (c < self.W) & (r >= 0) & (r < self.H)
         idx = mi.UInt32(dr.select(inside, r * self.W + c, 0))
@@ -225,7 +225,7 @@ class _Tracer:
         sin_t = dr.safe_sqrt(1.0 - cos_t * cos_t)
         s, c = dr.sincos(2.0 * math.pi * v)
         d = mi.Vector3f(sin_t * c, sin_t * s, -cos_t)
-        return mi.Ray3f(mi.Point3f(0.0, 0.0, self.light_z), d)
+        return mi.Ray3f(mi.Point3f(self.lx, self.ly, self.light_z), d)
 
     def _loop(self, img: Any, si: Any, idx: Any, active: Any, seed: int, w: Any) -> Any:
         import drjit as dr
@@ -276,6 +276,58 @@ def _count(mask: Any) -> float:
 
 # --- 1. verification render ------------------------------------------------------------------
 
+class MeshScene:
+    """A closed triangle mesh (mm) as a Mitsuba scene, built once and rendered under any lamp
+    and refractive index. Building the scene (its BVH) is most of a verification render's
+    fixed cost (0.35 s of 0.7 s for a 530 k-triangle jelly at 16 rays per pixel), so the
+    design's own verification and its tolerance cases share one."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, ior: float):
+        mi = init_mitsuba()
+        v = np.asarray(vertices, np.float64).reshape(-1, 3)
+        f = np.asarray(faces, np.int64).reshape(-1, 3)
+        if _signed_volume(v, f) < 0:  # inward-wound mesh: the dielectric needs outward normals
+            f = f[:, ::-1]
+        self.mi = mi
+        self.ior = float(ior)
+        self.bsdf = mi.load_dict({"type": "dielectric", "int_ior": self.ior, "ext_ior": 1.0})
+        self._bsdf_params = mi.traverse(self.bsdf)
+        self.scene = mi.load_dict({"type": "scene",
+                                   "jelly": _make_mesh(mi, "jelly", v, f, self.bsdf)})
+        self.lo, self.hi = v.min(axis=0), v.max(axis=0)
+
+    def render(self, light_height_mm: float, extent_mm: tuple[float, float],
+               image_hw: tuple[int, int], rays_per_pixel: int, seed: int = 0,
+               max_depth: int = 10, light_offset_mm: tuple[float, float] = (0.0, 0.0),
+               ior: float | None = None) -> CausticRender:
+        """The caustic on the plate z = 0 under a 1 W/sr point light at (offset x, offset y,
+        light_height_mm), the image centred under the jelly; ``ior`` (default the scene's)
+        is the jelly's refractive index for this render. See ``render_mesh_caustic``."""
+        import drjit as dr
+
+        t0 = time.perf_counter()
+        mi = self.mi
+        ior = self.ior if ior is None else float(ior)
+        if float(self._bsdf_params["eta"]) != ior:
+            self._bsdf_params["eta"] = ior  # int_ior / ext_ior, the air's being 1
+            self._bsdf_params.update()
+        off = np.array([float(light_offset_mm[0]), float(light_offset_mm[1]), 0.0])
+        H, W = int(image_hw[0]), int(image_hw[1])
+        base_eps = 1e-4 * float(np.max(self.hi - self.lo)) + 1e-5
+        tracer = _Tracer(mi, self.scene, self.bsdf, light_height_mm, extent_mm, (H, W),
+                         base_eps, max_depth)
+        tracer.lx, tracer.ly = float(off[0]), float(off[1])
+        cos_max = _cone_cos(self.lo - off, self.hi - off, float(light_height_mm))
+        n_rays = int(rays_per_pixel) * H * W
+        img = dr.zeros(mi.Float, H * W)
+        incident, plate = tracer.trace_fast(n_rays, int(seed), cos_max, img)
+        image = np.asarray(img, np.float64).reshape(H, W)
+        k = _side(n_rays)
+        return CausticRender(image=image, incident_flux=incident,
+                             flux_in_extent=float(image.sum()), flux_on_plate=plate,
+                             rays=k * k, seconds=time.perf_counter() - t0)
+
+
 def render_mesh_caustic(vertices: np.ndarray, faces: np.ndarray, light_height_mm: float,
                         ior: float, extent_mm: tuple[float, float], image_hw: tuple[int, int],
                         rays_per_pixel: int, seed: int = 0, max_depth: int = 10,
@@ -287,35 +339,12 @@ def render_mesh_caustic(vertices: np.ndarray, faces: np.ndarray, light_height_mm
     each carrying that cone's solid angle / N watts. Deterministic for a given seed.
     The light is at (offset x, offset y, light_height_mm); the image stays centred under
     the jelly. A mesh that is only the top surface (and walls) renders the same as the
-    closed solid: light leaving it downwards lands on the plate.
+    closed solid: light leaving it downwards lands on the plate. (One render of a fresh
+    ``MeshScene``; build the scene yourself to render one mesh several times.)
     """
-    import drjit as dr
-
-    t0 = time.perf_counter()
-    mi = init_mitsuba()
-    v = np.asarray(vertices, np.float64).reshape(-1, 3)
-    f = np.asarray(faces, np.int64).reshape(-1, 3)
-    offset = np.array([float(light_offset_mm[0]), float(light_offset_mm[1]), 0.0])
-    v = v - offset  # the light stays on the axis; the jelly and the image window move
-    if _signed_volume(v, f) < 0:  # inward-wound mesh: the dielectric needs outward normals
-        f = f[:, ::-1]
-    bsdf = mi.load_dict({"type": "dielectric", "int_ior": float(ior), "ext_ior": 1.0})
-    mesh = _make_mesh(mi, "jelly", v, f, bsdf)
-    scene = mi.load_dict({"type": "scene", "jelly": mesh})
-    lo, hi = v.min(axis=0), v.max(axis=0)
-    H, W = int(image_hw[0]), int(image_hw[1])
-    base_eps = 1e-4 * float(np.max(hi - lo)) + 1e-5
-    tracer = _Tracer(mi, scene, bsdf, light_height_mm, extent_mm, (H, W), base_eps, max_depth)
-    tracer.cx, tracer.cy = -offset[0], -offset[1]
-    cos_max = _cone_cos(lo, hi, float(light_height_mm))
-    n_rays = int(rays_per_pixel) * H * W
-    img = dr.zeros(mi.Float, H * W)
-    incident, plate = tracer.trace_fast(n_rays, int(seed), cos_max, img)
-    image = np.asarray(img, np.float64).reshape(H, W)
-    k = _side(n_rays)
-    return CausticRender(image=image, incident_flux=incident,
-                         flux_in_extent=float(image.sum()), flux_on_plate=plate,
-                         rays=k * k, seconds=time.perf_counter() - t0)
+    return MeshScene(vertices, faces, ior).render(
+        light_height_mm, extent_mm, image_hw, rays_per_pixel, seed=seed, max_depth=max_depth,
+        light_offset_mm=light_offset_mm)
 
 
 # --- 2. differentiable renderer --------------------------------------------------------------

@@ -73,13 +73,12 @@ TOLERANCE_CASES: tuple[tuple[str, str, float], ...] = (
 )
 
 
-def tolerance(vertices: np.ndarray, faces: np.ndarray, p: Plan, nominal: np.ndarray,
-              rays_per_pixel: int, seed: int) -> dict[str, Any]:
+def tolerance(scene: Any, p: Plan, nominal: np.ndarray, rays_per_pixel: int,
+              seed: int) -> dict[str, Any]:
     """How the exported jelly's picture holds up when the lamp or the jelly differ from the
     design: for each case its fidelity against the target and its correlation with the
-    picture as designed (``nominal``), and a one-line summary."""
-    from .mitsuba_render import render_mesh_caustic
-
+    picture as designed (``nominal``), and a one-line summary. ``scene`` is the exported
+    jelly's ``mitsuba_render.MeshScene`` (built once for all the cases)."""
     prm = p.params
     nominal_fig = _figures(nominal, p.target)
     cases = []
@@ -87,9 +86,9 @@ def tolerance(vertices: np.ndarray, faces: np.ndarray, p: Plan, nominal: np.ndar
         light = prm.light_height_mm * (value if kind == "light_scale" else 1.0)
         ior = prm.ior + (value if kind == "ior_delta" else 0.0)
         offset = (value if kind == "light_offset_mm" else 0.0, 0.0)
-        img = np.asarray(render_mesh_caustic(vertices, faces, light, ior, p.extent_mm,
-                                             p.image_hw, rays_per_pixel, seed=seed,
-                                             light_offset_mm=offset).image, np.float64)
+        img = np.asarray(scene.render(light, p.extent_mm, p.image_hw, rays_per_pixel,
+                                      seed=seed, light_offset_mm=offset, ior=ior).image,
+                         np.float64)
         cases.append({"case": name, **_figures(img, p.target),
                       "vs_designed": round(pearson(img, nominal), 4)})
     worst = min(cases, key=lambda c: c["correlation"])
