@@ -121,3 +121,48 @@ def test_gradient_matches_finite_differences(cube, facets):
         fd = (loss(mi.TensorXf(hp)).numpy().item() - loss(mi.TensorXf(hm)).numpy().item()) \
             / (2 * eps)
         assert grad[i, j] == pytest.approx(fd, rel=0.05), (i, j, grad[i, j], fd)
+
+
+@pytest.mark.parametrize("kind", ["hemisphere", "cube", "half_cylinder", "rectangular_prism"])
+def test_device_geometry_is_the_shapes_top_and_fade(kind):
+    """The renderer places its samples on the device every call; the geometry it computes
+    there is the shape's own top and fade (and their slopes, by finite differences)."""
+    from worker.engine.fastrender import _dr_ops, _top_terms
+
+    shape = Shape.make(kind)
+    hx, hy = shape.half_extents
+    rng = np.random.default_rng(3)
+    x, y = rng.uniform(-hx, hx, 4000), rng.uniform(-hy, hy, 4000)
+    keep = shape.contains(x, y) & (shape.boundary_distance(x, y) > 0.5)
+    x, y = x[keep], y[keep]
+    z0, _ = shape.top(x, y)
+    host = _top_terms(shape, x, y)
+    dev = [np.asarray(t, np.float64) * np.ones_like(x) for t in _top_terms(
+        shape, mi.Float(x.astype(np.float32)), mi.Float(y.astype(np.float32)), _dr_ops(dr))]
+    np.testing.assert_allclose(host[0], z0, atol=1e-9)
+    np.testing.assert_allclose(host[3], shape.fade(x, y), atol=1e-12)
+    for a, b in zip(host, dev):
+        np.testing.assert_allclose(b, a, rtol=1e-3, atol=2e-3)
+    e = 1e-4  # slopes of z0 and of fade against central differences
+    for k, (dx, dy) in ((1, (e, 0.0)), (2, (0.0, e))):
+        fd = (shape.top(x + dx, y + dy)[0] - shape.top(x - dx, y - dy)[0]) / (2 * e)
+        np.testing.assert_allclose(host[k], fd, rtol=1e-4, atol=1e-4)
+    for k, (dx, dy) in ((4, (e, 0.0)), (5, (0.0, e))):
+        fd = (shape.fade(x + dx, y + dy) - shape.fade(x - dx, y - dy)) / (2 * e)
+        np.testing.assert_allclose(host[k], fd, rtol=1e-3, atol=1e-3)
+
+
+def test_every_call_renders_fresh_samples_and_sets_repeat():
+    """An optimiser must not be able to fit the heightmap to fixed rays: successive renders of
+    the same heights differ (fresh jitter each call) but have the same mean, and an explicit
+    sample set renders the same image every time."""
+    shape = Shape.make("cube", (30.0,))
+    fr = FastRenderer(shape, LIGHT, IOR, (30.0, 30.0), (32, 32), 4, seed=2)
+    h = mi.TensorXf(np.asarray(np.random.default_rng(0).normal(0, 0.3, (16, 16)), np.float32))
+    imgs = [np.asarray(fr.render(h).numpy(), np.float64) for _ in range(6)]
+    assert all(not np.array_equal(imgs[0], im) for im in imgs[1:])
+    sums = np.array([im.sum() for im in imgs])
+    assert np.ptp(sums) < 0.02 * sums.mean()
+    a = fr.render(h, sample_set=7).numpy()
+    b = fr.render(h, sample_set=7).numpy()
+    assert np.array_equal(a, b)

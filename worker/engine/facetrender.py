@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .fastrender import INTENSITY_W_PER_SR, FastRenderer, _SampleSet, top_geometry
+from .fastrender import INTENSITY_W_PER_SR, FastRenderer, top_geometry
 from .shapes import Shape, catmull_rom_stencil
 
 
@@ -44,7 +44,8 @@ class FacetRenderer(FastRenderer):
     """Differentiable caustic of the flat-faceted top of the exported mesh at ``mesh_res``.
 
     Takes the same heightmaps as ``FastRenderer`` (any grid size) and about ``spp * H * W``
-    samples spread over the facets in proportion to their area seen from above.
+    samples spread over the facets in proportion to their area seen from above, with fresh
+    barycentric jitter on the device at every call (as ``FastRenderer``'s samples).
     """
 
     def __init__(self, shape: Shape, light_height_mm: float, ior: float,
@@ -67,48 +68,55 @@ class FacetRenderer(FastRenderer):
         self._S = V(S[:, 0], S[:, 1], S[:, 2])  # the undisplaced top vertices
         self.dr.eval(self._S)
 
-    def _sample_set(self, k: int) -> _SampleSet:
-        if k in self._sets:
-            return self._sets[k]
-        mi, dr = self.mi, self.dr
-        H, W = self.image_hw
-        hx, hy = self.shape.half_extents
-        # as many samples per unit of projected area as the smooth renderer's sub-grid
-        density = max(4, self.spp * H * W) / (4.0 * hx * hy)
-        per_tri = np.maximum(1, np.round(self._area_xy * density)).astype(np.int64)
-        tri = np.repeat(np.arange(len(per_tri)), per_tri)
-        # stratified in each triangle: sample j of k at (j + u) / k along a low-discrepancy
-        # (golden ratio) second coordinate, then folded into the triangle
-        start = np.cumsum(per_tri) - per_tri
-        j = np.arange(tri.size) - start[tri]
-        kk = per_tri[tri]
-        rng = np.random.default_rng(self._seed + 7919 * k)
+    def _strata(self):
+        """Per sample (built once): its triangle, its stratum j of the triangle's k samples;
+        on the host (numpy) and on the device (corners, j, k, the triangle's index)."""
+        if getattr(self, "_strata_cache", None) is None:
+            mi, dr = self.mi, self.dr
+            H, W = self.image_hw
+            hx, hy = self.shape.half_extents
+            # as many samples per unit of projected area as the smooth renderer's sub-grid
+            density = max(4, self.spp * H * W) / (4.0 * hx * hy)
+            per_tri = np.maximum(1, np.round(self._area_xy * density)).astype(np.int64)
+            tri = np.repeat(np.arange(len(per_tri)), per_tri)
+            j = np.arange(tri.size) - (np.cumsum(per_tri) - per_tri)[tri]
+            kk = per_tri[tri]
+            dev = (tuple(mi.UInt32(self._tris[tri, c]) for c in range(3)),
+                   mi.Float(j.astype(np.float32)), mi.Float(kk.astype(np.float32)),
+                   mi.UInt32(tri.astype(np.uint32)))
+            dr.eval(*dev[0], *dev[1:])
+            self._strata_cache = (tri, j, kk, dev)
+        return self._strata_cache
+
+    @staticmethod
+    def _barycentric(j, kk, r_sample, r_tri, floor=np.floor):
+        """Sample j of k in its triangle: at (j + r) / k along one coordinate and a
+        low-discrepancy (golden ratio) second one from the triangle's r, folded into the
+        triangle (uniform over it). numpy or Dr.Jit."""
+        u1 = (j + r_sample) / kk
+        u2 = r_tri + j * 0.6180339887498949
+        u2 = u2 - floor(u2)
+        s = u1 ** 0.5
+        return s * (1.0 - u2), s * u2
+
+    def _incident_estimate(self) -> tuple[int, float]:
+        """(samples, flux in W) striking the undisplaced facets, from the samples of seed's
+        first jitter, in float64 numpy."""
+        tri, j, kk, _ = self._strata()
+        rng = np.random.default_rng(self._seed)
         if self._jitter:
-            u1 = (j + rng.random(tri.size)) / kk
-            u2 = np.mod(rng.random(len(per_tri))[tri] + j * 0.6180339887498949, 1.0)
+            b1, b2 = self._barycentric(j, kk, rng.random(tri.size),
+                                       rng.random(len(self._tris))[tri])
         else:
-            u1 = (j + 0.5) / kk
-            u2 = np.mod(0.5 + j * 0.6180339887498949, 1.0)
-        s = np.sqrt(u1)
-        b1, b2 = s * (1.0 - u2), s * u2  # uniform over the triangle (v0, v1, v2)
-        ss = _SampleSet()
-        ss.n = int(tri.size)
-        ss.corners = tuple(mi.UInt32(self._tris[tri, c]) for c in range(3))
-        ss.b1, ss.b2 = mi.Float(b1), mi.Float(b2)
-        ss.w = mi.Float(1.0 / kk)
-        # incident flux from the undisplaced facets and these samples
-        v = self._S0
-        t = self._tris
+            b1, b2 = self._barycentric(j, kk, 0.5, np.full(tri.size, 0.5))
+        v, t = self._S0, self._tris
         p0, p1, p2 = v[t[tri, 0]], v[t[tri, 1]], v[t[tri, 2]]
         P = p0 + b1[:, None] * (p1 - p0) + b2[:, None] * (p2 - p0)
         N = 0.5 * np.cross(p1 - p0, p2 - p0)
         D = P - np.array([0.0, 0.0, self.light_height_mm])
         cosN = np.maximum(-np.einsum("ij,ij->i", D, N), 0.0)
-        ss.incident = float(np.sum(INTENSITY_W_PER_SR * cosN / kk
-                                   / np.linalg.norm(D, axis=1) ** 3))
-        dr.eval(*ss.corners, ss.b1, ss.b2, ss.w)
-        self._sets[k] = ss
-        return ss
+        return int(tri.size), float(np.sum(INTENSITY_W_PER_SR * cosN / kk
+                                           / np.linalg.norm(D, axis=1) ** 3))
 
     def _stencil(self, ny: int, nx: int):
         """Per top vertex: the 16 heightmap indices and Catmull-Rom weights (times fade)."""
@@ -126,16 +134,30 @@ class FacetRenderer(FastRenderer):
     def render(self, h, sample_set: int | None = None):
         """(H, W) flux (W) landing in each extent pixel for heights ``h`` ((ny, nx) mm)."""
         mi, dr = self.mi, self.dr
-        h, ss = self._inputs(h, sample_set)
+        if not isinstance(h, mi.TensorXf):
+            h = mi.TensorXf(np.asarray(h, dtype=np.float32))
+        h = self._finish_blur(h)
+        if sample_set is None:
+            sample_set = self._calls
+            self._calls += 1
+        _, _, _, (corners, j, kk, tri) = self._strata()
+        if self._jitter:
+            key = dr.opaque(mi.UInt32, (self._seed * 1_000_003 + 7919 * int(sample_set)
+                                        + 12345) & 0xFFFFFFFF)
+            r_sample = mi.sample_tea_float32(dr.arange(mi.UInt32, dr.width(j)), key, 4)
+            r_tri = mi.sample_tea_float32(tri, key + 1, 4)
+        else:
+            r_sample = r_tri = mi.Float(0.5)
+        b1, b2 = self._barycentric(j, kk, r_sample, r_tri, floor=dr.floor)
         ny, nx = h.shape
         idx, wgt = self._stencil(ny, nx)
         disp = 0.0
         for i, w in zip(idx, wgt):
             disp = disp + w * dr.gather(mi.Float, h.array, i)
         V = self.mi.Vector3f(self._S.x, self._S.y, self._S.z + disp)  # displaced vertically
-        t0, t1, t2 = ss.corners
+        t0, t1, t2 = corners
         p0 = dr.gather(mi.Vector3f, V, t0)
         e1 = dr.gather(mi.Vector3f, V, t1) - p0
         e2 = dr.gather(mi.Vector3f, V, t2) - p0
-        P = p0 + ss.b1 * e1 + ss.b2 * e2
-        return self._transport(P, 0.5 * dr.cross(e1, e2), ss.w)
+        P = p0 + b1 * e1 + b2 * e2
+        return self._transport(P, 0.5 * dr.cross(e1, e2), 1.0 / kk)

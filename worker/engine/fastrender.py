@@ -12,8 +12,10 @@ land beyond a vertical side wall (box shapes, the half-cylinder's end caps) meet
 grazing incidence and is totally reflected: its landing point is folded back about the wall.
 
 The heightmap is interpolated with Catmull-Rom splines (C1, and interpolating, so the surface
-goes through the grid values that the exported mesh uses). Everything that does not depend on
-``h`` is precomputed once in numpy (per heightmap size for the spline indices).
+goes through the grid values that the exported mesh uses). The samples are jittered anew on
+the device at every call, one in each cell of a sub-grid of the footprint, with the top's
+geometry computed there (``_top_terms``); only the spline's neighbour indices are
+precomputed, once per heightmap size.
 """
 
 from __future__ import annotations
@@ -41,62 +43,78 @@ def _catmull_rom(t):
     return w, d
 
 
+class _NumpyOps:
+    sqrt, minimum, maximum, clip, abs, sign = (np.sqrt, np.minimum, np.maximum, np.clip,
+                                               np.abs, np.sign)
+    select = staticmethod(np.where)
+
+
+def _dr_ops(dr):
+    class _DrOps:
+        sqrt, minimum, maximum, clip, abs, sign, select = (
+            dr.sqrt, dr.minimum, dr.maximum, dr.clip, dr.abs, dr.sign, dr.select)
+    return _DrOps
+
+
+def _top_terms(shape: Shape, x, y, ops=_NumpyOps):
+    """z0, its slopes z0_x, z0_y, fade and its derivatives at (x, y): the undisplaced top
+    (``Shape.top``) and its displacement weight (``Shape.fade``), written once for numpy
+    (``ops`` = _NumpyOps) and for Dr.Jit arrays (``_dr_ops``), so that the renderer can place
+    fresh samples on the device every call. The slope of a curved top is clamped near the rim
+    (where it is infinite); the light grazes or misses those points, so their flux is zero
+    either way."""
+    zeros = x * 0.0
+    r = shape.radius_mm
+    hx, hy = shape.half_extents
+    if shape.flat_top:
+        z0, zx, zy = zeros + shape.height_mm, zeros, zeros
+    elif shape.kind == "hemisphere":
+        z0 = ops.sqrt(r * r - ops.minimum(x * x + y * y, r * r))
+        zc = ops.maximum(z0, 1e-4 * r)
+        zx, zy = -x / zc, -y / zc
+    else:  # half_cylinder, axis along x
+        yc = ops.clip(y, -r, r)
+        z0 = ops.sqrt(r * r - yc * yc)
+        zx, zy = zeros, -yc / ops.maximum(z0, 1e-4 * r)
+    # fade = smoothstep(bd / m) of the distance bd to the boundary, and its gradient
+    m = shape.fade_margin_mm
+    if shape.kind == "hemisphere":
+        rho = ops.sqrt(x * x + y * y)
+        bd = hx - rho
+        rho = ops.maximum(rho, 1e-12)
+        bdx, bdy = -x / rho, -y / rho
+    else:
+        dx_, dy_ = hx - ops.abs(x), hy - ops.abs(y)
+        bd = ops.minimum(dx_, dy_)
+        use_x = dx_ <= dy_
+        bdx = ops.select(use_x, -ops.sign(x), 0.0)
+        bdy = ops.select(use_x, 0.0, -ops.sign(y))
+    t = bd / m
+    tc = ops.clip(t, 0.0, 1.0)
+    fade = tc * tc * (3.0 - 2.0 * tc)
+    dfade = ops.select((t > 0) & (t < 1), 6.0 * t * (1.0 - t) / m, 0.0)
+    return z0, zx, zy, fade, dfade * bdx, dfade * bdy
+
+
 def top_geometry(shape: Shape, x: np.ndarray, y: np.ndarray) -> dict[str, np.ndarray]:
     """S, the displacement direction n, their x/y derivatives, fade and its derivatives at
     (x, y) (float64 numpy).
 
     Keys: S, Sx, Sy, n, nx, ny (each (..., 3)), fade, fade_x, fade_y (each (...)). The
     displacement is vertical (``shapes``), so n = e_z and nx = ny = 0 for every shape.
-    The slope of a curved top is clamped near the rim (where it is infinite); the light
-    grazes or misses those points, so their flux is zero either way.
+    See ``_top_terms``.
     """
     x, y = np.asarray(x, float), np.asarray(y, float)
-    z0, _ = shape.top(x, y)
+    z0, zx, zy, fade, fade_x, fade_y = _top_terms(shape, x, y)
     zeros = np.zeros_like(x)
     ones = np.ones_like(x)
-    r = shape.radius_mm
-    if shape.flat_top:
-        zx = zy = zeros
-    elif shape.kind == "hemisphere":
-        zc = np.maximum(z0, 1e-4 * r)
-        zx, zy = -x / zc, -y / zc
-    else:  # half_cylinder, axis along x
-        zc = np.maximum(z0, 1e-4 * r)
-        zx, zy = zeros, -np.clip(y, -r, r) / zc
     S = np.stack([x, y, z0], -1)
     Sx = np.stack([ones, zeros, zx], -1)
     Sy = np.stack([zeros, ones, zy], -1)
     n = np.zeros_like(S)
     n[..., 2] = 1.0
-    nx_ = np.zeros_like(S)
-    ny_ = np.zeros_like(S)
-    # fade = smoothstep(bd / m) and its gradient
-    m = shape.fade_margin_mm
-    hx, hy = shape.half_extents
-    bd = shape.boundary_distance(x, y)
-    if shape.kind == "hemisphere":
-        rho = np.maximum(np.hypot(x, y), 1e-12)
-        bdx, bdy = -x / rho, -y / rho
-    else:
-        use_x = (hx - np.abs(x)) <= (hy - np.abs(y))
-        bdx = np.where(use_x, -np.sign(x), 0.0)
-        bdy = np.where(use_x, 0.0, -np.sign(y))
-    t = bd / m
-    inside = (t > 0) & (t < 1)
-    dfade = np.where(inside, 6.0 * t * (1.0 - t) / m, 0.0)
-    return dict(S=S, Sx=Sx, Sy=Sy, n=n, nx=nx_, ny=ny_, fade=shape.fade(x, y),
-                fade_x=dfade * bdx, fade_y=dfade * bdy)
-
-
-class _SampleSet:
-    """One stratified, jittered set of footprint samples and what does not depend on h."""
-
-    x: np.ndarray
-    y: np.ndarray
-    n: int
-    dA: float
-    incident: float
-    grids: dict
+    return dict(S=S, Sx=Sx, Sy=Sy, n=n, nx=np.zeros_like(S), ny=np.zeros_like(S),
+                fade=fade, fade_x=fade_x, fade_y=fade_y)
 
 
 class FastRenderer:
@@ -130,65 +148,31 @@ class FastRenderer:
         self.print_block = print_block
         self._blur_taps: dict = {}
         self._jitter = bool(jitter)
-        self.n_sets = max(1, int(n_sets)) if jitter else 1
+        self.n_sets = max(1, int(n_sets)) if jitter else 1  # sets a held-out loss averages
         self._seed = int(seed)
-        self._sets: dict[int, _SampleSet] = {}
         self._calls = 0
-        first = self._sample_set(0)
-        self.n_samples = first.n
-        self._incident = first.incident
+        self.n_samples, self._incident = self._incident_estimate()
 
-    def _sample_set(self, k: int) -> _SampleSet:
-        """The k-th set of stratified samples (jittered from seed + k), built once."""
-        if k in self._sets:
-            return self._sets[k]
-        mi, dr = self.mi, self.dr
-        shape = self.shape
+    def _incident_estimate(self) -> tuple[int, float]:
+        """(samples, flux in W) striking the undisplaced top: the first jittered set of the
+        sub-grid (``_cells``), in float64 numpy."""
         H, W = self.image_hw
-        hx, hy = shape.half_extents
+        hx, hy = self.shape.half_extents
         n_total = max(4, self.spp * H * W)
         nsx = max(2, round(math.sqrt(n_total * hx / hy)))
         nsy = max(2, round(n_total / nsx))
         dx, dy = 2 * hx / nsx, 2 * hy / nsy
         jj, ii = np.meshgrid(np.arange(nsx), np.arange(nsy))
-        if self._jitter:
-            rng = np.random.default_rng(self._seed + 7919 * k)
-            u, v = rng.random(jj.shape), rng.random(jj.shape)
-        else:
-            u = v = np.full(jj.shape, 0.5)
+        rng = np.random.default_rng(self._seed)
+        u, v = (rng.random(jj.shape), rng.random(jj.shape)) if self._jitter else (0.5, 0.5)
         x = (-hx + (jj + u) * dx).ravel()
         y = (hy - (ii + v) * dy).ravel()
-        keep = shape.contains(x, y)
-        x, y = x[keep], y[keep]
-        g = top_geometry(shape, x, y)
-        ss = _SampleSet()
-        ss.x, ss.y, ss.n, ss.dA = x, y, int(x.size), dx * dy
-
-        # incident flux (h = 0) in float64, from the same samples
+        keep = self.shape.contains(x, y)
+        g = top_geometry(self.shape, x[keep], y[keep])
         D = g["S"] - np.array([0.0, 0.0, self.light_height_mm])
-        N0 = np.cross(g["Sx"], g["Sy"])
+        cosN = np.maximum(-np.einsum("...k,...k", D, np.cross(g["Sx"], g["Sy"])), 0.0)
         dist = np.linalg.norm(D, axis=-1)
-        cosN = np.maximum(-np.einsum("...k,...k", D, N0), 0.0)
-        ss.incident = float(np.sum(INTENSITY_W_PER_SR * cosN / dist**3) * ss.dA)
-
-        F = mi.Float
-        V = mi.Vector3f
-
-        def vec(a):
-            return V(F(a[:, 0]), F(a[:, 1]), F(a[:, 2]))
-
-        # the displacement is vertical: P = (x, y, z0 + F), P_x = (1, 0, z0_x + F_x), ...
-        if shape.flat_top:  # constants: keep them out of memory traffic
-            ss.S = V(F(x), F(y), float(shape.height_mm))
-            ss.zx = ss.zy = None
-        else:
-            ss.S = vec(g["S"])
-            ss.zx, ss.zy = F(g["Sx"][:, 2]), F(g["Sy"][:, 2])
-        ss.fade, ss.fade_x, ss.fade_y = F(g["fade"]), F(g["fade_x"]), F(g["fade_y"])
-        dr.eval(ss.S, ss.zx, ss.zy, ss.fade, ss.fade_x, ss.fade_y)
-        ss.grids = {}
-        self._sets[k] = ss
-        return ss
+        return int(keep.sum()), float(np.sum(INTENSITY_W_PER_SR * cosN / dist**3) * dx * dy)
 
     # ------------------------------------------------------------------------------------
     def incident_flux(self) -> float:
@@ -196,37 +180,67 @@ class FastRenderer:
         displacement fades to zero at the rim, so the subtended solid angle is unchanged)."""
         return self._incident
 
-    def _grid(self, ss: _SampleSet, ny: int, nx: int):
-        key = (ny, nx)
-        if key not in ss.grids:
+    def _cells(self):
+        """The sub-grid of sample cells meeting the footprint (row, column as Float), built
+        once: each call jitters one sample in every cell on the device."""
+        if getattr(self, "_cell_grid", None) is None:
             mi, dr = self.mi, self.dr
+            H, W = self.image_hw
             hx, hy = self.shape.half_extents
-            col = (ss.x + hx) / (2 * hx) * (nx - 1)
-            row = (hy - ss.y) / (2 * hy) * (ny - 1)
-            cf = np.clip(np.minimum(np.floor(col), nx - 2), 0, nx - 2)
-            rf = np.clip(np.minimum(np.floor(row), ny - 2), 0, ny - 2)
-            tx = np.clip(col - cf, 0.0, 1.0)
-            ty = np.clip(row - rf, 0.0, 1.0)
-            cell = (rf * (nx - 1) + cf).astype(np.uint32)
-            # packed[cell, 4a + b] = h[clamp(r0 + a - 1), clamp(c0 + b - 1)]
+            n_total = max(4, self.spp * H * W)
+            nsx = max(2, round(math.sqrt(n_total * hx / hy)))
+            nsy = max(2, round(n_total / nsx))
+            dx, dy = 2 * hx / nsx, 2 * hy / nsy
+            jj, ii = np.meshgrid(np.arange(nsx), np.arange(nsy))
+            xc, yc = -hx + (jj + 0.5) * dx, hy - (ii + 0.5) * dy
+            if self.shape.kind == "hemisphere":  # the cells that the disk reaches
+                keep = np.hypot(xc, yc) <= hx + 0.5 * math.hypot(dx, dy)
+            else:
+                keep = np.ones(xc.shape, bool)
+            cells = (mi.Float(ii[keep].astype(np.float32)), mi.Float(jj[keep].astype(np.float32)))
+            dr.eval(*cells)
+            self._cell_grid = (cells, int(keep.sum()), dx, dy)
+        return self._cell_grid
+
+    def _device_samples(self, k: int):
+        """Sample set ``k`` made on the device: one sample jittered in each cell from
+        (seed, k) (at the cell's centre without jitter), its undisplaced geometry
+        (``_top_terms``) and its weight (the cell's area; 0 outside the footprint)."""
+        mi, dr = self.mi, self.dr
+        (ii, jj), n, dx, dy = self._cells()
+        hx, hy = self.shape.half_extents
+        if self._jitter:
+            idx = dr.arange(mi.UInt32, n)
+            # opaque: a literal key would make every call a new kernel to compile
+            key = dr.opaque(mi.UInt32, (self._seed * 1_000_003 + 7919 * int(k) + 12345)
+                            & 0xFFFFFFFF)
+            u = mi.sample_tea_float32(idx, key, 4)
+            v = mi.sample_tea_float32(idx, key + 1, 4)
+        else:
+            u = v = 0.5
+        x = -hx + (jj + u) * dx
+        y = hy - (ii + v) * dy
+        if self.shape.kind == "hemisphere":
+            inside = x * x + y * y <= hx * hx
+        else:
+            inside = (dr.abs(x) <= hx) & (dr.abs(y) <= hy)
+        z0, zx, zy, fade, fade_x, fade_y = _top_terms(self.shape, x, y, _dr_ops(dr))
+        weight = dr.select(inside, dx * dy, 0.0)
+        return x, y, z0, zx, zy, fade, fade_x, fade_y, weight
+
+    def _pack(self, ny: int, nx: int):
+        """packed[cell, 4a + b] = h[clamp(r0 + a - 1), clamp(c0 + b - 1)] for each grid cell
+        (the 16 Catmull-Rom neighbours), once per heightmap size."""
+        key = ("pack", ny, nx)
+        if key not in self._blur_taps:
             r0, c0 = np.meshgrid(np.arange(ny - 1), np.arange(nx - 1), indexing="ij")
             a = np.arange(4)
             rr = np.clip(r0[..., None, None] + a[:, None] - 1, 0, ny - 1)
             cc = np.clip(c0[..., None, None] + a[None, :] - 1, 0, nx - 1)
-            pack = (rr * nx + cc).astype(np.uint32).ravel()
-            entry = (mi.UInt32(cell), mi.Float(tx), mi.Float(ty), mi.UInt32(pack))
-            dr.eval(*entry)
-            ss.grids[key] = entry
-        return ss.grids[key]
-
-    def _inputs(self, h, sample_set: int | None):
-        """``h`` as a tensor and the sample set of this call (the next in the cycle)."""
-        if not isinstance(h, self.mi.TensorXf):
-            h = self.mi.TensorXf(np.asarray(h, dtype=np.float32))
-        if sample_set is None:
-            sample_set = self._calls % self.n_sets
-            self._calls += 1
-        return self._finish_blur(h), self._sample_set(int(sample_set))
+            pack = self.mi.UInt32((rr * nx + cc).astype(np.uint32).ravel())
+            self.dr.eval(pack)
+            self._blur_taps[key] = pack
+        return self._blur_taps[key]
 
     def _finish_blur(self, h):
         """The finish levels the design's own relief too: heights blurred by the Gaussian of
@@ -268,18 +282,33 @@ class FastRenderer:
     def render(self, h, sample_set: int | None = None):
         """(H, W) flux (W) landing in each extent pixel for heights ``h`` ((ny, nx) mm).
 
-        Successive calls cycle through ``n_sets`` independently jittered sample sets, so an
-        optimiser cannot fit the heightmap to one fixed set of rays (it would, and the
-        printed surface, lit by all the other rays, would show speckle). ``sample_set``
-        picks one set explicitly (0 is the set ``incident_flux`` was computed from).
+        Every call jitters a fresh sample set on the device (set k = the call's number), so an
+        optimiser cannot fit the heightmap to a fixed set of rays. It did with four sets
+        cycled: the surface grew relief that lit those rays' pixels and showed as speckle
+        under every other ray (text on the half-cylinder, judge SSIM 0.50 with four sets,
+        0.57 with sixteen, fresh sets: see the commit). ``sample_set`` picks a set
+        explicitly, for deterministic renders.
         """
         mi, dr = self.mi, self.dr
-        h, ss = self._inputs(h, sample_set)
+        if not isinstance(h, mi.TensorXf):
+            h = mi.TensorXf(np.asarray(h, dtype=np.float32))
+        h = self._finish_blur(h)
+        if sample_set is None:
+            sample_set = self._calls
+            self._calls += 1
+        x, y, z0, zx, zy, fade, fade_x, fade_y, weight = self._device_samples(int(sample_set))
         ny, nx = h.shape
         hxm, hym = self.shape.half_extents
-        cell, tx, ty, pack = self._grid(ss, ny, nx)
-        packed = dr.gather(mi.Float, h.array, pack)
-        g = dr.gather(self._ArrayXf, packed, cell, shape=(16, ss.n))
+        # the heightmap's Catmull-Rom cell of each sample and the position in it
+        col = (x + hxm) * ((nx - 1) / (2 * hxm))
+        row = (hym - y) * ((ny - 1) / (2 * hym))
+        cf = dr.clip(dr.floor(col), 0, nx - 2)
+        rf = dr.clip(dr.floor(row), 0, ny - 2)
+        tx = dr.clip(col - cf, 0.0, 1.0)
+        ty = dr.clip(row - rf, 0.0, 1.0)
+        cell = mi.UInt32(rf) * (nx - 1) + mi.UInt32(cf)
+        packed = dr.gather(mi.Float, h.array, self._pack(ny, nx))
+        g = dr.gather(self._ArrayXf, packed, cell, shape=(16, dr.width(x)))
         wx, dwx = _catmull_rom(tx)
         wy, dwy = _catmull_rom(ty)
         hv = hdx = hdy = 0.0
@@ -295,15 +324,12 @@ class FastRenderer:
         hdy = hdy * (-(ny - 1) / (2 * hym))
 
         V = mi.Vector3f
-        fade = ss.fade
         Fv = fade * hv
-        Fx = ss.fade_x * hv + fade * hdx
-        Fy = ss.fade_y * hv + fade * hdy
-        if ss.zx is not None:  # curved top: the undisplaced slope
-            Fx, Fy = ss.zx + Fx, ss.zy + Fy
-        # P = (x, y, z), P_x = (1, 0, z_x), P_y = (0, 1, z_y): P_x x P_y = (-z_x, -z_y, 1)
-        P = V(ss.S.x, ss.S.y, ss.S.z + Fv)
-        return self._transport(P, V(-Fx, -Fy, 1.0), ss.dA)
+        # P = (x, y, z0 + F), P_x = (1, 0, z0_x + F_x), ...: P_x x P_y = (-z_x, -z_y, 1)
+        Fx = zx + fade_x * hv + fade * hdx
+        Fy = zy + fade_y * hv + fade * hdy
+        P = V(x, y, z0 + Fv)
+        return self._transport(P, V(-Fx, -Fy, 1.0), weight)
 
     def _printed(self, P, N):
         """The surface samples (P, N) as printed in layers and levelled by the finish of

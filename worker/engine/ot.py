@@ -211,6 +211,9 @@ def ot_transport_map(shape: Shape, light_height_mm: float, extent_mm: tuple[floa
     return X.reshape(ny, nx), Y.reshape(ny, nx)
 
 
+HELD_OUT_SETS = 1 << 20  # sample sets no optimisation call reaches (those count up from 0)
+
+
 def ot_initial_heightmap(shape: Shape, light_height_mm: float, ior: float,
                          extent_mm: tuple[float, float], target: np.ndarray,
                          grid_hw: tuple[int, int], floor: float = 0.02,
@@ -475,14 +478,14 @@ def refine_image(shape: Shape, light_height_mm: float, ior: float,
     t_unit = mi.TensorXf((t / t.mean()).astype(np.float32))
     lo_t = mi.TensorXf(np.asarray(lo, np.float32))
     hi_t = mi.TensorXf(np.asarray(hi, np.float32))
-    def loss(ht):
-        img = renderer.render(ht)
+    def loss(ht, sample_set=None):
+        img = renderer.render(ht, sample_set)
         diff = img / dr.maximum(dr.mean(img, axis=None), 1e-30) - t_unit
         return dr.mean(diff * diff, axis=None)
 
-    def held_out(a):  # the loss over every sample set, without gradients
+    def held_out(a):  # the loss over the same n_sets fixed sample sets, without gradients
         ht = mi.TensorXf(a.astype(np.float32))
-        return sum(float(loss(ht).array[0]) for _ in range(renderer.n_sets))
+        return sum(float(loss(ht, HELD_OUT_SETS + k).array[0]) for k in range(renderer.n_sets))
 
     h = np.clip(h, lo, hi)
     opt = mi.ad.Adam(lr=lr)
