@@ -232,3 +232,21 @@ def test_grid_heights_are_the_exported_top_everywhere() -> None:
     err = np.abs(top.designed - want)[inside]
     assert err.max() < 0.05, f"worst {err.max():.3f} mm at the mesh's facets"
     assert np.array_equal(top.raw, top.designed) and np.array_equal(top.finished, top.designed)
+
+
+@pytest.mark.parametrize("s", [0.2, 0.38, 0.76, 2.0])
+def test_finish_kernel_levels_each_grid_frequency_as_the_finish_does(s):
+    """The optimiser's finish blur on a heightmap acts on each frequency the grid holds as the
+    Gaussian acts on the surface (the sampled Gaussian does not where it is under a cell)."""
+    from worker.engine.fastrender import finish_kernel
+
+    n, w = finish_kernel(s)
+    assert w.sum() == pytest.approx(1.0)
+    nu = np.linspace(0.0, 0.5, 11)
+    response = (w[None, :] * np.cos(2 * np.pi * nu[:, None] * n[None, :])).sum(1)
+    np.testing.assert_allclose(response, np.exp(-2 * np.pi**2 * s * s * nu * nu), atol=0.04)
+    if s <= 0.4:  # a sampled Gaussian would pass the finest relief nearly whole
+        g = np.exp(-0.5 * (n / s) ** 2)
+        g /= g.sum()
+        sampled = (g * np.cos(np.pi * n)).sum()
+        assert sampled - response[-1] > 0.14

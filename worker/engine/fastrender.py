@@ -117,6 +117,22 @@ def top_geometry(shape: Shape, x: np.ndarray, y: np.ndarray) -> dict[str, np.nda
                 fade=fade, fade_x=fade_x, fade_y=fade_y)
 
 
+def finish_kernel(s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Offsets and weights of the Gaussian of width ``s`` cells on a heightmap grid, as it
+    acts on the surface the grid's samples stand for: the band-limited kernel whose response
+    at each grid frequency nu (cycles per cell, |nu| <= 1/2) is the Gaussian's own,
+    exp(-2 pi^2 s^2 nu^2). Sampling the Gaussian instead is wrong where it is narrower than a
+    cell: at s = 0.38 (the 0.1 mm finish on a 0.26 mm heightmap cell) its taps pass 88 % of
+    the finest relief, which the finish levels to 49 %."""
+    reach = max(2, math.ceil(3.0 * s) + 1)
+    n = np.arange(-reach, reach + 1)
+    nu = np.linspace(-0.5, 0.5, 2001)
+    response = np.exp(-2.0 * math.pi**2 * s * s * nu * nu)
+    w = np.trapezoid(response[None, :] * np.cos(2.0 * math.pi * nu[None, :] * n[:, None]),
+                     nu, axis=1)
+    return n, w / w.sum()
+
+
 class FastRenderer:
     """Differentiable caustic of the displaced top on the plate z = 0.
 
@@ -244,8 +260,9 @@ class FastRenderer:
 
     def _finish_blur(self, h):
         """The finish levels the design's own relief too: heights blurred by the Gaussian of
-        ``print_block``'s finish (over x, y; separable, clamped at the border). The jelly's
-        top is z0 + fade h, and z0 is smooth at this scale, so blurring h is blurring z."""
+        ``print_block``'s finish (over x, y; separable, clamped at the border; the taps of
+        ``finish_kernel``). The jelly's top is z0 + fade h, and z0 is smooth at this scale,
+        so blurring h is blurring z."""
         pb = self.print_block
         sigma = float(pb["finish"]["sigma_mm"]) if pb else 0.0
         if sigma <= 0:
@@ -257,10 +274,7 @@ class FastRenderer:
             hx, hy = self.shape.half_extents
             taps = []
             for axis, cell in ((1, 2 * hx / (nx - 1)), (0, 2 * hy / (ny - 1))):
-                s = sigma / cell
-                k = np.arange(-max(1, math.ceil(3 * s)), max(1, math.ceil(3 * s)) + 1)
-                w = np.exp(-0.5 * (k / s) ** 2)
-                w /= w.sum()
+                k, w = finish_kernel(sigma / cell)
                 r, c = np.meshgrid(np.arange(ny), np.arange(nx), indexing="ij")
                 axis_taps = []
                 for kk, ww in zip(k, w):

@@ -43,10 +43,14 @@ DEFAULT_SIZES_MM: dict[str, tuple[float, float, float]] = {
 }
 MIN_SIZE_MM = 20.0
 # The default extent's share of a box-like lit region's side (see Shape.default_extent).
-# The prism is lower (50 mm under a 100 x 60 top): text 'Happy Day!' on it, standard, SSIM
-# 0.36 at fill 0.7 and 0.62 at 0.6.
+# Measured with the renderer's fresh samples per call (standard, two unseen texts and an
+# unseen photograph, judge SSIM / correlation blurred 1 px): the cube and the half-cylinder
+# keep text sharpest at 0.7 (cube text 0.67 / 0.64 at 0.7, 0.60 / 0.54 at 0.85); the prism's
+# square picture is set by its 60 mm side and has its 100 mm side's ends beyond it for the
+# background's light, so it wants more: text 0.52 / 0.58 and the photograph r 0.81 at 0.6,
+# 0.62 / 0.65 and r 0.90 at 0.85.
 DEFAULT_FILL: dict[str, float] = {"hemisphere": 1.0, "cube": 0.7, "half_cylinder": 0.7,
-                                  "rectangular_prism": 0.6}
+                                  "rectangular_prism": 0.85}
 MAX_SIZE_MM = 250.0
 
 
