@@ -57,22 +57,39 @@ def run_cell(shape: str, name: str, path: Path, a: argparse.Namespace) -> dict:
                             params.ior, p.extent_mm, p.image_hw, a.verify_rays,
                             seed=params.seed + 1000)
     judge = fidelity(np.asarray(r.image, np.float64), p.target, blur_px=1.0)
+    printed = {}
+    if a.printed:  # the same judge on the top as printed in the profile's layers and finished
+        from worker.engine.verify import verify_printed
+
+        pv = verify_printed(np.asarray(jelly.vertices, np.float64),
+                            np.asarray(jelly.faces, np.int64), p, a.verify_rays,
+                            seed=params.seed + 1001)
+        for stage, img in (("raw", pv.raw), ("finished", pv.finished)):
+            f = fidelity(img, p.target, blur_px=1.0)
+            printed[stage] = {k: round(v, 4) for k, v in f.items()}
     return {"shape": shape, "target": name, "ssim": round(judge["ssim"], 4),
-            "correlation": round(judge["correlation"], 4), "wall_s": round(wall, 1),
+            "correlation": round(judge["correlation"], 4), "printed": printed,
+            "printer": params.printer, "wall_s": round(wall, 1),
             "seconds": result["seconds"], "extent_mm": result["extent_mm"],
             "lambda": result["lambda"], "engine_fidelity": result["fidelity"]}
 
 
 def table(rows: list[dict], shapes: list[str], names: list[str]) -> str:
+    """SSIM / correlation of jelly.stl (and of the top printed and finished) and wall."""
     cell = {(r["shape"], r["target"]): r for r in rows}
-    head = "| shape | " + " | ".join(f"{n}: SSIM / corr / wall" for n in names) + " |"
+    head = "| shape | " + " | ".join(
+        f"{n}: jelly.stl SSIM / corr, printed + finished SSIM / corr, wall" for n in names) + " |"
     lines = [head, "|" + " --- |" * (len(names) + 1)]
     for s in shapes:
         vals = []
         for n in names:
             r = cell.get((s, n))
-            vals.append(f"{r['ssim']:.2f} / {r['correlation']:.2f} / {r['wall_s']:.0f} s"
-                        if r else "-")
+            if r is None:
+                vals.append("-")
+                continue
+            fin = r["printed"].get("finished")
+            pf = f"{fin['ssim']:.2f} / {fin['correlation']:.2f}" if fin else "-"
+            vals.append(f"{r['ssim']:.2f} / {r['correlation']:.2f}, {pf}, {r['wall_s']:.0f} s")
         lines.append(f"| {s} | " + " | ".join(vals) + " |")
     return "\n".join(lines)
 
@@ -85,6 +102,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="names of shipped targets (empty for none)")
     ap.add_argument("--pictures", default="", help="more pictures, comma-separated paths")
     ap.add_argument("--verify-rays", type=int, default=256)
+    ap.add_argument("--no-printed", dest="printed", action="store_false",
+                    help="skip the judge of the top as printed and finished")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=JSON",
                     help="override a DesignParams field, e.g. --set dark_weight=3")
     ap.add_argument("--work", default=str(ROOT / "benchmarks" / "out" / "matrix"))
@@ -102,13 +121,17 @@ def main(argv: list[str] | None = None) -> int:
         for n, path in pics.items():
             row = run_cell(s, n, path, a)
             rows.append(row)
+            fin = row["printed"].get("finished", {})
             print(f"{s:18s} {n:10s} SSIM {row['ssim']:.3f}  corr {row['correlation']:.3f}  "
-                  f"wall {row['wall_s']:.1f} s", flush=True)
+                  f"printed+finished SSIM {fin.get('ssim', float('nan')):.3f}  corr "
+                  f"{fin.get('correlation', float('nan')):.3f}  wall {row['wall_s']:.1f} s",
+                  flush=True)
     md = table(rows, shapes, list(pics))
     print(md)
     (Path(a.work) / "matrix.md").write_text(
         f"preset {a.preset}; judge: Mitsuba render of jelly.stl, {a.verify_rays} rays/px, "
-        "blurred 1 px\n\n" + md + "\n")
+        "blurred 1 px, and the same of its top measured on a 0.1 mm grid, laid in the "
+        "printer profile's layers and levelled by its finish\n\n" + md + "\n")
     (Path(a.work) / "matrix.json").write_text(json.dumps(rows, indent=2))
     return 0
 

@@ -193,7 +193,8 @@ def test_design_reports_its_print_block_and_printed_pictures(tmp_path) -> None:
     t = res["tolerance"]
     assert len(t["cases"]) == 5 and t["summary"]
     assert all(-1 <= c["correlation"] <= 1 for c in t["cases"])
-    assert res["optimizer_vs_mesh"]["optimizer_sees"] == "printed and finished"
+    assert res["optimizer_vs_mesh"]["optimizer_sees"] == \
+        "printed and finished, and as exported, in turn"
 
 
 def test_the_finish_blurs_the_design_relief_as_the_grid_model_does() -> None:
@@ -250,3 +251,33 @@ def test_finish_kernel_levels_each_grid_frequency_as_the_finish_does(s):
         g /= g.sum()
         sampled = (g * np.cos(np.pi * n)).sum()
         assert sampled - response[-1] > 0.14
+
+
+@pytest.mark.parametrize("printer", ["fdm-0.1", "resin-0.025", "ideal"])
+def test_last_level_renders_the_finished_print_and_the_exported_top_in_turn(printer) -> None:
+    """The finish is done by hand, so the last level is made for both ends of it: its
+    renders alternate between the top as printed and finished and the top as exported (one
+    view for ``ideal``, where the two are the same)."""
+    from worker.engine.backend import init_mitsuba
+    from worker.engine.design import _final_renderer, plan
+    from worker.engine.params import DesignParams
+
+    mi = init_mitsuba()
+    target = np.zeros((32, 32))
+    target[8:24, 8:24] = 1.0
+    p = plan(target, DesignParams.from_preset("draft", shape="cube", printer=printer))
+    r = _final_renderer(p)
+    views = getattr(r, "renderers", [r])
+    assert [v.print_block is not None for v in views] == (
+        [True] if printer == "ideal" else [True, False])
+    if printer == "ideal":
+        return
+    rng = np.random.default_rng(1)
+    h = mi.TensorXf(rng.normal(0.0, 0.05, (24, 24)).astype(np.float32))
+    a, b, c = (np.asarray(r.render(h).numpy(), np.float64) for _ in range(3))
+    finished = np.asarray(views[0].render(h, sample_set=0).numpy(), np.float64)
+    exported = np.asarray(views[1].render(h, sample_set=1).numpy(), np.float64)
+    # the printed-and-finished view levels the fine relief: its picture differs from the
+    # exported top's, and the calls take the two views in turn
+    assert np.corrcoef(finished.ravel(), exported.ravel())[0, 1] < 0.999
+    assert np.corrcoef(a.ravel(), c.ravel())[0, 1] > np.corrcoef(a.ravel(), b.ravel())[0, 1]

@@ -128,6 +128,44 @@ def _level_views(p: Plan, final: Any, levels: list[tuple[int, int]]) -> Any:
     return view
 
 
+class _InTurn:
+    """Renders with each of its renderers in turn (``renderers[0]`` is the primary view)."""
+
+    def __init__(self, *renderers: Any):
+        self.renderers = renderers
+        self._k = 0
+
+    def render(self, h: Any) -> Any:
+        r = self.renderers[self._k % len(self.renderers)]
+        self._k += 1
+        return r.render(h)
+
+    def incident_flux(self) -> float:
+        return self.renderers[0].incident_flux()
+
+
+def _prints_differ(p: Plan) -> bool:
+    """Whether the plan's printer changes the top at all (not ``ideal``)."""
+    return p.print_block["layer_mm"] > 0 or p.print_block["finish"]["sigma_mm"] > 0
+
+
+def _final_renderer(p: Plan) -> Any:
+    """The last level's renderer. Print-aware (fast renderer, a printer that changes the
+    top), it renders in turn the top as printed and finished and the top as exported: the
+    finish is done by hand and levels more or less than the profile says, so the design is
+    made for both ends of it, no finish and the profile's. (Standard, against rendering only
+    the finished top: the exported mesh's picture of a photograph on the prism r 0.90 ->
+    0.95, on the half-cylinder 0.90 -> 0.97, of text on the cube SSIM 0.65 -> 0.62 and r
+    0.91 -> 0.96; the printed and finished star on the cube r 0.956 -> 0.932, text on the
+    cube 0.959 -> 0.938, the ring on the hemisphere 0.939 -> 0.934.)"""
+    prm = p.params
+    final = make_renderer(p, facets=prm.mesh_aware and not _finish_smooths_facets(p),
+                          printed=prm.print_aware)
+    if prm.print_aware and prm.renderer == "fast" and _prints_differ(p):
+        return _InTurn(final, make_renderer(p, facets=prm.mesh_aware, seed_offset=7))
+    return final
+
+
 def _save_checkpoint(out: Path, fingerprint: str, st: State) -> None:
     buf = io.BytesIO()
     np.savez(buf, heightmap=st.heightmap, iteration=st.iteration,
@@ -231,8 +269,7 @@ def design(
     seconds["init"] = time.perf_counter() - t
 
     # --- optimise ----------------------------------------------------------------------
-    renderer = make_renderer(p, facets=prm.mesh_aware and not _finish_smooths_facets(p),
-                             printed=prm.print_aware)
+    renderer = _final_renderer(p)
     t_opt = time.perf_counter()
     preview_path = out / FILES["preview"]
 
@@ -258,7 +295,8 @@ def design(
     heightmap = state.heightmap
 
     # --- the optimiser's own view of the final heightmap --------------------------------
-    internal = renderer.render(mi.TensorXf(heightmap.astype(np.float32))).numpy()
+    primary = renderer.renderers[0] if isinstance(renderer, _InTurn) else renderer
+    internal = primary.render(mi.TensorXf(heightmap.astype(np.float32))).numpy()
     internal = np.asarray(internal, np.float64)
 
     # --- export the jelly and read it back: what is printed is what we verify -------------
@@ -384,8 +422,8 @@ def design(
             "correlation": round(pearson(internal, caustic), 4),
             "vs_printed_finished": round(pearson(internal, as_printed.finished), 4)
             if as_printed is not None else None,
-            "optimizer_sees": "printed and finished" if prm.print_aware and prm.renderer == "fast"
-            else "as designed",
+            "optimizer_sees": "printed and finished, and as exported, in turn"
+            if isinstance(renderer, _InTurn) else "as designed",
             "optimizer_fidelity": {k: round(v, 4) for k, v in fidelity(internal, p.target).items()},
         },
         "heightmap_range_mm": [lo, hi],
