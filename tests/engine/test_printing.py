@@ -89,8 +89,11 @@ def test_print_blocks_follow_the_contract() -> None:
             if name == "ideal":
                 assert b["layer_mm"] == 0
             json.dumps(b)
-    assert get_printer("fdm-0.1").print_block(Shape.make("hemisphere"))["layer_axis"] == "z"
+    hemi = get_printer("fdm-0.1").print_block(Shape.make("hemisphere"))
+    assert (hemi["layer_axis"], hemi["layer_origin_mm"]) == ("x", 0.0), "split at x = 0"
     assert get_printer("fdm-0.1").print_block(Shape.make("cube"))["layer_axis"] == "x"
+    assert get_printer("fdm-0.1").print_block(Shape.make("cube"))["layer_origin_mm"] == -33.5
+    assert get_printer("resin-0.05").print_block(Shape.make("hemisphere"))["layer_axis"] == "z"
     with pytest.raises(ValueError, match="unknown printer"):
         get_printer("laser-cutter")
 

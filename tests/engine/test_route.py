@@ -84,6 +84,9 @@ def test_master_is_the_jelly_turned_onto_its_build_axis(kind: str, printer: str)
     shape, jelly = jelly_of(kind)
     prof = get_printer(printer)
     master, info = master_mesh(jelly, shape, prof)
+    if "parts" in info:  # the standing hemisphere: see the split test
+        assert kind == "hemisphere" and prof.standing
+        return
     rot = np.asarray(info["rotation"])
     t = np.asarray(info["translation_mm"])
     assert np.allclose(rot @ rot.T, np.eye(3)) and np.linalg.det(rot) == pytest.approx(1.0), \
@@ -104,6 +107,39 @@ def test_master_is_the_jelly_turned_onto_its_build_axis(kind: str, printer: str)
         assert master.bounds[1, 2] / L == pytest.approx(info["layers"], abs=1e-6)
     else:
         assert info["layers"] == layer_count(master.bounds[1, 2], L)
+
+
+@pytest.mark.parametrize("printer", ["fdm-0.1", "fdm-0.2"])
+def test_standing_hemisphere_master_is_two_halves_lying_on_their_cut(printer: str) -> None:
+    """The hemisphere has no flat face to stand on but its base, so a standing profile prints
+    it in two halves cut at x = 0, each on its cut face: together they are the jelly, each
+    rotated (never mirrored) so that jelly +-x is print z, and the layers run from the cut,
+    where the print block puts their boundaries (x = k L)."""
+    shape, jelly = jelly_of("hemisphere")
+    prof = get_printer(printer)
+    assert prof.layer_axis(shape) == "x" and prof.layer_origin_mm(shape) == 0.0
+    master, info = master_mesh(jelly, shape, prof)
+    assert master.is_watertight and master.is_volume
+    assert master.volume == pytest.approx(jelly.volume, rel=1e-6)
+    assert master.bounds[0, 2] == 0.0
+    bodies = master.split(only_watertight=True)
+    assert len(bodies) == 2 and len(info["parts"]) == 2
+    for part in info["parts"]:
+        rot, t = np.asarray(part["rotation"]), np.asarray(part["translation_mm"])
+        assert np.allclose(rot @ rot.T, np.eye(3)) and np.linalg.det(rot) == pytest.approx(1.0)
+        sign = 1.0 if part["side"] == "x >= 0" else -1.0
+        assert np.allclose(rot[2], [sign, 0.0, 0.0]), "print z is jelly +-x: layers x = k L"
+        # the body that rotates back into this half of the jelly
+        backs = [(np.asarray(b.vertices) - t) @ rot for b in bodies]
+        back = [b for b in backs if np.all(sign * b[:, 0] >= -1e-4) and b[:, 2].min() > -1e-4]
+        assert len(back) == 1, "one body is this half of the jelly"
+        back = back[0]
+        assert np.abs(back[:, 0]).min() < 1e-4, "its cut face is the plane x = 0"
+        assert back[:, 2].min() == pytest.approx(0.0, abs=1e-4), "the jelly's base"
+        assert np.abs(back[:, 0]).max() == pytest.approx(shape.width_mm / 2, abs=0.2)
+    assert sum(p["volume_ml"] for p in info["parts"]) == pytest.approx(jelly.volume / 1000.0,
+                                                                        rel=1e-6)
+    assert info["layers"] == layer_count(shape.width_mm / 2, prof.layer_mm)
 
 
 def test_master_pads_its_end_to_whole_layers_and_keeps_the_origin() -> None:
@@ -213,6 +249,23 @@ def test_print_files_slice_in_prusaslicer(tmp_path: Path) -> None:
         if name == res["files"]["master"]:
             assert len(z) == res["master"]["layers"] == 300, "a 30 mm master: 300 layers"
     assert res["master"]["build_axis"] == "x" and res["silicone"]["mix_g"] > 0
+
+
+def test_split_hemisphere_master_slices_in_prusaslicer(tmp_path: Path) -> None:
+    """fdm-0.1 on the hemisphere: the master's two halves, each lying on its cut face, slice
+    as one plate, every layer 0.1 mm from the cut (the print block's planes x = k * 0.1)."""
+    shape, jelly = jelly_of("hemisphere", (30.0,))
+    res = write_print_files(jelly, shape, get_printer("fdm-0.1"), tmp_path)
+    stl = tmp_path / res["files"]["master"]
+    mesh = trimesh.load(stl, force="mesh")
+    assert mesh.is_watertight and mesh.is_volume and mesh.body_count == 2
+    assert mesh.bounds[0, 2] == 0.0 and mesh.bounds[1, 2] == pytest.approx(15.0, abs=0.05)
+    assert any("Glue the master's two halves" in step for step in res["steps"])
+    gcode = tmp_path / "master.gcode"
+    slice_with(tmp_path / res["files"]["printer_config"], stl, gcode)
+    z = [float(line[3:]) for line in gcode.read_text().splitlines() if line.startswith(";Z:")]
+    assert z[0] == pytest.approx(0.1) and np.allclose(np.diff(z), 0.1, atol=1e-6)
+    assert len(z) == res["master"]["layers"] == 150
 
 
 def test_resin_files_slice_in_prusaslicer(tmp_path: Path) -> None:

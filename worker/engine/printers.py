@@ -46,6 +46,11 @@ class Finish(BaseModel):
     how: str = Field(description="What to do, in one sentence.")
 
 
+def split_master(shape: Shape, profile: PrinterProfile) -> bool:
+    """Whether the master prints in two halves cut at x = 0 (the standing hemisphere)."""
+    return bool(profile.standing) and shape.kind == "hemisphere"
+
+
 class PrinterProfile(BaseModel):
     """One printer and process. Lengths in mm."""
 
@@ -58,22 +63,24 @@ class PrinterProfile(BaseModel):
     material: str
     finish: Finish
     standing: bool = Field(
-        description="Box shapes and the half-cylinder print standing on an end face (build "
-        "axis x), so their optical top is made of layer walls; the hemisphere, which has no "
-        "flat face to stand on but its base, prints upright (build axis z).")
+        description="The master prints standing (build axis x), so its optical top is made "
+        "of layer walls: box shapes and the half-cylinder on their x = -w/2 end face; the "
+        "hemisphere, which has no flat face but its base, in two halves cut at x = 0, each "
+        "lying on its cut face, glued after printing. Otherwise upright (build axis z).")
     summary: str
 
     def layer_axis(self, shape: Shape) -> Axis:
         """The jelly axis that is the print's build axis for this shape."""
-        if self.standing and shape.kind != "hemisphere":
-            return "x"
-        return "z"
+        return "x" if self.standing else "z"
 
     def layer_origin_mm(self, shape: Shape) -> float:
         """Where the first layer starts, in jelly coordinates along ``layer_axis``: the face
         the master stands on (its flat base for upright prints, the x = -w/2 end face for
-        standing ones)."""
-        return -shape.width_mm / 2.0 if self.layer_axis(shape) == "x" else 0.0
+        standing ones, the cut x = 0 for the standing hemisphere's two halves, whose layers
+        run from it both ways)."""
+        if self.layer_axis(shape) == "z":
+            return 0.0
+        return 0.0 if split_master(shape, self) else -shape.width_mm / 2.0
 
     def print_block(self, shape: Shape) -> dict:
         """The ``print`` block of result.json."""

@@ -51,7 +51,7 @@ import trimesh
 from .files import FILES, atomic_write
 from .mesh import closed_oriented, signed_volume_mm3, write_stl
 from .mold import BED_MM, check_fits_bed
-from .printers import DEFAULT_PRINTER, PRINTERS, PrinterProfile
+from .printers import DEFAULT_PRINTER, PRINTERS, PrinterProfile, split_master
 from .shapes import Shape
 
 SILICONE_CLEARANCE_MM = 10.0  # silicone on every side of and above the master
@@ -121,6 +121,8 @@ def master_mesh(jelly: trimesh.Trimesh, shape: Shape, profile: PrinterProfile
     L = float(profile.layer_mm)
     if L <= 0:
         raise ValueError(f"printer {profile.name!r} has no layers to print; choose a real one")
+    if split_master(shape, profile):
+        return _split_master_mesh(jelly, shape, profile)
     v = np.asarray(jelly.vertices, dtype=float)
     f = np.asarray(jelly.faces, dtype=np.int64)
     axis = profile.layer_axis(shape)
@@ -163,6 +165,74 @@ def master_mesh(jelly: trimesh.Trimesh, shape: Shape, profile: PrinterProfile
         "height_mm": float(mhi[2]),
         "bbox_mm": [[float(a) for a in mlo], [float(b) for b in mhi]],
         "volume_ml": signed_volume_mm3(verts, f) / 1000.0,
+    }
+    return master, info
+
+
+# The two halves of a split master lie this far apart on the bed.
+SPLIT_GAP_MM = 10.0
+# print = R @ jelly + t per half: the half x >= 0 with jelly x up (print z = x), the half
+# x <= 0 with jelly -x up; both rotations, never mirrors.
+_HALF_ROTATIONS = {"x >= 0": np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]),
+                   "x <= 0": np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])}
+
+
+def _split_master_mesh(jelly: trimesh.Trimesh, shape: Shape, profile: PrinterProfile
+                       ) -> tuple[trimesh.Trimesh, dict]:
+    """The standing hemisphere's master: the jelly cut at x = 0 (manifold3d's exact plane
+    split, which closes both halves) and each half laid on its cut face, side by side. The
+    layers run from the cut both ways, so their boundaries are the planes x = k L of the
+    print block (origin 0). One STL of two solids; ``info["parts"]`` says how each lies."""
+    L = float(profile.layer_mm)
+    v = np.asarray(jelly.vertices, dtype=np.float64)
+    f = np.asarray(jelly.faces, dtype=np.int64)
+    solid = manifold3d.Manifold(manifold3d.Mesh(
+        vert_properties=np.ascontiguousarray(v, np.float32),
+        tri_verts=np.ascontiguousarray(f, np.uint32)))
+    if solid.status() != manifold3d.Error.NoError:
+        raise ValueError(f"the jelly is not a closed solid ({solid.status()}); cannot cut it")
+    halves = dict(zip(("x >= 0", "x <= 0"), solid.split_by_plane((1.0, 0.0, 0.0), 0.0)))
+    verts, faces, parts, offset, x_at = [], [], [], 0, 0.0
+    for side, half in halves.items():
+        m = half.to_mesh()
+        hv = np.asarray(m.vert_properties, np.float64)[:, :3]
+        hf = np.asarray(m.tri_verts, np.int64)
+        rot = _HALF_ROTATIONS[side]
+        p = hv @ rot.T
+        lo, hi = p.min(axis=0), p.max(axis=0)
+        t = np.array([x_at - lo[0], -0.5 * (lo[1] + hi[1]), -lo[2]])
+        p = p + t
+        p[np.abs(p[:, 2]) < 1e-9, 2] = 0.0  # the cut face on the bed
+        x_at = float(p[:, 0].max()) + SPLIT_GAP_MM
+        verts.append(p)
+        faces.append(hf + offset)
+        offset += len(p)
+        parts.append({"side": side, "rotation": rot.tolist(), "translation_mm": t.tolist(),
+                      "layers": layer_count(float(p[:, 2].max()), L),
+                      "volume_ml": signed_volume_mm3(p, hf) / 1000.0})
+    verts_all = np.concatenate(verts)
+    # centre the pair on the bed
+    c = 0.5 * (verts_all.min(axis=0) + verts_all.max(axis=0))
+    shift = np.array([-c[0], -c[1], 0.0])
+    verts_all = verts_all + shift
+    for part in parts:
+        part["translation_mm"] = (np.asarray(part["translation_mm"]) + shift).tolist()
+    f_all = np.concatenate(faces)
+    master = trimesh.Trimesh(verts_all, f_all, process=False, validate=False)
+    mlo, mhi = verts_all.min(axis=0), verts_all.max(axis=0)
+    info = {
+        "build_axis": "x",
+        "layer_origin_mm": 0.0,
+        "stands_on": "two halves cut at x = 0, each lying on its cut face; glue them at the "
+                     "cut before the finish",
+        "parts": parts,
+        "layer_mm": L,
+        "layers": max(p["layers"] for p in parts),
+        "whole_layers": False,
+        "end_pad_mm": 0.0,
+        "height_mm": float(mhi[2]),
+        "bbox_mm": [[float(a) for a in mlo], [float(b) for b in mhi]],
+        "volume_ml": signed_volume_mm3(verts_all, f_all) / 1000.0,
     }
     return master, info
 
@@ -363,6 +433,9 @@ def write_print_files(jelly: trimesh.Trimesh, shape: Shape, profile: PrinterProf
                    "how": used.finish.how},
         "steps": [
             "Print master.stl and pour_box.stl with prusaslicer.ini.",
+            *(["Glue the master's two halves at their cut faces with a thin film of "
+               "cyanoacrylate, pressed flush so that no step is left at the seam."]
+              if "parts" in m_info else []),
             used.finish.how,
             "Glue the master base-down on the box floor between the four marks.",
             f"Mix and pour the silicone to the fill line ({b_info['fill_line_mm']:.0f} mm).",
