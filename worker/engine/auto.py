@@ -22,7 +22,13 @@ import math
 
 import numpy as np
 
-PHOTO_SMOOTHING = 1.0e7
+# With fresh samples every render (fastrender) a photograph no longer needs lambda 1e7 to
+# keep the optimiser from fitting sample noise: standard, unseen photographs, the exported
+# mesh blurred 1 px, correlation at 1e7 / 3e6: astronaut on the hemisphere 0.861 / 0.913
+# (printed and finished 0.838 / 0.872), camera 0.823 / 0.901 (0.796 / 0.861), astronaut on
+# the cube 0.921 / 0.912, the prism 0.953 / 0.953, the half-cylinder 0.969 / 0.968. At 1e6
+# the hemisphere's SSIM falls (printed 0.43 -> 0.35) for little correlation.
+PHOTO_SMOOTHING = 3.0e6
 LINE_ART_SMOOTHING = 3.0e7
 LINE_ART_DARK_WEIGHT = 3.0  # text: cube SSIM 0.64 -> 0.66, prism 0.53 -> 0.55 against 1.0
 
