@@ -174,3 +174,15 @@ def test_height_bounds_keep_curved_tops_inside_their_rim():
         q = shape.displaced_top(x, y, lo)
         centre = inside & (shape.boundary_distance(x, y) > shape.fade_margin_mm)
         assert (q[..., 2][centre] >= 3.0 - 1e-6).all()
+
+
+def test_last_level_learning_rate_settles_along_a_half_cosine():
+    from worker.engine.optimize import final_lr_factor
+
+    f = [final_lr_factor(t, 0.1) for t in np.linspace(0.0, 1.0, 11)]
+    assert f[0] == 1.0 and abs(f[-1] - 0.1) < 1e-12 and abs(f[5] - 0.55) < 1e-12
+    assert all(a > b for a, b in zip(f, f[1:])), "falls all the way"
+    assert final_lr_factor(0.7, 1.0) == 1.0, "1 keeps it constant (the paper preset)"
+    assert DesignParams.from_preset("paper").final_lr_decay == 1.0
+    with pytest.raises(ValueError):
+        DesignParams(final_lr_decay=0.0)

@@ -55,6 +55,10 @@ class DesignParams(BaseModel):
         description="Learning rate factor per finer level (0.5 keeps the slope step constant "
         "as the cells halve; 1.0 keeps the step in mm constant, as the poster).",
     )
+    final_lr_decay: float = Field(
+        0.1, gt=0.0, le=1.0, description="The last level's learning rate falls along a half "
+        "cosine to this fraction of its own by its end (1 keeps it constant, as the poster).",
+    )
     spp: int = Field(16, ge=1, le=4096, description="Rays per caustic pixel per iteration.")
     smoothing: float | None = Field(
         None, ge=0.0, le=1e12, description="Lambda of the Laplacian term; 0 switches it off, "
@@ -173,7 +177,8 @@ PRESETS: dict[str, dict[str, object]] = {
     ),
     "paper": dict(
         renderer="mitsuba", render_res=256, heightmap_res=256, upsampling_steps=3,
-        iterations=1000, learning_rate=0.03, level_lr_scale=1.0, spp=256, smoothing=1.0e7,
+        iterations=1000, learning_rate=0.03, level_lr_scale=1.0, final_lr_decay=1.0, spp=256,
+        smoothing=1.0e7,
         init="flat", mesh_res=256, verify_spp=256, preview_every=10, checkpoint_every=25,
     ),
 }
