@@ -124,7 +124,7 @@ class DesignParams(BaseModel):
 
     # --- compute budget: what a design costs, so a service can admit it or not ---------------
     # Memory per ray and the fixed part fitted to the measured peaks (README "Benchmark"):
-    # fast standard (1.05 M rays an iteration) 1.6 GB, fine (4.2 M) 3.4 GB; Mitsuba paper
+    # fast standard (1.05 M rays an iteration) 1.6 GB, a 512^2 fine (4.2 M) 3.4 GB; Mitsuba paper
     # (16.8 M, rendered in passes) 1.1-1.6 GB. Beyond the hard limits no machine here copes.
     MAX_RAYS: ClassVar[float] = 1e11
     MAX_MEMORY_GB: ClassVar[float] = 64.0
@@ -170,9 +170,13 @@ PRESETS: dict[str, dict[str, object]] = {
         learning_rate=0.05, spp=16, smoothing=None, init="ot", mesh_res=512, verify_spp=64,
         preview_every=10, checkpoint_every=25,
     ),
+    # fine is standard's grid with more, less noisy iterations. At 512^2 (400 iterations,
+    # 16 rays) it was slower (45-63 s) and worse than standard once the coarse levels became
+    # cheap and the samples fresh (heart on the hemisphere, judge SSIM 0.37 against 0.61);
+    # at 1000 iterations of 24 rays it is SSIM 0.75 (photo 0.75, r 0.95) in 32-33 s.
     "fine": dict(
-        renderer="fast", render_res=512, heightmap_res=512, upsampling_steps=4, iterations=400,
-        learning_rate=0.05, spp=16, smoothing=None, init="ot", mesh_res=640, verify_spp=64,
+        renderer="fast", render_res=256, heightmap_res=256, upsampling_steps=3, iterations=1000,
+        learning_rate=0.05, spp=24, smoothing=None, init="ot", mesh_res=512, verify_spp=64,
         preview_every=10, checkpoint_every=25,
     ),
     "paper": dict(
