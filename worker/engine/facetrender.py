@@ -134,16 +134,10 @@ class FacetRenderer(FastRenderer):
     def render(self, h, sample_set: int | None = None):
         """(H, W) flux (W) landing in each extent pixel for heights ``h`` ((ny, nx) mm)."""
         mi, dr = self.mi, self.dr
-        if not isinstance(h, mi.TensorXf):
-            h = mi.TensorXf(np.asarray(h, dtype=np.float32))
-        h = self._finish_blur(h)
-        if sample_set is None:
-            sample_set = self._calls
-            self._calls += 1
+        h, k = self._inputs(h, sample_set)
         _, _, _, (corners, j, kk, tri) = self._strata()
         if self._jitter:
-            key = dr.opaque(mi.UInt32, (self._seed * 1_000_003 + 7919 * int(sample_set)
-                                        + 12345) & 0xFFFFFFFF)
+            key = self._set_key(k)
             r_sample = mi.sample_tea_float32(dr.arange(mi.UInt32, dr.width(j)), key, 4)
             r_tri = mi.sample_tea_float32(tri, key + 1, 4)
         else:

@@ -227,9 +227,7 @@ class FastRenderer:
         hx, hy = self.shape.half_extents
         if self._jitter:
             idx = dr.arange(mi.UInt32, n)
-            # opaque: a literal key would make every call a new kernel to compile
-            key = dr.opaque(mi.UInt32, (self._seed * 1_000_003 + 7919 * int(k) + 12345)
-                            & 0xFFFFFFFF)
+            key = self._set_key(k)
             u = mi.sample_tea_float32(idx, key, 4)
             v = mi.sample_tea_float32(idx, key + 1, 4)
         else:
@@ -243,6 +241,22 @@ class FastRenderer:
         z0, zx, zy, fade, fade_x, fade_y = _top_terms(self.shape, x, y, _dr_ops(dr))
         weight = dr.select(inside, dx * dy, 0.0)
         return x, y, z0, zx, zy, fade, fade_x, fade_y, weight
+
+    def _inputs(self, h, sample_set: int | None) -> tuple:
+        """``h`` as a tensor levelled by the finish, and this call's sample set (the next
+        one, unless ``sample_set`` names it)."""
+        if not isinstance(h, self.mi.TensorXf):
+            h = self.mi.TensorXf(np.asarray(h, dtype=np.float32))
+        if sample_set is None:
+            sample_set = self._calls
+            self._calls += 1
+        return self._finish_blur(h), int(sample_set)
+
+    def _set_key(self, k: int):
+        """The TEA key of sample set ``k``, opaque: a literal would make every call a new
+        kernel to compile."""
+        return self.dr.opaque(self.mi.UInt32,
+                              (self._seed * 1_000_003 + 7919 * int(k) + 12345) & 0xFFFFFFFF)
 
     def _pack(self, ny: int, nx: int):
         """packed[cell, 4a + b] = h[clamp(r0 + a - 1), clamp(c0 + b - 1)] for each grid cell
@@ -304,13 +318,8 @@ class FastRenderer:
         explicitly, for deterministic renders.
         """
         mi, dr = self.mi, self.dr
-        if not isinstance(h, mi.TensorXf):
-            h = mi.TensorXf(np.asarray(h, dtype=np.float32))
-        h = self._finish_blur(h)
-        if sample_set is None:
-            sample_set = self._calls
-            self._calls += 1
-        x, y, z0, zx, zy, fade, fade_x, fade_y, weight = self._device_samples(int(sample_set))
+        h, k = self._inputs(h, sample_set)
+        x, y, z0, zx, zy, fade, fade_x, fade_y, weight = self._device_samples(k)
         ny, nx = h.shape
         hxm, hym = self.shape.half_extents
         # the heightmap's Catmull-Rom cell of each sample and the position in it
