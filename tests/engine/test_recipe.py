@@ -99,3 +99,12 @@ def test_recipe_markdown_follows_the_route() -> None:
                    "level", "brim", "demould", "30 cm", "caustic"):
         assert needle in text, needle
     assert f"{recipe(294.5, ior=1.36)['total_g']:g} g" in text, "the mass to top up to"
+
+
+def test_recipe_glues_a_split_master_before_the_finish() -> None:
+    sil = silicone_amounts(480.0)
+    whole = recipe_markdown(recipe(294.5, ior=1.36), silicone=sil).lower()
+    split = recipe_markdown(recipe(294.5, ior=1.36), silicone=sil, split_master=True).lower()
+    assert "two halves" not in whole and "two halves" in split
+    assert split.index("two halves") < split.index("level the master's top"), \
+        "glued before the coat levels the seam"

@@ -377,7 +377,8 @@ def design(
     jelly_info = mesh_report(printed)  # the files as a slicer reads them
     mold_info = mesh_report(printed_mold)
     rec = recipe(jelly_info["volume_ml"], ior=prm.ior)
-    atomic_write(out / FILES["recipe"], recipe_markdown(rec, silicone=route["silicone"]))
+    atomic_write(out / FILES["recipe"], recipe_markdown(
+        rec, silicone=route["silicone"], split_master="parts" in route["master"]))
 
     fid = fidelity(caustic, p.target)
     fid_blur = fidelity(caustic, p.target, blur_px=1.0)

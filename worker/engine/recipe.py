@@ -176,11 +176,13 @@ def _fmt(x: float) -> str:
     return f"{x:g}"
 
 
-def recipe_markdown(r: dict, silicone: dict | None = None) -> str:
+def recipe_markdown(r: dict, silicone: dict | None = None, split_master: bool = False
+                    ) -> str:
     """Short, clear steps to make the mold and the jelly and see its caustic, as Markdown.
 
     ``r``: :func:`recipe`; ``silicone``: the route's ``silicone`` block
-    (``route.silicone_amounts``), when the print files were written.
+    (``route.silicone_amounts``), when the print files were written; ``split_master``: the
+    master prints in two halves (the route's ``master`` block has ``parts``).
     """
     check = (f"{_fmt(r['brix'])} % Brix" + (f" (refractive index {r['ior']:.4f})"
                                             if "ior" in r else ""))
@@ -200,8 +202,12 @@ def recipe_markdown(r: dict, silicone: dict | None = None) -> str:
         lines += [
             "## The silicone mold (once; it makes many jellies)",
             "",
-            "1. Print master.stl and pour_box.stl with prusaslicer.ini, level the master's top "
-            "with the finish the print files name, and let it cure fully (a day).",
+            "1. Print master.stl and pour_box.stl with prusaslicer.ini, "
+            + ("glue the master's two halves at their cut faces with a thin film of "
+               "cyanoacrylate, pressed flush so that no step is left at the seam, "
+               if split_master else "")
+            + "level the master's top with the finish the print files name, and let it cure "
+            "fully (a day).",
             "2. Glue the master base-down on the box floor between the four marks (a thin "
             "film of hot glue under its middle; seal the edge with a bead so no silicone "
             "runs under it).",
