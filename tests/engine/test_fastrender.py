@@ -165,4 +165,4 @@ def test_every_call_renders_fresh_samples_and_sets_repeat():
     assert np.ptp(sums) < 0.02 * sums.mean()
     a = fr.render(h, sample_set=7).numpy()
     b = fr.render(h, sample_set=7).numpy()
-    assert np.array_equal(a, b)
+    assert np.allclose(a, b, rtol=1e-5, atol=1e-12)  # atomic splats: up to the sums' order

@@ -177,7 +177,9 @@ def test_one_scene_renders_every_lamp_and_ior_as_a_fresh_one():
     fresh = MeshScene(v, f, IOR + 0.1).render(LIGHT, ext, hw, 16, seed=5).image
     assert np.allclose(denser, fresh, rtol=1e-5, atol=1e-12)
     assert not np.allclose(denser, nominal, rtol=1e-3)  # the lens focuses closer
-    assert np.array_equal(scene.render(LIGHT, ext, hw, 16, seed=5, ior=IOR).image, nominal)
+    # (the splats are atomic adds across threads: equal up to the order of the sums)
+    back = scene.render(LIGHT, ext, hw, 16, seed=5, ior=IOR).image
+    assert np.allclose(back, nominal, rtol=1e-5, atol=1e-12)
     # the lamp 5 mm off axis is the jelly 5 mm the other way under a lamp on the axis,
     # with the picture staying under the jelly
     moved = scene.render(LIGHT, ext, hw, 16, seed=5, light_offset_mm=(5.0, 0.0)).image
