@@ -5,7 +5,7 @@ smoothing than a photograph (a smooth top keeps the background's light from scat
 speckle; a photograph's grey levels need the finer relief that less smoothing allows).
 ``line_art_share`` measures how two-tone a picture is and ``smoothing_for`` picks lambda
 between the two values measured best (README, "Presets and units": text 3e7, photograph
-1e7; text on the cube with the margin: SSIM 0.44 at 1e7, 0.50 at 3e7).
+3e6; text on the cube with the margin: SSIM 0.44 at 1e7, 0.50 at 3e7).
 
 Line art also wants its black background black. The unit-mean squared error barely sees a
 dim haze there (a background at 3 % of the strokes costs 0.03 of a loss near 0.3), yet that

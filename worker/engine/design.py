@@ -26,6 +26,7 @@ from .metrics import fidelity, pearson
 from .optimize import Cancelled, State, Step, level_resolutions, optimize
 from .params import DesignParams
 from .plan import PRINTER_BED_MM, Plan, _image_hw, plan
+from .printers import changes_top
 from .shapes import resample_heightmap
 
 __all__ = ["design", "plan", "Plan", "Progress", "Cancelled", "PRINTER_BED_MM"]
@@ -144,11 +145,6 @@ class _InTurn:
         return self.renderers[0].incident_flux()
 
 
-def _prints_differ(p: Plan) -> bool:
-    """Whether the plan's printer changes the top at all (not ``ideal``)."""
-    return p.print_block["layer_mm"] > 0 or p.print_block["finish"]["sigma_mm"] > 0
-
-
 def _final_renderer(p: Plan) -> Any:
     """The last level's renderer. Print-aware (fast renderer, a printer that changes the
     top), it renders in turn the top as printed and finished and the top as exported: the
@@ -161,7 +157,7 @@ def _final_renderer(p: Plan) -> Any:
     prm = p.params
     final = make_renderer(p, facets=prm.mesh_aware and not _finish_smooths_facets(p),
                           printed=prm.print_aware)
-    if prm.print_aware and prm.renderer == "fast" and _prints_differ(p):
+    if prm.print_aware and prm.renderer == "fast" and changes_top(p.print_block):
         return _InTurn(final, make_renderer(p, facets=prm.mesh_aware, seed_offset=7))
     return final
 
@@ -241,6 +237,10 @@ def design(
                  preview: Path | None = None) -> None:
         report(Progress(stage, it, prm.iterations, loss, time.perf_counter() - t0, eta, preview))
 
+    def check_cancel() -> None:  # between the late stages (optimize checks every iteration)
+        if should_cancel is not None and should_cancel():
+            raise Cancelled("the design was cancelled")
+
     progress("start", 0, None, None)
     images.save_gray_png(p.target, out / FILES["target"])
     from .backend import init_mitsuba
@@ -290,8 +290,7 @@ def design(
                      detail=detail, views=_level_views(p, renderer, levels))
     seconds["optimize"] = time.perf_counter() - t_opt
     _save_checkpoint(out, p.fingerprint, state)
-    if should_cancel is not None and should_cancel():
-        raise Cancelled("the design was cancelled")
+    check_cancel()
     heightmap = state.heightmap
 
     # --- the optimiser's own view of the final heightmap --------------------------------
@@ -300,11 +299,6 @@ def design(
     internal = np.asarray(internal, np.float64)
 
     # --- export the jelly and read it back: what is printed is what we verify -------------
-    def check_cancel() -> None:
-        if should_cancel is not None and should_cancel():
-            raise Cancelled("the design was cancelled")
-
-    check_cancel()
     progress("export", prm.iterations, state.losses[-1][1] if state.losses else None, None)
     t = time.perf_counter()
     import trimesh

@@ -17,6 +17,8 @@ The optimiser's last level uses it, so the picture it fits is the printed mesh's
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from .fastrender import INTENSITY_W_PER_SR, FastRenderer, top_geometry
@@ -68,25 +70,24 @@ class FacetRenderer(FastRenderer):
         self._S = V(S[:, 0], S[:, 1], S[:, 2])  # the undisplaced top vertices
         self.dr.eval(self._S)
 
+    @functools.cached_property
     def _strata(self):
         """Per sample (built once): its triangle, its stratum j of the triangle's k samples;
         on the host (numpy) and on the device (corners, j, k, the triangle's index)."""
-        if getattr(self, "_strata_cache", None) is None:
-            mi, dr = self.mi, self.dr
-            H, W = self.image_hw
-            hx, hy = self.shape.half_extents
-            # as many samples per unit of projected area as the smooth renderer's sub-grid
-            density = max(4, self.spp * H * W) / (4.0 * hx * hy)
-            per_tri = np.maximum(1, np.round(self._area_xy * density)).astype(np.int64)
-            tri = np.repeat(np.arange(len(per_tri)), per_tri)
-            j = np.arange(tri.size) - (np.cumsum(per_tri) - per_tri)[tri]
-            kk = per_tri[tri]
-            dev = (tuple(mi.UInt32(self._tris[tri, c]) for c in range(3)),
-                   mi.Float(j.astype(np.float32)), mi.Float(kk.astype(np.float32)),
-                   mi.UInt32(tri.astype(np.uint32)))
-            dr.eval(*dev[0], *dev[1:])
-            self._strata_cache = (tri, j, kk, dev)
-        return self._strata_cache
+        mi, dr = self.mi, self.dr
+        H, W = self.image_hw
+        hx, hy = self.shape.half_extents
+        # as many samples per unit of projected area as the smooth renderer's sub-grid
+        density = max(4, self.spp * H * W) / (4.0 * hx * hy)
+        per_tri = np.maximum(1, np.round(self._area_xy * density)).astype(np.int64)
+        tri = np.repeat(np.arange(len(per_tri)), per_tri)
+        j = np.arange(tri.size) - (np.cumsum(per_tri) - per_tri)[tri]
+        kk = per_tri[tri]
+        dev = (tuple(mi.UInt32(self._tris[tri, c]) for c in range(3)),
+               mi.Float(j.astype(np.float32)), mi.Float(kk.astype(np.float32)),
+               mi.UInt32(tri.astype(np.uint32)))
+        dr.eval(*dev[0], *dev[1:])
+        return tri, j, kk, dev
 
     @staticmethod
     def _barycentric(j, kk, r_sample, r_tri, floor=np.floor):
@@ -102,7 +103,7 @@ class FacetRenderer(FastRenderer):
     def _incident_estimate(self) -> tuple[int, float]:
         """(samples, flux in W) striking the undisplaced facets, from the samples of seed's
         first jitter, in float64 numpy."""
-        tri, j, kk, _ = self._strata()
+        tri, j, kk, _ = self._strata
         rng = np.random.default_rng(self._seed)
         if self._jitter:
             b1, b2 = self._barycentric(j, kk, rng.random(tri.size),
@@ -135,7 +136,7 @@ class FacetRenderer(FastRenderer):
         """(H, W) flux (W) landing in each extent pixel for heights ``h`` ((ny, nx) mm)."""
         mi, dr = self.mi, self.dr
         h, k = self._inputs(h, sample_set)
-        _, _, _, (corners, j, kk, tri) = self._strata()
+        _, _, _, (corners, j, kk, tri) = self._strata
         if self._jitter:
             key = self._set_key(k)
             r_sample = mi.sample_tea_float32(dr.arange(mi.UInt32, dr.width(j)), key, 4)

@@ -20,6 +20,7 @@ precomputed, once per heightmap size.
 
 from __future__ import annotations
 
+import functools
 import math
 import sys
 
@@ -57,8 +58,9 @@ def _dr_ops(dr):
 
 
 def _top_terms(shape: Shape, x, y, ops=_NumpyOps):
-    """z0, its slopes z0_x, z0_y, fade and its derivatives at (x, y): the undisplaced top
-    (``Shape.top``) and its displacement weight (``Shape.fade``), written once for numpy
+    """z0, its slopes z0_x, z0_y, fade, its derivatives and the distance to the footprint's
+    boundary (negative outside) at (x, y): the undisplaced top (``Shape.top``), its
+    displacement weight (``Shape.fade``) and ``Shape.boundary_distance``, written once for numpy
     (``ops`` = _NumpyOps) and for Dr.Jit arrays (``_dr_ops``), so that the renderer can place
     fresh samples on the device every call. The slope of a curved top is clamped near the rim
     (where it is infinite); the light grazes or misses those points, so their flux is zero
@@ -93,7 +95,7 @@ def _top_terms(shape: Shape, x, y, ops=_NumpyOps):
     tc = ops.clip(t, 0.0, 1.0)
     fade = tc * tc * (3.0 - 2.0 * tc)
     dfade = ops.select((t > 0) & (t < 1), 6.0 * t * (1.0 - t) / m, 0.0)
-    return z0, zx, zy, fade, dfade * bdx, dfade * bdy
+    return z0, zx, zy, fade, dfade * bdx, dfade * bdy, bd
 
 
 def top_geometry(shape: Shape, x: np.ndarray, y: np.ndarray) -> dict[str, np.ndarray]:
@@ -105,7 +107,7 @@ def top_geometry(shape: Shape, x: np.ndarray, y: np.ndarray) -> dict[str, np.nda
     See ``_top_terms``.
     """
     x, y = np.asarray(x, float), np.asarray(y, float)
-    z0, zx, zy, fade, fade_x, fade_y = _top_terms(shape, x, y)
+    z0, zx, zy, fade, fade_x, fade_y, _ = _top_terms(shape, x, y)
     zeros = np.zeros_like(x)
     ones = np.ones_like(x)
     S = np.stack([x, y, z0], -1)
@@ -162,7 +164,7 @@ class FastRenderer:
         if not self.ior >= 1.0:
             raise ValueError("ior must be >= 1")
         self.print_block = print_block
-        self._blur_taps: dict = {}
+        self._cache: dict = {}  # per heightmap size: spline neighbours, finish taps
         self._jitter = bool(jitter)
         self.n_sets = max(1, int(n_sets)) if jitter else 1  # sets a held-out loss averages
         self._seed = int(seed)
@@ -172,12 +174,8 @@ class FastRenderer:
     def _incident_estimate(self) -> tuple[int, float]:
         """(samples, flux in W) striking the undisplaced top: the first jittered set of the
         sub-grid (``_cells``), in float64 numpy."""
-        H, W = self.image_hw
         hx, hy = self.shape.half_extents
-        n_total = max(4, self.spp * H * W)
-        nsx = max(2, round(math.sqrt(n_total * hx / hy)))
-        nsy = max(2, round(n_total / nsx))
-        dx, dy = 2 * hx / nsx, 2 * hy / nsy
+        nsx, nsy, dx, dy = self._subgrid()
         jj, ii = np.meshgrid(np.arange(nsx), np.arange(nsy))
         rng = np.random.default_rng(self._seed)
         u, v = (rng.random(jj.shape), rng.random(jj.shape)) if self._jitter else (0.5, 0.5)
@@ -196,34 +194,39 @@ class FastRenderer:
         displacement fades to zero at the rim, so the subtended solid angle is unchanged)."""
         return self._incident
 
+    def _subgrid(self) -> tuple[int, int, float, float]:
+        """(columns, rows, dx, dy) of the sub-grid of about ``spp * H * W`` sample cells over
+        the footprint's bounding box."""
+        H, W = self.image_hw
+        hx, hy = self.shape.half_extents
+        n_total = max(4, self.spp * H * W)
+        nsx = max(2, round(math.sqrt(n_total * hx / hy)))
+        nsy = max(2, round(n_total / nsx))
+        return nsx, nsy, 2 * hx / nsx, 2 * hy / nsy
+
+    @functools.cached_property
     def _cells(self):
-        """The sub-grid of sample cells meeting the footprint (row, column as Float), built
-        once: each call jitters one sample in every cell on the device."""
-        if getattr(self, "_cell_grid", None) is None:
-            mi, dr = self.mi, self.dr
-            H, W = self.image_hw
-            hx, hy = self.shape.half_extents
-            n_total = max(4, self.spp * H * W)
-            nsx = max(2, round(math.sqrt(n_total * hx / hy)))
-            nsy = max(2, round(n_total / nsx))
-            dx, dy = 2 * hx / nsx, 2 * hy / nsy
-            jj, ii = np.meshgrid(np.arange(nsx), np.arange(nsy))
-            xc, yc = -hx + (jj + 0.5) * dx, hy - (ii + 0.5) * dy
-            if self.shape.kind == "hemisphere":  # the cells that the disk reaches
-                keep = np.hypot(xc, yc) <= hx + 0.5 * math.hypot(dx, dy)
-            else:
-                keep = np.ones(xc.shape, bool)
-            cells = (mi.Float(ii[keep].astype(np.float32)), mi.Float(jj[keep].astype(np.float32)))
-            dr.eval(*cells)
-            self._cell_grid = (cells, int(keep.sum()), dx, dy)
-        return self._cell_grid
+        """The sub-grid's cells that meet the footprint (row, column as Float), built once:
+        each call jitters one sample in every cell on the device."""
+        mi, dr = self.mi, self.dr
+        hx, hy = self.shape.half_extents
+        nsx, nsy, dx, dy = self._subgrid()
+        jj, ii = np.meshgrid(np.arange(nsx), np.arange(nsy))
+        xc, yc = -hx + (jj + 0.5) * dx, hy - (ii + 0.5) * dy
+        if self.shape.kind == "hemisphere":  # the cells that the disk reaches
+            keep = np.hypot(xc, yc) <= hx + 0.5 * math.hypot(dx, dy)
+        else:
+            keep = np.ones(xc.shape, bool)
+        cells = (mi.Float(ii[keep].astype(np.float32)), mi.Float(jj[keep].astype(np.float32)))
+        dr.eval(*cells)
+        return cells, int(keep.sum()), dx, dy
 
     def _device_samples(self, k: int):
         """Sample set ``k`` made on the device: one sample jittered in each cell from
         (seed, k) (at the cell's centre without jitter), its undisplaced geometry
         (``_top_terms``) and its weight (the cell's area; 0 outside the footprint)."""
         mi, dr = self.mi, self.dr
-        (ii, jj), n, dx, dy = self._cells()
+        (ii, jj), n, dx, dy = self._cells
         hx, hy = self.shape.half_extents
         if self._jitter:
             idx = dr.arange(mi.UInt32, n)
@@ -234,12 +237,8 @@ class FastRenderer:
             u = v = 0.5
         x = -hx + (jj + u) * dx
         y = hy - (ii + v) * dy
-        if self.shape.kind == "hemisphere":
-            inside = x * x + y * y <= hx * hx
-        else:
-            inside = (dr.abs(x) <= hx) & (dr.abs(y) <= hy)
-        z0, zx, zy, fade, fade_x, fade_y = _top_terms(self.shape, x, y, _dr_ops(dr))
-        weight = dr.select(inside, dx * dy, 0.0)
+        z0, zx, zy, fade, fade_x, fade_y, bd = _top_terms(self.shape, x, y, _dr_ops(dr))
+        weight = dr.select(bd >= 0.0, dx * dy, 0.0)  # inside the footprint
         return x, y, z0, zx, zy, fade, fade_x, fade_y, weight
 
     def _inputs(self, h, sample_set: int | None) -> tuple:
@@ -262,15 +261,15 @@ class FastRenderer:
         """packed[cell, 4a + b] = h[clamp(r0 + a - 1), clamp(c0 + b - 1)] for each grid cell
         (the 16 Catmull-Rom neighbours), once per heightmap size."""
         key = ("pack", ny, nx)
-        if key not in self._blur_taps:
+        if key not in self._cache:
             r0, c0 = np.meshgrid(np.arange(ny - 1), np.arange(nx - 1), indexing="ij")
             a = np.arange(4)
             rr = np.clip(r0[..., None, None] + a[:, None] - 1, 0, ny - 1)
             cc = np.clip(c0[..., None, None] + a[None, :] - 1, 0, nx - 1)
             pack = self.mi.UInt32((rr * nx + cc).astype(np.uint32).ravel())
             self.dr.eval(pack)
-            self._blur_taps[key] = pack
-        return self._blur_taps[key]
+            self._cache[key] = pack
+        return self._cache[key]
 
     def _finish_blur(self, h):
         """The finish levels the design's own relief too: heights blurred by the Gaussian of
@@ -284,7 +283,7 @@ class FastRenderer:
         mi, dr = self.mi, self.dr
         ny, nx = h.shape
         key = ("blur", ny, nx)
-        if key not in self._blur_taps:
+        if key not in self._cache:
             hx, hy = self.shape.half_extents
             taps = []
             for axis, cell in ((1, 2 * hx / (nx - 1)), (0, 2 * hy / (ny - 1))):
@@ -298,9 +297,9 @@ class FastRenderer:
                         idx = np.clip(r + kk, 0, ny - 1) * nx + c
                     axis_taps.append((mi.UInt32(idx.astype(np.uint32).ravel()), float(ww)))
                 taps.append(axis_taps)
-            self._blur_taps[key] = taps
+            self._cache[key] = taps
         arr = h.array
-        for axis_taps in self._blur_taps[key]:
+        for axis_taps in self._cache[key]:
             out = 0.0
             for idx, w in axis_taps:
                 out = out + w * dr.gather(mi.Float, arr, idx)

@@ -73,11 +73,21 @@ def level_resolutions(shape: Shape, params: DesignParams) -> list[tuple[int, int
             for k in range(steps + 1)]
 
 
+def _per_level(params: DesignParams) -> int:
+    return max(1, math.ceil(params.iterations / (params.upsampling_steps + 1)))
+
+
 def level_of(iteration: int, params: DesignParams) -> int:
     """The level (0-based) that iteration ``iteration`` (0-based) belongs to."""
-    levels = params.upsampling_steps + 1
-    per = max(1, math.ceil(params.iterations / levels))
-    return min(levels - 1, iteration // per)
+    return min(params.upsampling_steps, iteration // _per_level(params))
+
+
+def level_iterations(level: int, params: DesignParams) -> range:
+    """The iterations (0-based) of level ``level``, as ``level_of`` assigns them."""
+    per = _per_level(params)
+    last = level == params.upsampling_steps
+    return range(min(level * per, params.iterations),
+                 params.iterations if last else min((level + 1) * per, params.iterations))
 
 
 def height_bounds(shape: Shape, grid_hw: tuple[int, int], max_disp: float,
@@ -159,16 +169,15 @@ def optimize(
             t_unit, npix = unit(level_target)
         else:
             level_renderer = renderer
-        opt = mi.ad.Adam(lr=params.learning_rate * params.level_lr_scale ** level)
-        opt["h"] = mi.TensorXf(h_np.astype(np.float32))
-        # 5-point Laplacian filter in metres (poster's unit), on the grid as it is.
         lr0 = params.learning_rate * params.level_lr_scale ** level
-        first = next(i for i in range(params.iterations) if level_of(i, params) == level)
-        span = sum(1 for i in range(params.iterations) if level_of(i, params) == level)
-        last_level = level == len(levels) - 1
+        opt = mi.ad.Adam(lr=lr0)
+        opt["h"] = mi.TensorXf(h_np.astype(np.float32))
+        span = level_iterations(level, params)
+        decay = level == len(levels) - 1 and params.final_lr_decay < 1.0
+        # 5-point Laplacian filter in metres (poster's unit), on the grid as it is.
         while it < params.iterations and level_of(it, params) == level:
-            if last_level and params.final_lr_decay < 1.0:
-                opt.set_learning_rate(lr0 * final_lr_factor((it - first) / span,
+            if decay:
+                opt.set_learning_rate(lr0 * final_lr_factor((it - span.start) / len(span),
                                                             params.final_lr_decay))
             if should_cancel is not None and should_cancel():
                 state = State(_host(opt["h"]), it, losses, time.perf_counter() - t_start)

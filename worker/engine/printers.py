@@ -46,6 +46,11 @@ class Finish(BaseModel):
     how: str = Field(description="What to do, in one sentence.")
 
 
+def changes_top(print_block: dict) -> bool:
+    """Whether a ``print`` block's layers or finish change the top at all (not ``ideal``)."""
+    return print_block["layer_mm"] > 0 or print_block["finish"]["sigma_mm"] > 0
+
+
 def split_master(shape: Shape, profile: PrinterProfile) -> bool:
     """Whether the master prints in two halves cut at x = 0 (the standing hemisphere)."""
     return bool(profile.standing) and shape.kind == "hemisphere"

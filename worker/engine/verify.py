@@ -44,11 +44,12 @@ def verify_printed(vertices: np.ndarray, faces: np.ndarray, p: Plan, rays_per_pi
 
     from .mitsuba_render import render_mesh_caustic
     from .printed import GRID_MM, printed_top, top_surface
+    from .printers import changes_top
 
     t0 = time.perf_counter()
     prm = p.params
     block = p.print_block
-    if block["layer_mm"] <= 0 and block["finish"]["sigma_mm"] <= 0 and designed is not None:
+    if not changes_top(block) and designed is not None:
         raw = fin = designed
     else:
         top = printed_top(vertices, faces, p.shape, block, GRID_MM)
