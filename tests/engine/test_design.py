@@ -124,11 +124,13 @@ def test_caustic_of_the_exported_mesh_shows_the_target(finished):
 def test_mesh_aware_last_level_fits_the_printed_facets(tmp_path):
     """A coarse mesh (24 vertices across) under a finer heightmap: optimised on the smooth
     surface, the printed facets' picture drifts from the optimiser's; optimised on the facets
-    (the default), the two agree and the printed jelly is closer to the target."""
+    (the default), the two agree and the printed jelly is closer to the target. (On the
+    ideal printer: a real one's last level renders its printed grid, which is made of the
+    mesh's facets either way.)"""
     runs = {}
     for aware in (False, True):
         params = tiny(shape="hemisphere", mesh_res=24, mesh_aware=aware, iterations=40,
-                      spp=8, verify_spp=64)
+                      spp=8, verify_spp=64, printer="ideal")
         runs[aware] = design(ring_target(), params, tmp_path / str(aware))
     smooth, facets = runs[False], runs[True]
     assert facets["optimizer_vs_mesh"]["correlation"] > 0.97, facets["optimizer_vs_mesh"]

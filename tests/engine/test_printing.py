@@ -173,6 +173,98 @@ def test_print_aware_renderer_sees_the_printed_terraces() -> None:
     assert r_aware > r_plain + 0.1, f"aware {r_aware:.3f} vs plain {r_plain:.3f}"
 
 
+def _mesh_vertex_heights(shape: Shape, h: np.ndarray, mesh_res: int) -> np.ndarray:
+    """The exported mesh's top-vertex heights for ``h`` (facetrender.mesh_top's order)."""
+    from worker.engine.facetrender import mesh_top
+    from worker.engine.fastrender import top_geometry
+    from worker.engine.shapes import catmull_rom_stencil
+
+    xy, _ = mesh_top(shape, mesh_res)
+    g = top_geometry(shape, xy[:, 0], xy[:, 1])
+    idx, w = catmull_rom_stencil(shape, h.shape, xy[:, 0], xy[:, 1])
+    return g["S"][:, 2] + g["fade"] * (w * h.ravel()[idx]).sum(0)
+
+
+@pytest.mark.parametrize("kind,size", [("hemisphere", (40.0,)), ("cube", (30.0,)),
+                                       ("half_cylinder", (40.0, 30.0, 15.0))])
+def test_printed_grid_is_the_verification_s_printed_top(kind, size) -> None:
+    """The optimiser's linear model of the printed and finished top (the mesh's facets met at
+    each grid point's layer point, the finish's taps, the rim held) gives the heights that
+    the verification measures on the exported STL by casting rays, to float32 precision;
+    the standing layers do move it off the designed surface."""
+    from worker.engine.mesh import build_jelly_mesh
+    from worker.engine.printed import printed_grid, printed_top
+
+    shape = Shape.make(kind, size)
+    block = get_printer("fdm-0.1").print_block(shape)
+    h = _bumps(shape, amp=1.5)
+    jelly = build_jelly_mesh(shape, h, 128)
+    top = printed_top(np.asarray(jelly.vertices), np.asarray(jelly.faces), shape, block)
+    got = printed_grid(shape, 128, block).heights(_mesh_vertex_heights(shape, h, 128))
+    assert np.abs(got - top.finished).max() < 1e-3
+    assert np.abs(top.finished - top.designed).max() > 0.01
+
+
+def test_printed_grid_renderer_runs_the_model_on_the_device_with_its_gradient() -> None:
+    """On the device the grid's heights are the numpy model's, and the gradient of a sum
+    over them (the rim weighted heavily) is the linear map's own."""
+    from worker.engine.backend import init_mitsuba
+    from worker.engine.facetrender import PrintedGridRenderer
+
+    mi = init_mitsuba()
+    import drjit as dr
+
+    shape = Shape.make("hemisphere", (30.0,))
+    block = get_printer("fdm-0.1").print_block(shape)
+    r = PrintedGridRenderer(shape, 200.0, 1.35, (30.0, 30.0), (16, 16), 1, 64, block)
+    rng = np.random.default_rng(1)
+    h = rng.normal(0.0, 0.5, (16, 16))
+    weight = rng.random(r.grid.x.size)
+    weight[r.grid.rim] *= 1000.0
+
+    def total(hh: np.ndarray) -> float:
+        return float((r.grid.heights(_mesh_vertex_heights(shape, hh, 64)).ravel()
+                      * weight).sum())
+
+    t = mi.TensorXf(h.astype(np.float32))
+    dr.enable_grad(t)
+    z = r._vertices(t).z
+    np.testing.assert_allclose(np.asarray(z), r.grid.heights(
+        _mesh_vertex_heights(shape, h, 64)).ravel(), atol=1e-4)
+    dr.backward(dr.sum(z * mi.Float(weight.astype(np.float32))))
+    grad = np.asarray(dr.grad(t), np.float64)
+    d = rng.normal(0.0, 1.0, h.shape)
+    assert float((grad * d).sum()) == pytest.approx(total(h + d) - total(h), rel=1e-3)
+
+
+def test_printed_grid_renderer_sees_what_the_verification_renders() -> None:
+    """Standing 0.1 mm layers and a 0.1 mm finish on relief at the mesh's facet scale: the
+    optimiser's last-level view of the printed top is Mitsuba's render of the printed and
+    finished STL, far closer than the smooth surface with the finish put on its heights."""
+    from worker.engine.facetrender import PrintedGridRenderer
+    from worker.engine.fastrender import FastRenderer
+    from worker.engine.mesh import build_jelly_mesh
+    from worker.engine.metrics import pearson
+    from worker.engine.mitsuba_render import render_mesh_caustic
+    from worker.engine.printed import printed_top, top_surface
+
+    shape = Shape.make("hemisphere", (40.0,))
+    block = get_printer("fdm-0.1").print_block(shape)
+    ny, nx = shape.grid_shape(96)
+    h = np.random.default_rng(5).normal(0.0, 0.15, (ny, nx))
+    extent, hw = (26.0, 26.0), (48, 48)
+    jelly = build_jelly_mesh(shape, h, 192)
+    top = printed_top(np.asarray(jelly.vertices), np.asarray(jelly.faces), shape, block)
+    truth = render_mesh_caustic(*top_surface(top, top.finished), 200.0, 1.35, extent, hw,
+                                1024, seed=3).image  # two such renders correlate 0.99
+    grid = PrintedGridRenderer(shape, 200.0, 1.35, extent, hw, 256, 192, block, seed=1)
+    smooth = FastRenderer(shape, 200.0, 1.35, extent, hw, 256, seed=1, print_block=block)
+    r_grid = pearson(grid.render(h).numpy(), truth)
+    r_smooth = pearson(smooth.render(h).numpy(), truth)
+    assert r_grid > 0.96, f"the grid model renders the printed top (r {r_grid:.3f})"
+    assert r_grid > r_smooth + 0.05, f"grid {r_grid:.3f} vs smooth {r_smooth:.3f}"
+
+
 @pytest.mark.slow
 def test_design_reports_its_print_block_and_printed_pictures(tmp_path) -> None:
     from worker.engine.design import design

@@ -66,12 +66,19 @@ def make_renderer(p: Plan, image_hw: tuple[int, int] | None = None, spp: int | N
                   seed_offset: int = 0, facets: bool = False, printed: bool = False) -> Any:
     """The differentiable renderer the preset asks for (by default at the plan's image size
     and the preset's rays per pixel); ``facets`` renders the exported mesh's flat facets,
-    ``printed`` the top as the plan's printer lays and finishes it (fast renderer only)."""
+    ``printed`` the top as the plan's printer lays and finishes it (fast renderer only):
+    for standing layers exactly as the verification measures it (``PrintedGridRenderer``),
+    for upright ones by the smooth surface's staircase model (``FastRenderer._printed``)."""
     prm = p.params
     hw = image_hw or p.image_hw
     spp = spp or prm.spp
     if prm.renderer == "fast":
         block = p.print_block if printed else None
+        if block is not None and block["layer_axis"] != "z" and changes_top(block):
+            from .facetrender import PrintedGridRenderer
+
+            return PrintedGridRenderer(p.shape, prm.light_height_mm, prm.ior, p.extent_mm, hw,
+                                       spp, prm.mesh_res, block, seed=prm.seed + seed_offset)
         if facets:
             from .facetrender import FacetRenderer
 

@@ -54,10 +54,13 @@ class FacetRenderer(FastRenderer):
                  extent_mm: tuple[float, float], image_hw: tuple[int, int], spp: int,
                  mesh_res: int, seed: int = 0, jitter: bool = True, n_sets: int = 4,
                  print_block: dict | None = None):
-        xy, tris = mesh_top(shape, mesh_res)
+        mesh_xy, mesh_tris = mesh_top(shape, mesh_res)
+        gm = top_geometry(shape, mesh_xy[:, 0], mesh_xy[:, 1])
+        self._mesh_xy, self._mesh_S0, self._mesh_fade = mesh_xy, gm["S"], gm["fade"]
+        xy, tris = self._facets(mesh_xy, mesh_tris)
         self._xy, self._tris = xy, tris
         g = top_geometry(shape, xy[:, 0], xy[:, 1])
-        self._S0, self._fade0 = g["S"], g["fade"]
+        self._S0 = g["S"]
         a, b, c = (xy[tris[:, k]] for k in range(3))
         area = 0.5 * np.abs((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1])
                             - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
@@ -66,9 +69,14 @@ class FacetRenderer(FastRenderer):
         super().__init__(shape, light_height_mm, ior, extent_mm, image_hw, spp,
                          seed=seed, jitter=jitter, n_sets=n_sets, print_block=print_block)
         V = self.mi.Vector3f
-        S = self._S0
-        self._S = V(S[:, 0], S[:, 1], S[:, 2])  # the undisplaced top vertices
+        S = self._mesh_S0
+        self._S = V(S[:, 0], S[:, 1], S[:, 2])  # the mesh's undisplaced top vertices
         self.dr.eval(self._S)
+
+    def _facets(self, mesh_xy: np.ndarray, mesh_tris: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """(xy, triangles) of the flat facets that are lit: the mesh's own top."""
+        return mesh_xy, mesh_tris
 
     @functools.cached_property
     def _strata(self):
@@ -120,17 +128,33 @@ class FacetRenderer(FastRenderer):
                                            / np.linalg.norm(D, axis=1) ** 3))
 
     def _stencil(self, ny: int, nx: int):
-        """Per top vertex: the 16 heightmap indices and Catmull-Rom weights (times fade)."""
+        """Per mesh top vertex: the 16 heightmap indices and Catmull-Rom weights (times
+        fade)."""
         key = (ny, nx)
         if key not in self._stencils:
             mi, dr = self.mi, self.dr
-            index, weight = catmull_rom_stencil(self.shape, (ny, nx), self._xy[:, 0],
-                                                self._xy[:, 1])
+            index, weight = catmull_rom_stencil(self.shape, (ny, nx), self._mesh_xy[:, 0],
+                                                self._mesh_xy[:, 1])
             idx = [mi.UInt32(i.astype(np.uint32)) for i in index]
-            wgt = [mi.Float(w * self._fade0) for w in weight]
+            wgt = [mi.Float(w * self._mesh_fade) for w in weight]
             dr.eval(*idx, *wgt)
             self._stencils[key] = (idx, wgt)
         return self._stencils[key]
+
+    def _mesh_vertices(self, h):
+        """The exported mesh's top vertices for heights ``h`` (a tensor): its undisplaced
+        vertices raised by fade times the Catmull-Rom surface (differentiable)."""
+        mi, dr = self.mi, self.dr
+        ny, nx = h.shape
+        idx, wgt = self._stencil(ny, nx)
+        disp = 0.0
+        for i, w in zip(idx, wgt):
+            disp = disp + w * dr.gather(mi.Float, h.array, i)
+        return mi.Vector3f(self._S.x, self._S.y, self._S.z + disp)  # displaced vertically
+
+    def _vertices(self, h):
+        """The lit facets' vertices for heights ``h``: the mesh's own."""
+        return self._mesh_vertices(h)
 
     def render(self, h, sample_set: int | None = None):
         """(H, W) flux (W) landing in each extent pixel for heights ``h`` ((ny, nx) mm)."""
@@ -144,15 +168,92 @@ class FacetRenderer(FastRenderer):
         else:
             r_sample = r_tri = mi.Float(0.5)
         b1, b2 = self._barycentric(j, kk, r_sample, r_tri, floor=dr.floor)
-        ny, nx = h.shape
-        idx, wgt = self._stencil(ny, nx)
-        disp = 0.0
-        for i, w in zip(idx, wgt):
-            disp = disp + w * dr.gather(mi.Float, h.array, i)
-        V = self.mi.Vector3f(self._S.x, self._S.y, self._S.z + disp)  # displaced vertically
+        V = self._vertices(h)
         t0, t1, t2 = corners
         p0 = dr.gather(mi.Vector3f, V, t0)
         e1 = dr.gather(mi.Vector3f, V, t1) - p0
         e2 = dr.gather(mi.Vector3f, V, t2) - p0
         P = p0 + b1 * e1 + b2 * e2
         return self._transport(P, 0.5 * dr.cross(e1, e2), 1.0 / kk)
+
+
+class PrintedGridRenderer(FacetRenderer):
+    """Differentiable caustic of the exported mesh's top as printed in standing layers and
+    levelled by the finish, exactly as the verification measures it (``printed.printed_top``):
+    the mesh's facets met on the fixed 0.1 mm grid at each point's layer mid-plane, the
+    finish's Gaussian over the grid, the rim held, and that grid's own flat facets lit.
+
+    The whole chain is linear in the heights (``printed.PrintedGrid``), so it runs on the
+    device as gathers. The smooth surface with the finish put on the heightmap (or the
+    mesh's facets with their creases sharp) is not what the verification sees: on a
+    photograph on the hemisphere the optimiser's own picture correlated 0.88 with the
+    printed and finished render of its design (this renderer: see the commit).
+    """
+
+    def __init__(self, shape: Shape, light_height_mm: float, ior: float,
+                 extent_mm: tuple[float, float], image_hw: tuple[int, int], spp: int,
+                 mesh_res: int, print_block: dict, seed: int = 0, jitter: bool = True,
+                 n_sets: int = 4):
+        from .printed import printed_grid
+
+        self.grid = printed_grid(shape, mesh_res, print_block)
+        super().__init__(shape, light_height_mm, ior, extent_mm, image_hw, spp, mesh_res,
+                         seed=seed, jitter=jitter, n_sets=n_sets, print_block=print_block)
+        mi, dr = self.mi, self.dr
+        g = self.grid
+        ny, nx = g.x.shape
+
+        def dev(c: np.ndarray, w: np.ndarray):
+            return ([mi.UInt32(c[:, k].astype(np.uint32)) for k in range(3)],
+                    [mi.Float(w[:, k].astype(np.float32)) for k in range(3)])
+
+        self._at = dev(g.corners, g.weights)
+        self._taps = []
+        if g.taps is not None:
+            r, c = np.meshgrid(np.arange(ny), np.arange(nx), indexing="ij")
+            for axis, taps in enumerate(g.taps):
+                half = len(taps) // 2
+                axis_taps = []
+                for k, w in zip(range(-half, half + 1), taps):
+                    idx = (np.clip(r + k, 0, ny - 1) * nx + c if axis == 0
+                           else r * nx + np.clip(c + k, 0, nx - 1))
+                    axis_taps.append((mi.UInt32(idx.astype(np.uint32).ravel()), float(w)))
+                self._taps.append(axis_taps)
+        rim = np.flatnonzero(g.rim)
+        self._rim = (mi.UInt32(rim.astype(np.uint32)), *dev(g.rim_corners[rim],
+                                                          g.rim_weights[rim])) if rim.size \
+            else None
+        self._gx = mi.Float(g.x.ravel().astype(np.float32))
+        self._gy = mi.Float(g.y.ravel().astype(np.float32))
+        dr.eval(self._gx, self._gy)
+
+    # the layers and the finish are in the grid's geometry: not put on the heights or the
+    # samples again
+    def _finish_blur(self, h):
+        return h
+
+    def _printed(self, P, N):
+        return P, N
+
+    def _facets(self, mesh_xy: np.ndarray, mesh_tris: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """The fixed grid's facets (``printed.PrintedGrid``)."""
+        g = self.grid
+        return np.column_stack([g.x.ravel(), g.y.ravel()]), g.tris.astype(np.uint32)
+
+    def _vertices(self, h):
+        """The grid's vertices: the mesh met at the layer points, finished, the rim held."""
+        mi, dr = self.mi, self.dr
+        zv = self._mesh_vertices(h).z
+
+        def meet(at):
+            corners, weights = at
+            return sum(w * dr.gather(mi.Float, zv, c) for c, w in zip(corners, weights))
+
+        z = meet(self._at)
+        for axis_taps in self._taps:
+            z = sum(w * dr.gather(mi.Float, z, idx) for idx, w in axis_taps)
+        if self._rim is not None:
+            rim, corners, weights = self._rim
+            dr.scatter(z, meet((corners, weights)), rim)
+        return mi.Vector3f(self._gx, self._gy, z)

@@ -79,6 +79,43 @@ class MeshHeights:
         return out.reshape(np.shape(x))
 
 
+def top_grid(shape: Shape, grid_mm: float = GRID_MM):
+    """The fixed grid the printed top is measured on: (x, y) each (ny, nx), its triangles
+    (flattened index, normals up) and spacing (dy, dx), mm (``mitsuba_render._top_grid`` at
+    about ``grid_mm``; the hemisphere's points beyond the disk moved onto its rim)."""
+    from .mitsuba_render import _top_grid
+
+    if not grid_mm > 0:
+        raise ValueError("the grid spacing must be positive")
+    res = int(round(max(shape.width_mm, shape.depth_mm) / grid_mm)) + 1
+    x, y, tris, ny, nx = _top_grid(shape, res)
+    hx, hy = shape.half_extents
+    return x.reshape(ny, nx), y.reshape(ny, nx), tris, (2 * hy / (ny - 1), 2 * hx / (nx - 1))
+
+
+def onto_top(shape: Shape, px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points moved a hair inside the footprint (clamped to it), where a vertical ray still
+    meets the top (not a wall or the rim)."""
+    hx, hy = shape.half_extents
+    shrink = 1.0 - 1e-6
+    px = np.clip(px, -hx * shrink, hx * shrink)
+    py = np.clip(py, -hy * shrink, hy * shrink)
+    if shape.kind == "hemisphere":
+        rho = np.hypot(px, py)
+        s = np.minimum(1.0, hx * shrink / np.maximum(rho, 1e-300))
+        px, py = px * s, py * s
+    return px, py
+
+
+def on_rim(shape: Shape, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Grid points on a curved top's rim, where the solid meets the plate: their height stays
+    as designed (no layer or finish moves the rim). None for flat tops."""
+    if shape.flat_top:
+        return np.zeros(np.shape(x), bool)
+    hx, hy = shape.half_extents
+    return shape.boundary_distance(x, y) <= 1e-9 * max(hx, hy)
+
+
 def printed_top(vertices: np.ndarray, faces: np.ndarray, shape: Shape, print_block: dict,
                 grid_mm: float = GRID_MM) -> PrintedTop:
     """The exported top on a ``grid_mm`` grid, as designed, printed raw and finished.
@@ -86,36 +123,19 @@ def printed_top(vertices: np.ndarray, faces: np.ndarray, shape: Shape, print_blo
     ``print_block`` is ``PrinterProfile.print_block(shape)``: layer_mm, layer_axis,
     layer_origin_mm and finish.sigma_mm.
     """
-    from .mitsuba_render import _top_grid
-
-    if not grid_mm > 0:
-        raise ValueError("the grid spacing must be positive")
-    res = int(round(max(shape.width_mm, shape.depth_mm) / grid_mm)) + 1
-    x, y, tris, ny, nx = _top_grid(shape, res)
-    x, y = x.reshape(ny, nx), y.reshape(ny, nx)
-    hx, hy = shape.half_extents
-    # query a hair inside the boundary, so rays on a wall or the rim still meet the top
-    shrink = 1.0 - 1e-6
+    x, y, tris, spacing = top_grid(shape, grid_mm)
     heights = MeshHeights(vertices, faces)
 
     def sample_z(px: np.ndarray, py: np.ndarray) -> np.ndarray:
-        px = np.clip(px, -hx * shrink, hx * shrink)
-        py = np.clip(py, -hy * shrink, hy * shrink)
-        if shape.kind == "hemisphere":
-            rho = np.hypot(px, py)
-            s = np.minimum(1.0, hx * shrink / np.maximum(rho, 1e-300))
-            px, py = px * s, py * s
-        return heights(px, py)
+        return heights(*onto_top(shape, px, py))
 
     z = sample_z(x, y)
     raw = layered_heights(z, x, y, sample_z, print_block["layer_axis"],
                           float(print_block["layer_mm"]), float(print_block["layer_origin_mm"]))
-    dy, dx = 2 * hy / (ny - 1), 2 * hx / (nx - 1)
-    fin = finished_heights(raw, (dy, dx), float(print_block["finish"]["sigma_mm"]))
-    if not shape.flat_top:  # the rim stays where the solid meets the plate
-        rim = shape.boundary_distance(x, y) <= 1e-9 * max(hx, hy)
-        raw, fin = np.where(rim, z, raw), np.where(rim, z, fin)
-    return PrintedTop(x, y, z, raw, fin, tris, (dy, dx))
+    fin = finished_heights(raw, spacing, float(print_block["finish"]["sigma_mm"]))
+    rim = on_rim(shape, x, y)
+    raw, fin = np.where(rim, z, raw), np.where(rim, z, fin)
+    return PrintedTop(x, y, z, raw, fin, tris, spacing)
 
 
 def top_surface(top: PrintedTop, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -130,3 +150,106 @@ def top_surface(top: PrintedTop, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     wall_v, wall_f = _walls(v, ny, nx, eps)
     return (np.concatenate([v, wall_v]),
             np.concatenate([top.tris, np.asarray(wall_f, np.int64) + len(v)]))
+
+
+def locate(xy: np.ndarray, tris: np.ndarray, px: np.ndarray, py: np.ndarray
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """The triangle of a planar triangulation (vertices ``xy`` (n, 2), ``tris`` (m, 3)) under
+    each point (px, py) (flattened), as its corners (k, 3) and barycentric weights (k, 3),
+    found by casting a vertical ray onto the triangulation laid flat (Mitsuba's BVH). A ray
+    exactly through a vertex or an edge that slips between triangles is cast again a
+    micrometre aside (and takes the weights there, as ``MeshHeights`` takes the height
+    there). A point outside the triangulation (between a curved rim's chords and
+    the rim itself) gets weights 0: height 0, as the first hit ``MeshHeights`` misses there.
+    """
+    mi = init_mitsuba()
+    from .mitsuba_render import _make_mesh
+
+    flat = np.column_stack([xy, np.zeros(len(xy))])
+    scene = mi.load_dict({"type": "scene", "m": _make_mesh(
+        mi, "m", flat, tris, mi.load_dict({"type": "diffuse"}))})
+    px, py = np.ravel(px).astype(np.float64), np.ravel(py).astype(np.float64)
+    prim = np.full(px.size, -1, np.int64)
+    at_x, at_y = px.copy(), py.copy()  # where each point's ray met the triangulation
+    for dx, dy in ((0.0, 0.0), (1e-3, 7e-4), (-8e-4, 1.1e-3), (6e-4, -1.3e-3)):
+        todo = np.flatnonzero(prim < 0)
+        if todo.size == 0:
+            break
+        o = mi.Point3f(mi.Float((px[todo] + dx).astype(np.float32)),
+                       mi.Float((py[todo] + dy).astype(np.float32)), 1.0)
+        pi = scene.ray_intersect_preliminary(mi.Ray3f(o, mi.Vector3f(0.0, 0.0, -1.0)))
+        ok = np.asarray(pi.is_valid(), bool)
+        prim[todo[ok]] = np.asarray(pi.prim_index, np.int64)[ok]
+        at_x[todo[ok]] += dx
+        at_y[todo[ok]] += dy
+    px, py = at_x, at_y
+    out = prim < 0
+    corners = tris[np.maximum(prim, 0)].astype(np.int64)
+    # the weights in float64 from the triangle itself (the cast only picks the triangle)
+    a, b, c = (xy[corners[:, k]] for k in range(3))
+    det = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    w1 = ((px - a[:, 0]) * (c[:, 1] - a[:, 1]) - (py - a[:, 1]) * (c[:, 0] - a[:, 0])) / det
+    w2 = ((b[:, 0] - a[:, 0]) * (py - a[:, 1]) - (b[:, 1] - a[:, 1]) * (px - a[:, 0])) / det
+    w = np.clip(np.column_stack([1.0 - w1 - w2, w1, w2]), 0.0, 1.0)
+    w = w / w.sum(1, keepdims=True)
+    w[out] = 0.0
+    return corners, w
+
+
+@dataclass
+class PrintedGrid:
+    """The top as printed and finished on the fixed grid (``printed_top``'s), as a linear
+    map of the heights of the exported mesh's top vertices (``facetrender.mesh_top``):
+
+    ``raw[i] = sum_k weights[i, k] * z_vertex[corners[i, k]]`` (the mesh's flat facets met
+    at grid point i's layer point), the finish's ``taps`` along each grid axis, then rim
+    points held at the mesh's height at the point itself (``rim_corners``, ``rim_weights``).
+    ``heights`` applies it in numpy; ``facetrender.PrintedGridRenderer`` on the device."""
+
+    x: np.ndarray  # (ny, nx)
+    y: np.ndarray
+    tris: np.ndarray  # (m, 3) the grid's triangles, normals up
+    spacing_mm: tuple[float, float]
+    corners: np.ndarray  # (ny * nx, 3)
+    weights: np.ndarray
+    taps: tuple[np.ndarray, np.ndarray] | None  # along y, along x; None without a finish
+    rim: np.ndarray  # (ny * nx,) bool
+    rim_corners: np.ndarray
+    rim_weights: np.ndarray
+
+    def heights(self, z_vertex: np.ndarray) -> np.ndarray:
+        """The printed and finished heights (ny, nx) for top-vertex heights ``z_vertex``."""
+        from scipy import ndimage
+
+        zv = np.asarray(z_vertex, np.float64)
+        z = (self.weights * zv[self.corners]).sum(1).reshape(self.x.shape)
+        if self.taps is not None:
+            for axis, t in enumerate(self.taps):
+                z = ndimage.correlate1d(z, t, axis=axis, mode="nearest")
+        at = (self.rim_weights * zv[self.rim_corners]).sum(1).reshape(self.x.shape)
+        return np.where(self.rim.reshape(self.x.shape), at, z)
+
+
+def printed_grid(shape: Shape, mesh_res: int, print_block: dict,
+                 grid_mm: float = GRID_MM) -> PrintedGrid:
+    """``PrintedGrid`` of the exported mesh at ``mesh_res`` for a profile whose layers stand
+    (axis x or y; upright layers are not linear in the heights)."""
+    from .facetrender import mesh_top
+    from .printers import finish_taps, layer_points
+
+    axis, L = print_block["layer_axis"], float(print_block["layer_mm"])
+    if L > 0 and axis == "z":
+        raise ValueError("upright layers are not a linear map of the heights")
+    x, y, tris, spacing = top_grid(shape, grid_mm)
+    qx, qy = (layer_points(x, y, axis, L, float(print_block["layer_origin_mm"])) if L > 0
+              else (x, y))
+    xy, top_tris = mesh_top(shape, mesh_res)
+    corners, weights = locate(xy, top_tris, *onto_top(shape, qx, qy))
+    rim = on_rim(shape, x, y).ravel()
+    rc, rw = corners.copy(), weights.copy()
+    if rim.any():
+        rc[rim], rw[rim] = locate(xy, top_tris, *onto_top(shape, x.ravel()[rim], y.ravel()[rim]))
+    sigma = float(print_block["finish"]["sigma_mm"])
+    taps = (finish_taps(sigma / spacing[0]), finish_taps(sigma / spacing[1])) if sigma > 0 \
+        else None
+    return PrintedGrid(x, y, tris, spacing, corners, weights, taps, rim, rc, rw)

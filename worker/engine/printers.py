@@ -148,6 +148,16 @@ def get_printer(name: str) -> PrinterProfile:
 
 
 # --- the printed surface, as a slicer makes it ---------------------------------------------
+def layer_points(x: np.ndarray, y: np.ndarray, axis: Axis, layer_mm: float,
+                 origin_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Where a standing layer (axis x or y) takes the model's cross-section for the points
+    (x, y): the same point moved to its layer's mid-plane. A point on a layer boundary
+    belongs to the layer above it (not to rounding noise)."""
+    c = x if axis == "x" else y
+    mid = origin_mm + (np.floor((c - origin_mm) / layer_mm + 1e-9) + 0.5) * layer_mm
+    return (mid, y) if axis == "x" else (x, mid)
+
+
 def layered_heights(z: np.ndarray, x: np.ndarray, y: np.ndarray, sample_z,
                     axis: Axis, layer_mm: float, origin_mm: float) -> np.ndarray:
     """Printed top heights on a grid: each layer is the model's cross-section at its mid-plane.
@@ -159,29 +169,38 @@ def layered_heights(z: np.ndarray, x: np.ndarray, y: np.ndarray, sample_z,
     Upright (axis z): a column is solid in layer k when the layer's mid-plane lies below the
     top, so the printed top is ``origin + L * ceil((z - origin) / L - 1/2)``.
     Standing (axis x or y): within layer k the top is the cross-section at the mid-plane,
-    ``z(x_mid_k, y)`` (or ``z(x, y_mid_k)``).
+    ``z(layer_points(x, y))``.
     """
     if layer_mm <= 0:
         return np.asarray(z, float)
     if axis == "z":
         return origin_mm + layer_mm * np.ceil((np.asarray(z, float) - origin_mm) / layer_mm - 0.5)
-    c = x if axis == "x" else y
-    # a point on a layer boundary belongs to the layer above it (not to rounding noise)
-    mid = origin_mm + (np.floor((c - origin_mm) / layer_mm + 1e-9) + 0.5) * layer_mm
-    return sample_z(mid, y) if axis == "x" else sample_z(x, mid)
+    return sample_z(*layer_points(x, y, axis, layer_mm, origin_mm))
+
+
+def finish_taps(sigma_cells: float) -> np.ndarray:
+    """The finish's Gaussian of ``sigma_cells`` grid cells as the taps (2 r + 1, summing to
+    1) that ``finished_heights`` applies along each axis: the sampled Gaussian out to four
+    widths, as ``scipy.ndimage.gaussian_filter`` makes it."""
+    r = int(4.0 * sigma_cells + 0.5)
+    k = np.arange(-r, r + 1, dtype=np.float64)
+    w = np.exp(-0.5 * (k / sigma_cells) ** 2)
+    return w / w.sum()
 
 
 def finished_heights(zp: np.ndarray, spacing_mm: tuple[float, float], sigma_mm: float
                      ) -> np.ndarray:
     """The finish: the printed heights (ny, nx) levelled by a Gaussian of ``sigma_mm``
-    (grid spacing (dy, dx) in mm); the grid's border is held (reflect)."""
+    (grid spacing (dy, dx) in mm; the taps of ``finish_taps``); the grid's border is held
+    (each edge value repeated outwards)."""
     from scipy import ndimage
 
+    out = np.asarray(zp, float)
     if sigma_mm <= 0:
-        return np.asarray(zp, float)
-    dy, dx = spacing_mm
-    return ndimage.gaussian_filter(np.asarray(zp, float), (sigma_mm / dy, sigma_mm / dx),
-                                   mode="nearest", truncate=4.0)
+        return out
+    for axis, d in ((0, spacing_mm[0]), (1, spacing_mm[1])):
+        out = ndimage.correlate1d(out, finish_taps(sigma_mm / d), axis=axis, mode="nearest")
+    return out
 
 
 TAU_MIN = 0.05  # the smallest levelling width, in layers, that the optimiser's model resolves
