@@ -74,7 +74,7 @@ def make_renderer(p: Plan, image_hw: tuple[int, int] | None = None, spp: int | N
     spp = spp or prm.spp
     if prm.renderer == "fast":
         block = p.print_block if printed else None
-        if block is not None and block["layer_axis"] != "z" and changes_top(block):
+        if _grid_model(p, hw, spp, block):
             from .facetrender import PrintedGridRenderer
 
             return PrintedGridRenderer(p.shape, prm.light_height_mm, prm.ior, p.extent_mm, hw,
@@ -92,6 +92,19 @@ def make_renderer(p: Plan, image_hw: tuple[int, int] | None = None, spp: int | N
 
     return MitsubaRenderer(p.shape, prm.light_height_mm, prm.ior, p.extent_mm, hw, spp,
                            prm.mesh_res, seed=prm.seed + seed_offset)
+
+
+def _grid_model(p: Plan, hw: tuple[int, int], spp: int, block: dict | None) -> bool:
+    """Whether the printed view is the verification's own grid (``PrintedGridRenderer``):
+    for standing layers (upright ones are not linear in the heights) when the view traces at
+    least one ray for every two of the grid's cells. It samples every cell, so a view of
+    fewer rays (the draft preset) would pay for the rays it did not ask for; those keep the
+    smooth surface's model."""
+    from .printed import grid_cells
+
+    if block is None or block["layer_axis"] == "z" or not changes_top(block):
+        return False
+    return spp * hw[0] * hw[1] >= 0.5 * grid_cells(p.shape)
 
 
 def _finish_smooths_facets(p: Plan) -> bool:

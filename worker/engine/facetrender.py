@@ -25,8 +25,10 @@ from .fastrender import INTENSITY_W_PER_SR, FastRenderer, top_geometry
 from .shapes import Shape, catmull_rom_stencil
 
 
+@functools.lru_cache(maxsize=4)
 def mesh_top(shape: Shape, mesh_res: int) -> tuple[np.ndarray, np.ndarray]:
-    """(xy of the top vertices (n, 2), top triangles (m, 3) into them) of the exported mesh.
+    """(xy of the top vertices (n, 2), top triangles (m, 3) into them) of the exported mesh
+    (read-only arrays, built once per shape and resolution).
 
     The top is what ``build_jelly_mesh`` displaces: the faces of the undisplaced solid that
     face up (the base faces down, the walls sideways).
@@ -39,7 +41,9 @@ def mesh_top(shape: Shape, mesh_res: int) -> tuple[np.ndarray, np.ndarray]:
     nz = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])[:, 2]
     top = f[nz > 1e-12]
     used, inverse = np.unique(top, return_inverse=True)
-    return v[used, :2], inverse.reshape(top.shape).astype(np.uint32)
+    xy, tris = v[used, :2], inverse.reshape(top.shape).astype(np.uint32)
+    xy.flags.writeable = tris.flags.writeable = False
+    return xy, tris
 
 
 class FacetRenderer(FastRenderer):
@@ -177,6 +181,38 @@ class FacetRenderer(FastRenderer):
         return self._transport(P, 0.5 * dr.cross(e1, e2), 1.0 / kk)
 
 
+def _blur(dr, z, taps):
+    """The finish's separable Gaussian on the grid: per axis, the taps' weighted gathers."""
+    for axis_taps in taps:
+        z = sum(w * dr.gather(type(z), z, idx) for idx, w in axis_taps)
+    return z
+
+
+@functools.cache
+def _finish_op(dr):
+    """The finish's blur as a custom differentiable op whose derivative is the same blur
+    (the Gaussian is symmetric), gathered rather than scattered: the plain gathers' adjoint,
+    atomic scatter-adds, cost 0.1 s of a 0.24 s iteration on the hemisphere's 1041^2 grid.
+    It is the exact adjoint away from the grid's outer four rows and columns, where the
+    clamped border folds the taps back (off the footprint, or where fade holds the top)."""
+
+    class FinishBlur(dr.CustomOp):
+        def eval(self, z, taps):
+            self.taps = taps
+            return _blur(dr, z, taps)
+
+        def forward(self):
+            self.set_grad_out(_blur(dr, self.grad_in("z"), self.taps))
+
+        def backward(self):
+            self.set_grad_in("z", _blur(dr, self.grad_out(), self.taps))
+
+        def name(self):
+            return "FinishBlur"
+
+    return FinishBlur
+
+
 class PrintedGridRenderer(FacetRenderer):
     """Differentiable caustic of the exported mesh's top as printed in standing layers and
     levelled by the finish, exactly as the verification measures it (``printed.printed_top``):
@@ -188,6 +224,11 @@ class PrintedGridRenderer(FacetRenderer):
     mesh's facets with their creases sharp) is not what the verification sees: on a
     photograph on the hemisphere the optimiser's own picture correlated 0.88 with the
     printed and finished render of its design (this renderer: see the commit).
+
+    The grid's cells are sampled alike, ``per_cell`` samples each (about the preset's rays),
+    jittered anew every call: a sample uniform in the cell's parameter square falls in one of
+    its two triangles and carries that triangle's area vector, times two (each triangle is
+    drawn half the time), so distorted cells on the hemisphere's rim stay unbiased.
     """
 
     def __init__(self, shape: Shape, light_height_mm: float, ior: float,
@@ -225,7 +266,11 @@ class PrintedGridRenderer(FacetRenderer):
             else None
         self._gx = mi.Float(g.x.ravel().astype(np.float32))
         self._gy = mi.Float(g.y.ravel().astype(np.float32))
-        dr.eval(self._gx, self._gy)
+        q = self._quads
+        self._dev_quads = ([mi.UInt32(q[:, k].astype(np.uint32)) for k in range(4)],
+                           mi.Float(self._valid[:, 0].astype(np.float32)),
+                           mi.Float(self._valid[:, 1].astype(np.float32)))
+        dr.eval(self._gx, self._gy, *self._dev_quads[0], *self._dev_quads[1:])
 
     # the layers and the finish are in the grid's geometry: not put on the heights or the
     # samples again
@@ -241,6 +286,48 @@ class PrintedGridRenderer(FacetRenderer):
         g = self.grid
         return np.column_stack([g.x.ravel(), g.y.ravel()]), g.tris.astype(np.uint32)
 
+    @functools.cached_property
+    def _cells_and_validity(self) -> tuple[np.ndarray, np.ndarray]:
+        """The grid cells (a, b, c, d: rows i, i + 1, columns j, j + 1; triangles a b c and
+        a c d, as ``mitsuba_render._top_grid`` cuts them) with a triangle that is lit, and
+        whether each of the two is (a triangle wholly on the rim is not)."""
+        g = self.grid
+        ny, nx = g.x.shape
+        vid = np.arange(ny * nx).reshape(ny, nx)
+        a, b = vid[:-1, :-1].ravel(), vid[1:, :-1].ravel()
+        c, d = vid[1:, 1:].ravel(), vid[:-1, 1:].ravel()
+        rim = g.rim
+        valid = np.stack([~(rim[a] & rim[b] & rim[c]), ~(rim[a] & rim[c] & rim[d])], 1)
+        keep = valid.any(1)
+        return np.stack([a, b, c, d], 1)[keep], valid[keep]
+
+    @property
+    def _quads(self) -> np.ndarray:
+        return self._cells_and_validity[0]
+
+    @property
+    def _valid(self) -> np.ndarray:
+        return self._cells_and_validity[1]
+
+    @property
+    def per_cell(self) -> int:
+        H, W = self.image_hw
+        return max(1, round(self.spp * H * W / len(self._quads)))
+
+    def _incident_estimate(self) -> tuple[int, float]:
+        """(samples, flux in W) striking the undisplaced grid's lit triangles (at their
+        centroids), in float64 numpy."""
+        v, q = self._S0, self._quads
+        flux = 0.0
+        for k, (i, j, m) in enumerate(((0, 1, 2), (0, 2, 3))):
+            p0, p1, p2 = v[q[:, i]], v[q[:, j]], v[q[:, m]]
+            N = 0.5 * np.cross(p1 - p0, p2 - p0)
+            D = (p0 + p1 + p2) / 3.0 - np.array([0.0, 0.0, self.light_height_mm])
+            cosN = np.maximum(-np.einsum("ij,ij->i", D, N), 0.0)
+            flux += float(np.sum(self._valid[:, k] * INTENSITY_W_PER_SR * cosN
+                                 / np.linalg.norm(D, axis=1) ** 3))
+        return int(len(q) * self.per_cell), flux
+
     def _vertices(self, h):
         """The grid's vertices: the mesh met at the layer points, finished, the rim held."""
         mi, dr = self.mi, self.dr
@@ -251,9 +338,36 @@ class PrintedGridRenderer(FacetRenderer):
             return sum(w * dr.gather(mi.Float, zv, c) for c, w in zip(corners, weights))
 
         z = meet(self._at)
-        for axis_taps in self._taps:
-            z = sum(w * dr.gather(mi.Float, z, idx) for idx, w in axis_taps)
+        if self._taps:
+            z = dr.custom(_finish_op(dr), z, self._taps)
         if self._rim is not None:
             rim, corners, weights = self._rim
             dr.scatter(z, meet((corners, weights)), rim)
         return mi.Vector3f(self._gx, self._gy, z)
+
+    def render(self, h, sample_set: int | None = None):
+        """(H, W) flux (W) landing in each extent pixel for heights ``h`` ((ny, nx) mm)."""
+        mi, dr = self.mi, self.dr
+        h, k = self._inputs(h, sample_set)
+        (qa, qb, qc, qd), valid_abc, valid_acd = self._dev_quads
+        n_cells, per = len(self._quads), self.per_cell
+        idx = dr.arange(mi.UInt32, n_cells * per)
+        cell = idx // per
+        if self._jitter:
+            key = self._set_key(k)
+            u = mi.sample_tea_float32(idx, key, 4)
+            t = mi.sample_tea_float32(idx, key + 1, 4)
+        else:
+            u = t = mi.Float(0.5)
+        s = (mi.Float(idx - cell * per) + u) * (1.0 / per)  # stratified along the columns
+        V = self._vertices(h)
+        a = dr.gather(mi.Vector3f, V, dr.gather(mi.UInt32, qa, cell))
+        b = dr.gather(mi.Vector3f, V, dr.gather(mi.UInt32, qb, cell))
+        c = dr.gather(mi.Vector3f, V, dr.gather(mi.UInt32, qc, cell))
+        d = dr.gather(mi.Vector3f, V, dr.gather(mi.UInt32, qd, cell))
+        in_abc = t >= s  # a + t (b - a) + s (c - b), else a + s (d - a) + t (c - d)
+        P = dr.select(in_abc, a + t * (b - a) + s * (c - b), a + s * (d - a) + t * (c - d))
+        N = dr.select(in_abc, 0.5 * dr.cross(b - a, c - a), 0.5 * dr.cross(c - a, d - a))
+        weight = 2.0 * dr.select(in_abc, dr.gather(mi.Float, valid_abc, cell),
+                                 dr.gather(mi.Float, valid_acd, cell)) / per
+        return self._transport(P, N, weight)

@@ -87,10 +87,17 @@ def top_grid(shape: Shape, grid_mm: float = GRID_MM):
 
     if not grid_mm > 0:
         raise ValueError("the grid spacing must be positive")
-    res = int(round(max(shape.width_mm, shape.depth_mm) / grid_mm)) + 1
+    res = int(round(max(shape.width_mm, shape.depth_mm) / grid_mm)) + 1  # as grid_cells
     x, y, tris, ny, nx = _top_grid(shape, res)
     hx, hy = shape.half_extents
     return x.reshape(ny, nx), y.reshape(ny, nx), tris, (2 * hy / (ny - 1), 2 * hx / (nx - 1))
+
+
+def grid_cells(shape: Shape, grid_mm: float = GRID_MM) -> int:
+    """The number of cells of ``top_grid``."""
+    res = int(round(max(shape.width_mm, shape.depth_mm) / grid_mm)) + 1
+    ny, nx = shape.grid_shape(res)
+    return (ny - 1) * (nx - 1)
 
 
 def onto_top(shape: Shape, px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
