@@ -28,6 +28,7 @@ bench: setup
 	$(PY) benchmarks/run.py
 	$(PY) benchmarks/matrix.py
 	$(PY) benchmarks/printing.py
+	$(PY) benchmarks/printed_judge.py
 
 ## Status polls while a design runs: p50/p99 and req/s at 200 polls/s from 50 clients.
 bench-polls: setup

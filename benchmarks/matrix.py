@@ -9,7 +9,8 @@
 Each cell runs ``design()`` (in this process, one after the other), then the judge: a
 separate Mitsuba render of the exported ``jelly.stl`` at ``--verify-rays`` rays per pixel
 (another seed than the engine's own verification), blurred by 1 px (a real lamp is not a
-point), scored against the target by SSIM and correlation (both at unit mean). It prints
+point), scored against the target by SSIM and correlation (both at unit mean; matrix.json
+also has the figures unblurred, under "unblurred"). It prints
 one row per cell and a table, and writes ``matrix.md`` and ``matrix.json`` to ``--work``.
 """
 
@@ -57,6 +58,7 @@ def run_cell(shape: str, name: str, path: Path, a: argparse.Namespace) -> dict:
                             params.ior, p.extent_mm, p.image_hw, a.verify_rays,
                             seed=params.seed + 1000)
     judge = fidelity(np.asarray(r.image, np.float64), p.target, blur_px=1.0)
+    sharp = fidelity(np.asarray(r.image, np.float64), p.target)
     printed = {}
     if a.printed:  # the same judge on the top as printed in the profile's layers and finished
         from worker.engine.verify import verify_printed
@@ -66,9 +68,12 @@ def run_cell(shape: str, name: str, path: Path, a: argparse.Namespace) -> dict:
                             seed=params.seed + 1001)
         for stage, img in (("raw", pv.raw), ("finished", pv.finished)):
             f = fidelity(img, p.target, blur_px=1.0)
-            printed[stage] = {k: round(v, 4) for k, v in f.items()}
+            u = fidelity(img, p.target)
+            printed[stage] = {**{k: round(v, 4) for k, v in f.items()},
+                              "unblurred": {k: round(v, 4) for k, v in u.items()}}
     return {"shape": shape, "target": name, "ssim": round(judge["ssim"], 4),
-            "correlation": round(judge["correlation"], 4), "printed": printed,
+            "correlation": round(judge["correlation"], 4),
+            "unblurred": {k: round(v, 4) for k, v in sharp.items()}, "printed": printed,
             "printer": params.printer, "wall_s": round(wall, 1),
             "seconds": result["seconds"], "extent_mm": result["extent_mm"],
             "lambda": result["lambda"], "engine_fidelity": result["fidelity"]}

@@ -173,13 +173,25 @@ def _final_renderer(p: Plan) -> Any:
     the finished top: the exported mesh's picture of a photograph on the prism r 0.90 ->
     0.95, on the half-cylinder 0.90 -> 0.97, of text on the cube SSIM 0.65 -> 0.62 and r
     0.91 -> 0.96; the printed and finished star on the cube r 0.956 -> 0.932, text on the
-    cube 0.959 -> 0.938, the ring on the hemisphere 0.939 -> 0.934.)"""
+    cube 0.959 -> 0.938, the ring on the hemisphere 0.939 -> 0.934.) For standing layers the
+    printed view is the verification's own 0.1 mm grid (``_grid_model``)."""
     prm = p.params
     final = make_renderer(p, facets=prm.mesh_aware and not _finish_smooths_facets(p),
                           printed=prm.print_aware)
     if prm.print_aware and prm.renderer == "fast" and changes_top(p.print_block):
         return _InTurn(final, make_renderer(p, facets=prm.mesh_aware, seed_offset=7))
     return final
+
+
+def _sees(renderer: Any) -> str:
+    """What the last level rendered, in words, for result.json."""
+    if not isinstance(renderer, _InTurn):
+        return "as designed"
+    from .facetrender import PrintedGridRenderer
+
+    grid = isinstance(renderer.renderers[0], PrintedGridRenderer)
+    return ("printed and finished" + (" (the verification's 0.1 mm grid)" if grid else "")
+            + ", and as exported, in turn")
 
 
 def _save_checkpoint(out: Path, fingerprint: str, st: State) -> None:
@@ -437,8 +449,7 @@ def design(
             "correlation": round(pearson(internal, caustic), 4),
             "vs_printed_finished": round(pearson(internal, as_printed.finished), 4)
             if as_printed is not None else None,
-            "optimizer_sees": "printed and finished, and as exported, in turn"
-            if isinstance(renderer, _InTurn) else "as designed",
+            "optimizer_sees": _sees(renderer),
             "optimizer_fidelity": {k: round(v, 4) for k, v in fidelity(internal, p.target).items()},
         },
         "heightmap_range_mm": [lo, hi],
