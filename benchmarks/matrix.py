@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -49,6 +50,7 @@ def run_cell(shape: str, name: str, path: Path, a: argparse.Namespace) -> dict:
     target = images.load_target(path)
     p = plan(target, params)
     out = Path(a.work) / f"{shape}-{name}"
+    shutil.rmtree(out, ignore_errors=True)  # a fresh design, not a resumed checkpoint
     t0 = time.perf_counter()
     result = design(target, params, out)
     wall = time.perf_counter() - t0

@@ -78,6 +78,10 @@ def test_line_art_share_tells_text_from_photographs():
     assert auto.line_art_share(photo_like()) == pytest.approx(0.0)
     assert auto.smoothing_for(text_like()) == auto.LINE_ART_SMOOTHING
     assert auto.smoothing_for(photo_like()) == auto.PHOTO_SMOOTHING
+    # the hemisphere's line art is smoothed more, its photographs not
+    assert auto.smoothing_for(text_like(), "hemisphere") == 1e8
+    assert auto.smoothing_for(text_like(), "cube") == auto.LINE_ART_SMOOTHING
+    assert auto.smoothing_for(photo_like(), "hemisphere") == auto.PHOTO_SMOOTHING
     with pytest.raises(ValueError, match="black"):
         auto.line_art_share(np.zeros((8, 8)))
 

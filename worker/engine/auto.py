@@ -30,6 +30,15 @@ import numpy as np
 # the hemisphere's SSIM falls (printed 0.43 -> 0.35) for little correlation.
 PHOTO_SMOOTHING = 3.0e6
 LINE_ART_SMOOTHING = 3.0e7
+# The hemisphere's line art wants a smoother top: its vertically displaced steep flanks
+# scatter the background's light into a haze that the black target's SSIM punishes (light
+# from 40-46 mm off the axis, a tenth of the picture's, is nearly a third of the haze).
+# Standard, printed and finished, unseen texts, SSIM at 3e7 / 1e8 (judged at 1024 rays):
+# "JELLY CAKE" 0.33 / 0.39, "LOVE YOU" 0.30 (at 256, which reads lower) / 0.34, r 0.96 /
+# 0.97 both; the ring r 0.985 / 0.974 (SSIM 0.41 / 0.44). The box shapes do not: text on
+# the half-cylinder SSIM 0.61 / 0.53, the prism 0.58 / 0.53 (the cube 0.62 / 0.66, within
+# its spread).
+LINE_ART_SMOOTHING_BY_SHAPE = {"hemisphere": 1.0e8}
 LINE_ART_DARK_WEIGHT = 3.0  # text: cube SSIM 0.64 -> 0.66, prism 0.53 -> 0.55 against 1.0
 
 
@@ -49,17 +58,20 @@ def line_art_share(target: np.ndarray) -> float:
     return min(1.0, max(0.0, (two_tone - 0.5) / 0.4))
 
 
-def smoothing_for(target: np.ndarray) -> float:
-    """Lambda of the Laplacian term for ``target``: geometric between the photograph's and
-    the line art's value by ``line_art_share``."""
+def smoothing_for(target: np.ndarray, shape_kind: str | None = None) -> float:
+    """Lambda of the Laplacian term for ``target`` on a shape: geometric between the
+    photograph's and the shape's line-art value by ``line_art_share``."""
     w = line_art_share(target)
-    lam = math.exp((1.0 - w) * math.log(PHOTO_SMOOTHING) + w * math.log(LINE_ART_SMOOTHING))
+    line = LINE_ART_SMOOTHING_BY_SHAPE.get(shape_kind or "", LINE_ART_SMOOTHING)
+    lam = math.exp((1.0 - w) * math.log(PHOTO_SMOOTHING) + w * math.log(line))
     return float(f"{lam:.3g}")  # 3e7, not 29999999.999999948, in result.json
 
 
-def resolved_smoothing(smoothing: float | None, target: np.ndarray) -> float:
-    """The lambda a design uses: the given one, or ``smoothing_for(target)`` for None."""
-    return float(smoothing) if smoothing is not None else smoothing_for(target)
+def resolved_smoothing(smoothing: float | None, target: np.ndarray,
+                       shape_kind: str | None = None) -> float:
+    """The lambda a design uses: the given one, or ``smoothing_for(target, shape_kind)`` for
+    None."""
+    return float(smoothing) if smoothing is not None else smoothing_for(target, shape_kind)
 
 
 def resolved_dark_weight(dark_weight: float | None, target: np.ndarray) -> float:

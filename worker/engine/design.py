@@ -423,7 +423,7 @@ def design(
                         "mesh": prm.mesh_res},
         "rays": {"optimizer_spp": prm.spp, "verify_rays_per_pixel": prm.verify_spp,
                  "verify_rays": int(verify.rays)},
-        "lambda": resolved_smoothing(prm.smoothing, p.target),
+        "lambda": resolved_smoothing(prm.smoothing, p.target, p.shape.kind),
         "iterations": state.iteration,
         "resumed_from_iteration": resumed_from,
         "seconds": {**{k: round(v, 3) for k, v in seconds.items()},

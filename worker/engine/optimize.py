@@ -144,7 +144,7 @@ def optimize(
     t_unit, npix = unit(target)
     npix_final = npix  # the smoothing term keeps Eq. (1)'s weight on every level
     levels = level_resolutions(shape, params)
-    lam = resolved_smoothing(params.smoothing, target)
+    lam = resolved_smoothing(params.smoothing, target, shape.kind)
     dark = resolved_dark_weight(params.dark_weight, target)
 
     h_np = np.asarray(state.heightmap, np.float64)

@@ -62,7 +62,8 @@ class DesignParams(BaseModel):
     spp: int = Field(16, ge=1, le=4096, description="Rays per caustic pixel per iteration.")
     smoothing: float | None = Field(
         None, ge=0.0, le=1e12, description="Lambda of the Laplacian term; 0 switches it off, "
-        "None chooses it from the target (auto.smoothing_for: 3e7 for line art and text, 3e6 "
+        "None chooses it from the target (auto.smoothing_for: 3e7 for line art and text, 1e8 on "
+        "the hemisphere, 3e6 "
         "for a photograph)."
     )
     dark_weight: float | None = Field(

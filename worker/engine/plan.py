@@ -75,6 +75,12 @@ def plan(target: np.ndarray, params: DesignParams) -> Plan:
     digest = hashlib.sha256()
     digest.update(params.model_dump_json().encode())
     digest.update(np.ascontiguousarray(tgt, np.float32).tobytes())
+    # what the defaults resolve to, so that a checkpoint made under other defaults (another
+    # version's lambda) is not resumed as this request's
+    from .auto import resolved_dark_weight, resolved_smoothing
+
+    digest.update(repr((resolved_smoothing(params.smoothing, tgt, shape.kind),
+                        resolved_dark_weight(params.dark_weight, tgt))).encode())
     print_block = get_printer(params.printer).print_block(shape)
     return Plan(params, shape, (ex, ey), image_hw, tgt, digest.hexdigest()[:16], print_block)
 
