@@ -39,7 +39,9 @@ def run_optimizer(params: DesignParams, target: np.ndarray):
 
 
 def test_optimising_from_flat_lowers_the_loss_and_matches_the_target():
-    params = tiny(init="flat", iterations=60, spp=16, shape="hemisphere")
+    # lambda pinned: the optimiser is under test here, not the hemisphere's line-art default
+    # (1e8, which from flat needs more than these 60 iterations)
+    params = tiny(init="flat", iterations=60, spp=16, shape="hemisphere", smoothing=3e7)
     p, _, st, losses = run_optimizer(params, ring_target())
     assert np.mean(losses[-5:]) < 0.75 * np.mean(losses[:5]), losses[:: max(1, len(losses) // 8)]
     # Judge the result with rays the optimiser never saw: a separate renderer, more rays.
