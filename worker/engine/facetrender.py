@@ -21,7 +21,7 @@ import functools
 
 import numpy as np
 
-from .fastrender import INTENSITY_W_PER_SR, FastRenderer, top_geometry
+from .fastrender import INTENSITY_W_PER_SR, FastRenderer, apply_taps, grid_taps, top_geometry
 from .shapes import Shape, catmull_rom_stencil
 
 
@@ -63,12 +63,7 @@ class FacetRenderer(FastRenderer):
         self._mesh_xy, self._mesh_S0, self._mesh_fade = mesh_xy, gm["S"], gm["fade"]
         xy, tris = self._facets(mesh_xy, mesh_tris)
         self._xy, self._tris = xy, tris
-        g = top_geometry(shape, xy[:, 0], xy[:, 1])
-        self._S0 = g["S"]
-        a, b, c = (xy[tris[:, k]] for k in range(3))
-        area = 0.5 * np.abs((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1])
-                            - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
-        self._area_xy = area
+        self._S0 = gm["S"] if xy is mesh_xy else top_geometry(shape, xy[:, 0], xy[:, 1])["S"]
         self._stencils: dict[tuple[int, int], tuple] = {}
         super().__init__(shape, light_height_mm, ior, extent_mm, image_hw, spp,
                          seed=seed, jitter=jitter, n_sets=n_sets, print_block=print_block)
@@ -91,7 +86,10 @@ class FacetRenderer(FastRenderer):
         hx, hy = self.shape.half_extents
         # as many samples per unit of projected area as the smooth renderer's sub-grid
         density = max(4, self.spp * H * W) / (4.0 * hx * hy)
-        per_tri = np.maximum(1, np.round(self._area_xy * density)).astype(np.int64)
+        a, b, c = (self._xy[self._tris[:, k]] for k in range(3))
+        area = 0.5 * np.abs((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1])
+                            - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+        per_tri = np.maximum(1, np.round(area * density)).astype(np.int64)
         tri = np.repeat(np.arange(len(per_tri)), per_tri)
         j = np.arange(tri.size) - (np.cumsum(per_tri) - per_tri)[tri]
         kk = per_tri[tri]
@@ -181,13 +179,6 @@ class FacetRenderer(FastRenderer):
         return self._transport(P, 0.5 * dr.cross(e1, e2), 1.0 / kk)
 
 
-def _blur(dr, z, taps):
-    """The finish's separable Gaussian on the grid: per axis, the taps' weighted gathers."""
-    for axis_taps in taps:
-        z = sum(w * dr.gather(type(z), z, idx) for idx, w in axis_taps)
-    return z
-
-
 @functools.cache
 def _finish_op(dr):
     """The finish's blur as a custom differentiable op whose derivative is the same blur
@@ -199,13 +190,13 @@ def _finish_op(dr):
     class FinishBlur(dr.CustomOp):
         def eval(self, z, taps):
             self.taps = taps
-            return _blur(dr, z, taps)
+            return apply_taps(dr, z, taps)
 
         def forward(self):
-            self.set_grad_out(_blur(dr, self.grad_in("z"), self.taps))
+            self.set_grad_out(apply_taps(dr, self.grad_in("z"), self.taps))
 
         def backward(self):
-            self.set_grad_in("z", _blur(dr, self.grad_out(), self.taps))
+            self.set_grad_in("z", apply_taps(dr, self.grad_out(), self.taps))
 
         def name(self):
             return "FinishBlur"
@@ -249,17 +240,8 @@ class PrintedGridRenderer(FacetRenderer):
                     [mi.Float(w[:, k].astype(np.float32)) for k in range(3)])
 
         self._at = dev(g.corners, g.weights)
-        self._taps = []
-        if g.taps is not None:
-            r, c = np.meshgrid(np.arange(ny), np.arange(nx), indexing="ij")
-            for axis, taps in enumerate(g.taps):
-                half = len(taps) // 2
-                axis_taps = []
-                for k, w in zip(range(-half, half + 1), taps):
-                    idx = (np.clip(r + k, 0, ny - 1) * nx + c if axis == 0
-                           else r * nx + np.clip(c + k, 0, nx - 1))
-                    axis_taps.append((mi.UInt32(idx.astype(np.uint32).ravel()), float(w)))
-                self._taps.append(axis_taps)
+        self._taps = grid_taps(mi, (ny, nx), [
+            (axis, np.arange(len(t)) - len(t) // 2, t) for axis, t in enumerate(g.taps)])
         rim = np.flatnonzero(g.rim)
         self._rim = (mi.UInt32(rim.astype(np.uint32)), *dev(g.rim_corners[rim],
                                                           g.rim_weights[rim])) if rim.size \

@@ -135,6 +135,30 @@ def finish_kernel(s: float) -> tuple[np.ndarray, np.ndarray]:
     return n, w / w.sum()
 
 
+def grid_taps(mi, grid_hw: tuple[int, int], per_axis) -> list:
+    """Device taps of a separable filter on a (ny, nx) grid, clamped at its border: for each
+    ``(axis, offsets, weights)`` of ``per_axis`` (axis 0 along rows, 1 along columns) the
+    list of (flattened neighbour index, weight), applied in that order by ``apply_taps``."""
+    ny, nx = grid_hw
+    r, c = np.meshgrid(np.arange(ny), np.arange(nx), indexing="ij")
+    out = []
+    for axis, offsets, weights in per_axis:
+        axis_taps = []
+        for k, w in zip(offsets, weights):
+            idx = (np.clip(r + k, 0, ny - 1) * nx + c if axis == 0
+                   else r * nx + np.clip(c + k, 0, nx - 1))
+            axis_taps.append((mi.UInt32(idx.astype(np.uint32).ravel()), float(w)))
+        out.append(axis_taps)
+    return out
+
+
+def apply_taps(dr, arr, taps):
+    """``arr`` (a flattened grid) filtered by ``grid_taps``' taps: weighted gathers."""
+    for axis_taps in taps:
+        arr = sum(w * dr.gather(type(arr), arr, idx) for idx, w in axis_taps)
+    return arr
+
+
 class FastRenderer:
     """Differentiable caustic of the displaced top on the plate z = 0.
 
@@ -285,25 +309,10 @@ class FastRenderer:
         key = ("blur", ny, nx)
         if key not in self._cache:
             hx, hy = self.shape.half_extents
-            taps = []
-            for axis, cell in ((1, 2 * hx / (nx - 1)), (0, 2 * hy / (ny - 1))):
-                k, w = finish_kernel(sigma / cell)
-                r, c = np.meshgrid(np.arange(ny), np.arange(nx), indexing="ij")
-                axis_taps = []
-                for kk, ww in zip(k, w):
-                    if axis == 1:
-                        idx = r * nx + np.clip(c + kk, 0, nx - 1)
-                    else:
-                        idx = np.clip(r + kk, 0, ny - 1) * nx + c
-                    axis_taps.append((mi.UInt32(idx.astype(np.uint32).ravel()), float(ww)))
-                taps.append(axis_taps)
-            self._cache[key] = taps
-        arr = h.array
-        for axis_taps in self._cache[key]:
-            out = 0.0
-            for idx, w in axis_taps:
-                out = out + w * dr.gather(mi.Float, arr, idx)
-            arr = out
+            self._cache[key] = grid_taps(mi, (ny, nx), [
+                (axis, *finish_kernel(sigma / cell))
+                for axis, cell in ((1, 2 * hx / (nx - 1)), (0, 2 * hy / (ny - 1)))])
+        arr = apply_taps(dr, h.array, self._cache[key])
         return mi.TensorXf(arr, shape=(ny, nx))
 
     def render(self, h, sample_set: int | None = None):

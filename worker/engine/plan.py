@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import images
+from .auto import resolved_dark_weight, resolved_smoothing
 from .mold import BED_MM
 from .params import DesignParams
 from .printers import get_printer
@@ -77,8 +78,6 @@ def plan(target: np.ndarray, params: DesignParams) -> Plan:
     digest.update(np.ascontiguousarray(tgt, np.float32).tobytes())
     # what the defaults resolve to, so that a checkpoint made under other defaults (another
     # version's lambda) is not resumed as this request's
-    from .auto import resolved_dark_weight, resolved_smoothing
-
     digest.update(repr((resolved_smoothing(params.smoothing, tgt, shape.kind),
                         resolved_dark_weight(params.dark_weight, tgt))).encode())
     print_block = get_printer(params.printer).print_block(shape)

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .backend import init_mitsuba
-from .printers import finished_heights, layered_heights
+from .printers import finish_taps, finished_heights, layered_heights
 from .shapes import Shape
 
 GRID_MM = 0.1
@@ -85,18 +85,21 @@ def top_grid(shape: Shape, grid_mm: float = GRID_MM):
     about ``grid_mm``; the hemisphere's points beyond the disk moved onto its rim)."""
     from .mitsuba_render import _top_grid
 
-    if not grid_mm > 0:
-        raise ValueError("the grid spacing must be positive")
-    res = int(round(max(shape.width_mm, shape.depth_mm) / grid_mm)) + 1  # as grid_cells
-    x, y, tris, ny, nx = _top_grid(shape, res)
+    x, y, tris, ny, nx = _top_grid(shape, _grid_res(shape, grid_mm))
     hx, hy = shape.half_extents
     return x.reshape(ny, nx), y.reshape(ny, nx), tris, (2 * hy / (ny - 1), 2 * hx / (nx - 1))
 
 
+def _grid_res(shape: Shape, grid_mm: float) -> int:
+    """Vertices along the long side of the grid of about ``grid_mm``."""
+    if not grid_mm > 0:
+        raise ValueError("the grid spacing must be positive")
+    return int(round(max(shape.width_mm, shape.depth_mm) / grid_mm)) + 1
+
+
 def grid_cells(shape: Shape, grid_mm: float = GRID_MM) -> int:
     """The number of cells of ``top_grid``."""
-    res = int(round(max(shape.width_mm, shape.depth_mm) / grid_mm)) + 1
-    ny, nx = shape.grid_shape(res)
+    ny, nx = shape.grid_shape(_grid_res(shape, grid_mm))
     return (ny - 1) * (nx - 1)
 
 
@@ -209,7 +212,7 @@ class PrintedGrid:
     map of the heights of the exported mesh's top vertices (``facetrender.mesh_top``):
 
     ``raw[i] = sum_k weights[i, k] * z_vertex[corners[i, k]]`` (the mesh's flat facets met
-    at grid point i's layer point), the finish's ``taps`` along each grid axis, then rim
+    at grid point i's layer point), the finish (``printers.finished_heights``), then rim
     points held at the mesh's height at the point itself (``rim_corners``, ``rim_weights``).
     ``heights`` applies it in numpy; ``facetrender.PrintedGridRenderer`` on the device."""
 
@@ -219,20 +222,23 @@ class PrintedGrid:
     spacing_mm: tuple[float, float]
     corners: np.ndarray  # (ny * nx, 3)
     weights: np.ndarray
-    taps: tuple[np.ndarray, np.ndarray] | None  # along y, along x; None without a finish
+    sigma_mm: float  # the finish's levelling width
     rim: np.ndarray  # (ny * nx,) bool
     rim_corners: np.ndarray
     rim_weights: np.ndarray
 
+    @property
+    def taps(self) -> list[np.ndarray]:
+        """The finish's taps along y, then x (none without a finish)."""
+        if self.sigma_mm <= 0:
+            return []
+        return [finish_taps(self.sigma_mm / d) for d in self.spacing_mm]
+
     def heights(self, z_vertex: np.ndarray) -> np.ndarray:
         """The printed and finished heights (ny, nx) for top-vertex heights ``z_vertex``."""
-        from scipy import ndimage
-
         zv = np.asarray(z_vertex, np.float64)
         z = (self.weights * zv[self.corners]).sum(1).reshape(self.x.shape)
-        if self.taps is not None:
-            for axis, t in enumerate(self.taps):
-                z = ndimage.correlate1d(z, t, axis=axis, mode="nearest")
+        z = finished_heights(z, self.spacing_mm, self.sigma_mm)
         at = (self.rim_weights * zv[self.rim_corners]).sum(1).reshape(self.x.shape)
         return np.where(self.rim.reshape(self.x.shape), at, z)
 
@@ -242,7 +248,7 @@ def printed_grid(shape: Shape, mesh_res: int, print_block: dict,
     """``PrintedGrid`` of the exported mesh at ``mesh_res`` for a profile whose layers stand
     (axis x or y; upright layers are not linear in the heights)."""
     from .facetrender import mesh_top
-    from .printers import finish_taps, layer_points
+    from .printers import layer_points
 
     axis, L = print_block["layer_axis"], float(print_block["layer_mm"])
     if L > 0 and axis == "z":
@@ -250,13 +256,13 @@ def printed_grid(shape: Shape, mesh_res: int, print_block: dict,
     x, y, tris, spacing = top_grid(shape, grid_mm)
     qx, qy = (layer_points(x, y, axis, L, float(print_block["layer_origin_mm"])) if L > 0
               else (x, y))
-    xy, top_tris = mesh_top(shape, mesh_res)
-    corners, weights = locate(xy, top_tris, *onto_top(shape, qx, qy))
     rim = on_rim(shape, x, y).ravel()
-    rc, rw = corners.copy(), weights.copy()
-    if rim.any():
-        rc[rim], rw[rim] = locate(xy, top_tris, *onto_top(shape, x.ravel()[rim], y.ravel()[rim]))
-    sigma = float(print_block["finish"]["sigma_mm"])
-    taps = (finish_taps(sigma / spacing[0]), finish_taps(sigma / spacing[1])) if sigma > 0 \
-        else None
-    return PrintedGrid(x, y, tris, spacing, corners, weights, taps, rim, rc, rw)
+    # one cast for the layer points and the rim points (held at themselves)
+    px, py = onto_top(shape, np.concatenate([np.ravel(qx), x.ravel()[rim]]),
+                      np.concatenate([np.ravel(qy), y.ravel()[rim]]))
+    corners, weights = locate(*mesh_top(shape, mesh_res), px, py)
+    n = x.size
+    rc, rw = corners[:n].copy(), weights[:n].copy()
+    rc[rim], rw[rim] = corners[n:], weights[n:]
+    return PrintedGrid(x, y, tris, spacing, corners[:n], weights[:n],
+                       float(print_block["finish"]["sigma_mm"]), rim, rc, rw)
