@@ -10,8 +10,12 @@ Each cell runs ``design()`` (in this process, one after the other), then the jud
 separate Mitsuba render of the exported ``jelly.stl`` at ``--verify-rays`` rays per pixel
 (another seed than the engine's own verification), blurred by 1 px (a real lamp is not a
 point), scored against the target by SSIM and correlation (both at unit mean; matrix.json
-also has the figures unblurred, under "unblurred"). It prints
-one row per cell and a table, and writes ``matrix.md`` and ``matrix.json`` to ``--work``.
+also has the figures unblurred, under "unblurred") and, for line art, by its stray light
+(``metrics.stray_light``: the share of the picture's light more than 3 px from every lit
+pixel of the target, unblurred). It prints one row per cell and a table, and writes
+``matrix.md``, ``matrix.json`` and a picture per cell (``SHAPE-TARGET.png``: the target, the
+exported jelly's caustic and the printed and finished one, each also at 5x gain, which
+shows the haze) to ``--work``.
 """
 
 from __future__ import annotations
@@ -41,8 +45,9 @@ def run_cell(shape: str, name: str, path: Path, a: argparse.Namespace) -> dict:
     import trimesh
 
     from worker.engine import images
+    from worker.engine.auto import line_art_share
     from worker.engine.design import design, plan
-    from worker.engine.metrics import fidelity
+    from worker.engine.metrics import fidelity, stray_light
     from worker.engine.mitsuba_render import render_mesh_caustic
     from worker.engine.params import DesignParams
 
@@ -59,8 +64,12 @@ def run_cell(shape: str, name: str, path: Path, a: argparse.Namespace) -> dict:
                             np.asarray(jelly.faces, np.int64), params.light_height_mm,
                             params.ior, p.extent_mm, p.image_hw, a.verify_rays,
                             seed=params.seed + 1000)
-    judge = fidelity(np.asarray(r.image, np.float64), p.target, blur_px=1.0)
-    sharp = fidelity(np.asarray(r.image, np.float64), p.target)
+    image = np.asarray(r.image, np.float64)
+    judge = fidelity(image, p.target, blur_px=1.0)
+    sharp = fidelity(image, p.target)
+    line_art = line_art_share(p.target) >= 0.5
+    stray = round(stray_light(image, p.target), 4) if line_art else None
+    shown = [image]
     printed = {}
     if a.printed:  # the same judge on the top as printed in the profile's layers and finished
         from worker.engine.verify import verify_printed
@@ -72,20 +81,45 @@ def run_cell(shape: str, name: str, path: Path, a: argparse.Namespace) -> dict:
             f = fidelity(img, p.target, blur_px=1.0)
             u = fidelity(img, p.target)
             printed[stage] = {**{k: round(v, 4) for k, v in f.items()},
-                              "unblurred": {k: round(v, 4) for k, v in u.items()}}
+                              "unblurred": {k: round(v, 4) for k, v in u.items()},
+                              "stray_light": round(stray_light(img, p.target), 4)
+                              if line_art else None}
+        shown.append(pv.finished)
+    sheet(p.target, shown, Path(a.work) / f"{shape}-{name}.png")
     return {"shape": shape, "target": name, "ssim": round(judge["ssim"], 4),
             "correlation": round(judge["correlation"], 4),
-            "unblurred": {k: round(v, 4) for k, v in sharp.items()}, "printed": printed,
+            "unblurred": {k: round(v, 4) for k, v in sharp.items()}, "stray_light": stray,
+            "printed": printed,
             "printer": params.printer, "wall_s": round(wall, 1),
             "seconds": result["seconds"], "extent_mm": result["extent_mm"],
             "lambda": result["lambda"], "engine_fidelity": result["fidelity"]}
 
 
+def sheet(target, renders, path: Path) -> None:
+    """One row of pictures: the target, then each render as it is and at 5x gain (each
+    scaled so its 99.5th percentile is white)."""
+    import numpy as np
+    from PIL import Image
+
+    from worker.engine.images import resize_to
+
+    tiles = [np.clip(target / max(float(target.max()), 1e-12), 0, 1)]
+    for img in renders:
+        img = resize_to(np.asarray(img, np.float64), target.shape)
+        v = img / max(float(np.percentile(img, 99.5)), 1e-12)
+        tiles += [np.clip(v, 0, 1), np.clip(5 * v, 0, 1)]
+    gap = np.ones((target.shape[0], 4))
+    row = np.concatenate([t for tile in tiles for t in (tile, gap)][:-1], axis=1)
+    Image.fromarray((row * 255).astype(np.uint8)).save(path)
+
+
 def table(rows: list[dict], shapes: list[str], names: list[str]) -> str:
-    """SSIM / correlation of jelly.stl (and of the top printed and finished) and wall."""
+    """SSIM / correlation of jelly.stl (and of the top printed and finished), the stray
+    light of line art (exported / printed and finished), and wall."""
     cell = {(r["shape"], r["target"]): r for r in rows}
     head = "| shape | " + " | ".join(
-        f"{n}: jelly.stl SSIM / corr, printed + finished SSIM / corr, wall" for n in names) + " |"
+        f"{n}: jelly.stl SSIM / corr, printed + finished SSIM / corr, stray light, wall"
+        for n in names) + " |"
     lines = [head, "|" + " --- |" * (len(names) + 1)]
     for s in shapes:
         vals = []
@@ -96,7 +130,13 @@ def table(rows: list[dict], shapes: list[str], names: list[str]) -> str:
                 continue
             fin = r["printed"].get("finished")
             pf = f"{fin['ssim']:.2f} / {fin['correlation']:.2f}" if fin else "-"
-            vals.append(f"{r['ssim']:.2f} / {r['correlation']:.2f}, {pf}, {r['wall_s']:.0f} s")
+            st = ""
+            if r.get("stray_light") is not None:
+                fs = fin.get("stray_light") if fin else None
+                st = f", stray {100 * r['stray_light']:.0f} %" + (
+                    f" / {100 * fs:.0f} %" if fs is not None else "")
+            vals.append(f"{r['ssim']:.2f} / {r['correlation']:.2f}, {pf}{st}, "
+                        f"{r['wall_s']:.0f} s")
         lines.append(f"| {s} | " + " | ".join(vals) + " |")
     return "\n".join(lines)
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from worker.engine import auto
-from worker.engine.ot import _canvas_density
+from worker.engine.ot import EMPTY, _canvas_density
 from worker.engine.params import DesignParams
 from worker.engine.shapes import DEFAULT_FILL, Shape
 
@@ -61,9 +61,50 @@ def test_canvas_keeps_the_picture_and_gives_the_margin_its_flat_share():
     # the extent's own light forms the picture, the margin keeps its flat share
     np.testing.assert_allclose(inner, t / t.mean())
     np.testing.assert_allclose(tau.sum() - inner.sum(), tau.size - t.size)
-    # the hemisphere keeps mapping its disk onto the extent itself
-    hemi = Shape.make("hemisphere")
-    assert _canvas_density(hemi, hemi.default_extent(1.0), t, 0.0)[0].shape == t.shape
+
+
+def test_hemisphere_canvas_is_its_lit_disk_with_the_picture_inside():
+    """The hemisphere's start maps its disk onto the lit disk: the picture where the extent
+    is, the disk's caps beyond it at the top's own density, nothing past the lit disk."""
+    sh = Shape.make("hemisphere")
+    t = text_like()
+    tau, (cx, cy) = _canvas_density(sh, sh.default_extent(1.0), t, floor=0.0)
+    lit = sh.lit_half_extents()[0]
+    assert cx == pytest.approx(lit, rel=0.03) and cy == pytest.approx(lit, rel=0.03)
+    pr = (tau.shape[0] - t.shape[0]) // 2
+    pc = (tau.shape[1] - t.shape[1]) // 2
+    assert pr > 0 and pc > 0
+    np.testing.assert_allclose(tau[pr:pr + t.shape[0], pc:pc + t.shape[1]], t / t.mean())
+    H, W = tau.shape
+    xs = -cx + (np.arange(W) + 0.5) * 2 * cx / W
+    ys = cy - (np.arange(H) + 0.5) * 2 * cy / H
+    rho = np.hypot(*np.meshgrid(xs, ys))
+    margin = np.ones(tau.shape, bool)
+    margin[pr:pr + t.shape[0], pc:pc + t.shape[1]] = False
+    np.testing.assert_allclose(tau[margin & (rho > lit)], EMPTY)
+    np.testing.assert_allclose(tau[margin & (rho <= lit)], 1.0)
+
+
+def test_hemisphere_start_sends_its_flanks_light_past_the_picture():
+    """The steep flanks steer light poorly; the start sends most of theirs beyond the
+    extent instead of into a line art's black background (mapping the disk onto the extent
+    sent all of it inside)."""
+    from worker.engine.ot import ot_transport_map, source_flux
+
+    sh = Shape.make("hemisphere")
+    n = 64
+    yy, xx = np.mgrid[0:n, 0:n]
+    rr = np.hypot(xx - n / 2 + 0.5, yy - n / 2 + 0.5)
+    ring = ((rr > 15) & (rr < 19)).astype(float)
+    ext = sh.default_extent(1.0)
+    grid = sh.grid_shape(48)
+    X, Y = ot_transport_map(sh, 300.0, ext, ring, grid)
+    x, y = sh.grid_xy(*grid)
+    w = source_flux(sh, 300.0, x, y)
+    flank = np.hypot(x, y) > 0.8 * sh.radius_mm
+    beyond = (np.abs(X) > ext[0] / 2) | (np.abs(Y) > ext[1] / 2)
+    assert (w * (flank & beyond)).sum() > 0.6 * (w * flank).sum()
+    assert (w * (~flank & beyond)).sum() < 0.2 * (w * ~flank).sum()
 
 
 def test_uniform_target_on_a_margin_canvas_is_uniform():
@@ -92,3 +133,42 @@ def test_smoothing_is_auto_by_default_and_can_be_overridden():
     p = DesignParams.from_preset("standard", smoothing=2e7)
     assert auto.resolved_smoothing(p.smoothing, text_like()) == 2e7
     assert auto.resolved_smoothing(0.0, text_like()) == 0.0
+
+
+def test_crease_is_auto_by_default_and_the_poster_keeps_its_squared_term():
+    assert DesignParams.from_preset("standard").crease is None
+    assert auto.resolved_crease(None, text_like()) == auto.CREASE > 0
+    assert DesignParams.from_preset("paper").crease == 0.0
+    assert auto.resolved_crease(0.0, text_like()) == 0.0
+
+
+def test_smoothing_penalty_is_squared_for_small_laplacians_and_linear_for_large():
+    from worker.engine.optimize import smoothing_penalty
+
+    c = 2e-5
+    small = np.array([1e-8, -1e-7, 1e-6])
+    np.testing.assert_allclose(smoothing_penalty(small, c), small**2, rtol=2e-3)
+    np.testing.assert_allclose(smoothing_penalty(small, 0.0), small**2)
+    big = np.array([1e-3, 2e-3, 4e-3])
+    pen = smoothing_penalty(big, c)
+    # linear: doubling the crease doubles its cost (a squared term would quadruple it)
+    np.testing.assert_allclose(pen[1:] / pen[:-1], 2.0, rtol=0.03)
+    np.testing.assert_allclose(pen, 2 * c * np.abs(big), rtol=0.03)
+    # a crease spread over k cells costs k times less per cell but k cells: no gain
+    assert smoothing_penalty(np.full(4, 1e-3 / 4), c).sum() == pytest.approx(pen[0], rel=0.1)
+    assert (np.full(4, 1e-3 / 4) ** 2).sum() < 0.3 * 1e-3**2
+
+
+def test_stray_light_counts_the_light_far_from_every_stroke():
+    from worker.engine.metrics import stray_light
+
+    t = text_like()
+    assert stray_light(t, t) == 0.0
+    far = __import__("scipy").ndimage.distance_transform_edt(t <= 0.5) > 3
+    haze = t + 0.05 * far
+    share = 0.05 * far.sum() / haze.sum()
+    assert stray_light(haze, t) == pytest.approx(share)
+    blurred = __import__("scipy").ndimage.gaussian_filter(t, 3.0)
+    assert 0.0 < stray_light(blurred, t) < stray_light(haze + blurred, t)
+    with pytest.raises(ValueError, match="differ"):
+        stray_light(t[:-1], t)

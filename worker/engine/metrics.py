@@ -46,3 +46,20 @@ def fidelity(caustic: np.ndarray, target: np.ndarray, blur_px: float = 0.0) -> d
         raise ValueError(f"caustic {caustic.shape} and target {target.shape} differ in size")
     c = ndimage.gaussian_filter(caustic, blur_px) if blur_px > 0 else caustic
     return {"ssim": ssim(c, target), "correlation": pearson(c, target)}
+
+
+def stray_light(caustic: np.ndarray, target: np.ndarray, px: float = 3.0) -> float:
+    """The share of the picture's light that lands more than ``px`` pixels from every lit
+    pixel of the target (lit: brighter than half the target's white): the haze over a dark
+    background that correlation forgives and SSIM and a diner do not. In [0, 1]; a figure
+    for line art and text (a photograph's dark greys count as background)."""
+    if caustic.shape != target.shape:
+        raise ValueError(f"caustic {caustic.shape} and target {target.shape} differ in size")
+    t = np.asarray(target, np.float64)
+    top = float(t.max())
+    if not top > 0:
+        raise ValueError("the target is black; there is no picture to judge")
+    far = ndimage.distance_transform_edt(t <= 0.5 * top) > px
+    c = np.clip(np.asarray(caustic, np.float64), 0.0, None)
+    total = float(c.sum())
+    return float(c[far].sum() / total) if total > 0 else 0.0

@@ -9,6 +9,9 @@ scene unit as we read it), so that the poster's lambda = 1e7 means what it meant
 Dividing both terms by the pixel count keeps Eq. (1)'s argmin and makes the image term
 a mean squared error of unit-mean images: independent of the light's power.
 
+The fast presets replace ``(L h)^2`` by ``smoothing_penalty``'s Charbonnier term, the same
+for small Laplacians and linear beyond ``params.crease`` (``paper`` keeps the poster's).
+
 Heights are held in millimetres; Adam's step is invariant to the gradient's scale, so a
 learning rate of 0.03 mm is the poster's 3e-5 (in metres).
 """
@@ -23,7 +26,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from .auto import resolved_dark_weight, resolved_smoothing
+from .auto import resolved_crease, resolved_dark_weight, resolved_smoothing
 from .params import DesignParams
 from .shapes import Shape, resample_heightmap
 
@@ -146,6 +149,7 @@ def optimize(
     levels = level_resolutions(shape, params)
     lam = resolved_smoothing(params.smoothing, target, shape.kind)
     dark = resolved_dark_weight(params.dark_weight, target)
+    crease = resolved_crease(params.crease, target)
 
     h_np = np.asarray(state.heightmap, np.float64)
     it = state.iteration
@@ -196,7 +200,8 @@ def optimize(
                 hm = h * 1e-3
                 lap = (hm[2:, 1:-1] + hm[:-2, 1:-1] + hm[1:-1, 2:] + hm[1:-1, :-2]
                        - 4.0 * hm[1:-1, 1:-1])
-                smooth_loss = lam * dr.sum(lap * lap, axis=None) / npix_final
+                smooth_loss = lam * dr.sum(smoothing_penalty(lap, crease),
+                                           axis=None) / npix_final
                 loss = image_loss + smooth_loss
             else:
                 smooth_loss = None
@@ -238,6 +243,18 @@ def final_lr_factor(frac: float, floor: float) -> float:
 def _host(h: Any) -> np.ndarray:
     """A Dr.Jit heightmap tensor as float64 numpy."""
     return h.numpy().astype(np.float64)
+
+
+def smoothing_penalty(lap: Any, crease: float) -> Any:
+    """The smoothing term of each 5-point Laplacian ``lap`` (metres; numpy or Dr.Jit): the
+    poster's ``lap^2`` for ``crease`` 0, else the Charbonnier ``2 c^2 (sqrt(1 + (lap/c)^2)
+    - 1)``, equal to ``lap^2`` where ``|lap| << c`` and growing as ``2 c |lap|`` beyond. A
+    squared term always prefers to spread a crease over many cells; this one charges a
+    crease by its size alone, so the top can fold its light sharply away from a black
+    background (a line's edge) while small relief stays as smooth as the poster's."""
+    if crease <= 0:
+        return lap * lap
+    return 2.0 * crease * crease * ((1.0 + (lap / crease) ** 2) ** 0.5 - 1.0)
 
 
 def laplacian_energy(h: np.ndarray) -> float:

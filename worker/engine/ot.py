@@ -41,6 +41,7 @@ from .fastrender import top_geometry
 from .shapes import Shape, resample_heightmap
 
 FIT_MAX_RES = 64  # long side of the grid of the landing fit
+EMPTY = 1e-3  # canvas density where no light can go (the hemisphere's corners)
 
 
 def _poisson_neumann(rhs: np.ndarray, wy: float = 1.0, wx: float = 1.0) -> np.ndarray:
@@ -143,14 +144,19 @@ def _canvas_density(shape: Shape, extent_mm: tuple[float, float], t: np.ndarray,
     H, W = t.shape
     top = t.max()
     t = t / top if top > 0 else np.ones_like(t)
-    pc = pr = 0
-    if shape.kind != "hemisphere":
-        lx, ly = shape.lit_half_extents()
-        pc = max(0, int(round((lx - ex / 2) * W / ex)))
-        pr = max(0, int(round((ly - ey / 2) * H / ey)))
+    lx, ly = shape.lit_half_extents()
+    pc = max(0, int(round((lx - ex / 2) * W / ex)))
+    pr = max(0, int(round((ly - ey / 2) * H / ey)))
     inner = t + floor * t.mean()
     tau = np.pad(inner / inner.mean(), ((pr, pr), (pc, pc)), constant_values=1.0)
-    return tau, (ex / 2 * (W + 2 * pc) / W, ey / 2 * (H + 2 * pr) / H)
+    half = (ex / 2 * (W + 2 * pc) / W, ey / 2 * (H + 2 * pr) / H)
+    if shape.kind == "hemisphere" and (pr or pc):  # no light reaches beyond the lit disk
+        Hc, Wc = tau.shape
+        xs = -half[0] + (np.arange(Wc) + 0.5) * 2 * half[0] / Wc
+        ys = half[1] - (np.arange(Hc) + 0.5) * 2 * half[1] / Hc
+        margin = np.pad(np.zeros((H, W), bool), ((pr, pr), (pc, pc)), constant_values=True)
+        tau = np.where(margin & (np.hypot(*np.meshgrid(xs, ys)) > lx), EMPTY, tau)
+    return tau, half
 
 
 def ot_transport_map(shape: Shape, light_height_mm: float, extent_mm: tuple[float, float],
@@ -184,10 +190,13 @@ def ot_transport_map(shape: Shape, light_height_mm: float, extent_mm: tuple[floa
     m2 = source_flux(shape, light_height_mm, X2, Y2)
 
     def initial(px, py):
-        if shape.kind == "hemisphere":
+        if shape.kind == "hemisphere":  # the disk onto the canvas's lit disk
+            lit = shape.lit_half_extents()[0]
             u, v = px / hx, py / hy
             rho = np.hypot(u, v)
             s = np.where(rho > 1, 1 / np.maximum(rho, 1e-12), 1.0)
+            if min(cx, cy) >= 0.98 * lit:  # the canvas holds the lit disk
+                return u * s * lit / cx, v * s * lit / cy
             return _disk_to_square(u * s, v * s)
         return px / hx, py / hy
 

@@ -73,6 +73,13 @@ class DesignParams(BaseModel):
         "from the target (auto.resolved_dark_weight: on for line art and text, off for a "
         "photograph); 0 switches it off.",
     )
+    crease: float | None = Field(
+        None, ge=0.0, le=1.0, description="Where the smoothing term turns from squared to "
+        "linear: a Charbonnier penalty 2 c^2 (sqrt(1 + (L / c)^2) - 1) of each 5-point "
+        "Laplacian L (metres, as lambda's term), so the top may crease where the picture "
+        "tears (a line's edge against a black background) while small relief stays smooth. "
+        "None chooses it (auto.resolved_crease); 0 keeps the poster's squared Laplacian.",
+    )
     init: InitKind = "ot"
     mesh_aware: bool = Field(
         True, description="The last coarse-to-fine level renders the flat facets of the "
@@ -183,7 +190,7 @@ PRESETS: dict[str, dict[str, object]] = {
     "paper": dict(
         renderer="mitsuba", render_res=256, heightmap_res=256, upsampling_steps=3,
         iterations=1000, learning_rate=0.03, level_lr_scale=1.0, final_lr_decay=1.0, spp=256,
-        smoothing=1.0e7,
+        smoothing=1.0e7, crease=0.0,
         init="flat", mesh_res=256, verify_spp=256, preview_every=10, checkpoint_every=25,
     ),
 }
