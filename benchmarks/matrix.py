@@ -69,6 +69,7 @@ def run_cell(shape: str, name: str, path: Path, a: argparse.Namespace) -> dict:
     sharp = fidelity(image, p.target)
     line_art = line_art_share(p.target) >= 0.5
     stray = round(stray_light(image, p.target), 4) if line_art else None
+    balance = round(left_right(image, p.target), 3) if line_art else None
     shown = [image]
     printed = {}
     if a.printed:  # the same judge on the top as printed in the profile's layers and finished
@@ -89,10 +90,21 @@ def run_cell(shape: str, name: str, path: Path, a: argparse.Namespace) -> dict:
     return {"shape": shape, "target": name, "ssim": round(judge["ssim"], 4),
             "correlation": round(judge["correlation"], 4),
             "unblurred": {k: round(v, 4) for k, v in sharp.items()}, "stray_light": stray,
+            "left_right": balance,
             "printed": printed,
             "printer": params.printer, "wall_s": round(wall, 1),
             "seconds": result["seconds"], "extent_mm": result["extent_mm"],
             "lambda": result["lambda"], "engine_fidelity": result["fidelity"]}
+
+
+def left_right(image, target) -> float:
+    """The mean brightness of the target's lit pixels in the picture's left half over that
+    in its right half (1 when a text is as bright on both sides)."""
+    import numpy as np
+
+    lit = target > 0.5 * float(target.max())
+    half = np.arange(target.shape[1])[None, :] < target.shape[1] // 2
+    return float(image[lit & half].mean() / max(float(image[lit & ~half].mean()), 1e-30))
 
 
 def sheet(target, renders, path: Path) -> None:

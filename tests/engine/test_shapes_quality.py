@@ -137,9 +137,9 @@ def test_smoothing_is_auto_by_default_and_can_be_overridden():
 
 def test_crease_is_auto_by_default_and_the_poster_keeps_its_squared_term():
     assert DesignParams.from_preset("standard").crease is None
-    assert auto.resolved_crease(None, text_like()) == auto.CREASE > 0
+    assert auto.resolved_crease(None) == auto.CREASE > 0
     assert DesignParams.from_preset("paper").crease == 0.0
-    assert auto.resolved_crease(0.0, text_like()) == 0.0
+    assert auto.resolved_crease(0.0) == 0.0
 
 
 def test_smoothing_penalty_is_squared_for_small_laplacians_and_linear_for_large():

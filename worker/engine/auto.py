@@ -39,7 +39,7 @@ LINE_ART_SMOOTHING = 3.0e7
 # the half-cylinder SSIM 0.61 / 0.53, the prism 0.58 / 0.53 (the cube 0.62 / 0.66, within
 # its spread).
 LINE_ART_SMOOTHING_BY_SHAPE = {"hemisphere": 1.0e8}
-CREASE = 5.0e-5
+CREASE = 2.0e-5
 LINE_ART_DARK_WEIGHT = 3.0  # text: cube SSIM 0.64 -> 0.66, prism 0.53 -> 0.55 against 1.0
 
 
@@ -83,8 +83,10 @@ def resolved_dark_weight(dark_weight: float | None, target: np.ndarray) -> float
     return LINE_ART_DARK_WEIGHT * line_art_share(target)
 
 
-def resolved_crease(crease: float | None, target: np.ndarray) -> float:
+def resolved_crease(crease: float | None) -> float:
     """The Laplacian (metres) where the smoothing term turns linear: the given one, or
-    ``CREASE`` for None (0: the poster's squared Laplacian)."""
-    del target  # one value serves line art and photographs alike (benchmarks/results-haze)
+    ``CREASE`` for None (0: the poster's squared Laplacian). One value serves line art and
+    photographs alike: on the camera photograph it changes nothing (r 0.924 squared, 0.928 at
+    2e-5, 0.929 at 5e-5), on line art the smaller the sharper down to 2e-5 (ring SSIM 0.79 at
+    5e-5, 0.83 at 2e-5, 0.83 at 1e-5; benchmarks/results-haze)."""
     return float(crease) if crease is not None else CREASE
