@@ -64,6 +64,13 @@ class JobCreated(BaseModel):
     links: JobLinks
 
 
+class RanOn(BaseModel):
+    host: str = Field(description="The worker's host name")
+    queue: str | None = Field(None, description="The queue it took the job from")
+    variant: str | None = Field(None, description="Mitsuba variant (llvm_ad_rgb: CPU, "
+                                "cuda_ad_rgb: NVIDIA GPU); known once the engine started")
+
+
 class JobInfo(BaseModel):
     id: str
     status: JobState
@@ -81,6 +88,7 @@ class JobInfo(BaseModel):
     cancel_requested: bool = False
     error: str | None = Field(None, description="One line, only when failed")
     notice: str | None = None
+    ran_on: RanOn | None = Field(None, description="Where the design runs or ran")
     callback_url: str | None = None
     params: dict | None = None
     links: JobLinks

@@ -81,6 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     w = sub.add_parser("worker", help="run an RQ worker for design jobs")
     w.add_argument("--burst", action="store_true", help="exit when the queue is empty")
+    from worker.service import add_worker_options
+
+    add_worker_options(w)
 
     k = sub.add_parser("keys", help="API keys of the service (in the storage folder)")
     ks = k.add_subparsers(dest="keys_command", required=True)
@@ -208,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "worker":
         from worker.service import run_worker
 
-        run_worker(burst=args.burst)
+        run_worker(burst=args.burst, queues=args.queue, variant=args.variant)
         return 0
     return EXIT_USAGE
 

@@ -1,9 +1,12 @@
-"""The RQ adapter: one job = one design in its own folder.
+"""The RQ adapter: one job = one design in a local scratch folder, its files in the storage.
 
-The API stores ``upload.<ext>`` and ``params.json`` in ``storage/<job id>/`` and enqueues
-``"worker.jobs.run_design"`` by name with that folder. ``run_design`` reads them, calls the
-engine, reports progress into ``job.meta`` and writes ``status.json`` when it ends, so a
-finished job is still listed after Redis has forgotten it.
+The API stores ``upload.<ext>`` and ``params.json`` under the job's id in the job storage
+(``app.core.storage``: a folder, or an S3 bucket) and enqueues ``"worker.jobs.run_design"``
+by name with the job's id: no path travels through the queue. ``run_design`` fetches the
+inputs (and a checkpoint, when the job resumes after its worker died, maybe on another
+machine) into ``<scratch>/<job id>/``, calls the engine there, uploads the files as they
+appear (``worker.uploads``), reports progress into ``job.meta`` and writes ``status.json``
+when it ends, so a finished job is still listed after Redis has forgotten it.
 
 Redis is a convenience to a running design, not a lifeline: progress writes and the cancel
 check are best-effort, so a design rides through a Redis outage and ``status.json`` tells
@@ -20,6 +23,8 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shutil
+import socket
 import threading
 import time
 from pathlib import Path
@@ -64,11 +69,10 @@ def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
     atomic_write(path, json.dumps(data, indent=1))
 
 
-def find_upload(job_dir: Path) -> Path:
-    """The uploaded target image of a job folder."""
-    for p in sorted(job_dir.glob(f"{UPLOAD_PREFIX}.*")):
-        return p
-    raise FileNotFoundError(f"no uploaded image in {job_dir}")
+def upload_name(names: set[str]) -> str | None:
+    """The uploaded target image among a job's file names."""
+    found = sorted(n for n in names if n.startswith(f"{UPLOAD_PREFIX}."))
+    return found[0] if found else None
 
 
 def _one_line(exc: BaseException) -> str:
@@ -76,19 +80,11 @@ def _one_line(exc: BaseException) -> str:
     return text[:500]
 
 
-def _read_json(path: Path) -> dict[str, Any] | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-
-
-def record_end(conn: Any, folder: Path, stored: dict[str, Any], state: str,
+def record_end(conn: Any, storage: Any, job_id: str, stored: dict[str, Any], state: str,
                error: str | None, seconds: float | None) -> None:
     """Best-effort bookkeeping when a job ends: the owner's quota, the metrics, the webhook."""
     from redis.exceptions import RedisError
 
-    job_id = folder.name
     try:
         pipe = conn.pipeline()
         if stored.get("owner"):
@@ -103,7 +99,11 @@ def record_end(conn: Any, folder: Path, stored: dict[str, Any], state: str,
         pipe.execute()
     except RedisError as exc:
         log.warning("job %s: could not record its end in Redis: %s", job_id, exc)
-    hook = _read_json(folder / WEBHOOK_FILE)
+    try:
+        hook = storage.get_json(job_id, WEBHOOK_FILE)
+    except Exception as exc:  # noqa: BLE001 - storage down: no notice rather than no end
+        log.warning("job %s: webhook settings unreadable: %s", job_id, exc)
+        hook = None
     if hook:
         from worker.webhooks import schedule
 
@@ -121,24 +121,32 @@ def record_end(conn: Any, folder: Path, stored: dict[str, Any], state: str,
 
 
 class _CancelWatcher(threading.Thread):
-    """Polls the cancel flag (and the job folder: a deleted job stops too). Once set, the
+    """Polls the cancel flag (and, every ``exists_every`` polls, the job's params.json in the
+    storage: a deleted job stops too). Once set, the
     design's own check gets ``CANCEL_GRACE_S``; if the work horse is still busy then (in a
     long render, the mesh export, the OT start), the watcher records the job as cancelled
     and asks this job's RQ worker to stop it (``send_stop_job_command``: the job ends
     STOPPED, never re-queued)."""
 
-    def __init__(self, job: Any, folder: Path, on_hard_stop: Any, interval_s: float = 0.5):
+    def __init__(self, job: Any, storage: Any, job_id: str, on_hard_stop: Any,
+                 interval_s: float = 0.5, exists_every: int = 1):
         super().__init__(name="cancel-watcher", daemon=True)
-        self.job, self.folder, self.on_hard_stop = job, folder, on_hard_stop
-        self.interval_s = interval_s
+        self.job, self.storage, self.job_id = job, storage, job_id
+        self.on_hard_stop = on_hard_stop
+        self.interval_s, self.exists_every, self.polls = interval_s, exists_every, 0
         self.requested = threading.Event()
         self.done = threading.Event()
 
     def flagged(self) -> bool:
         from redis.exceptions import RedisError
 
-        if not (self.folder / PARAMS_FILE).is_file():
-            return True
+        self.polls += 1
+        if self.polls % self.exists_every == 0:
+            try:
+                if not self.storage.exists(self.job_id, PARAMS_FILE):
+                    return True
+            except Exception:  # noqa: BLE001 - storage unreachable: keep designing
+                pass
         try:
             return bool(self.job.connection.exists(cancel_key(self.job.id)))
         except RedisError:
@@ -171,34 +179,53 @@ class _CancelWatcher(threading.Thread):
             os._exit(1)  # the worker did not stop us: end the horse ourselves
 
 
-def run_design(job_dir: str) -> dict[str, Any]:
-    """Run the design stored in ``job_dir``; return a small JSON-able summary.
+def run_design(job_ref: str) -> dict[str, Any]:
+    """Run the design of job ``job_ref`` (its id; a job folder's path, as older APIs sent,
+    names the same job); return a small JSON-able summary.
 
     Ends in one of three ways, each recorded in ``status.json`` and ``job.meta['state']``:
     succeeded (returns), cancelled (returns, ``state == 'cancelled'``, or the work horse is
     stopped by its worker when the design did not stop by itself), failed (raises, with a
     one-line reason in ``meta['error']``; the traceback goes to the worker's log only).
-    A failure never retries: only a work horse that died (SIGKILL, OOM) is re-queued by
-    RQ's ``Retry``, and the new run resumes from ``checkpoint.npz``.
+    A failure never retries: only a work horse that died (SIGKILL, OOM, its worker gone) is
+    re-queued by RQ's ``Retry``, and the new run, on whichever worker takes it, resumes
+    from the ``checkpoint.npz`` uploaded to the storage.
     """
     from redis.exceptions import RedisError
     from rq import get_current_job
 
-    folder = Path(job_dir)
+    from app.core.config import get_settings
+    from app.core.storage import storage_for
+    from worker.uploads import Uploader
+
+    settings = get_settings()
+    storage = storage_for(settings)
+    job_id = Path(job_ref).name
     job = get_current_job()
-    stored = _read_json(folder / PARAMS_FILE) or {}
-    ended = _read_json(folder / STATUS_FILE)
+    meta: dict[str, Any] = job.meta if job is not None else {}
+    stored = storage.get_json(job_id, PARAMS_FILE)
+    if stored is None:
+        message = (f"The job's files are not in this worker's storage ({storage.where(job_id)}):"
+                   " the API and its workers must use the same EDIBLE_CAUSTICS_STORAGE_URL")
+        log.error("job %s: %s", job_id, message)
+        meta.update(state="failed", error=message)
+        if job is not None:
+            job.retries_left = 0
+            job.save_meta()
+        raise RuntimeError(message)
+    ended = storage.get_json(job_id, STATUS_FILE)
     if ended is not None and ended.get("status") in ("succeeded", "cancelled"):
         # Re-queued after it had ended (its worker died while telling Redis): nothing to do.
         return {"status": ended["status"]}
-    meta: dict[str, Any] = job.meta if job is not None else {}
     # RQ decrements retries_left each time it re-queues a job whose work horse died.
     retries = int(meta.get("kill_retries", 0))
     left = job.retries_left if job is not None and job.retries_left is not None else retries
     attempt = 1 + max(0, retries - left)
     started = time.time()
+    ran_on = {"host": socket.gethostname(), "queue": job.origin if job is not None else None,
+              "variant": os.environ.get("EDIBLE_CAUSTICS_VARIANT") or None}
     meta.update(state="running", stage="start", attempt=attempt, pid=os.getpid(),
-                started_at=started, error=None)
+                started_at=started, error=None, ran_on=ran_on)
     if attempt > 1:
         meta["notice"] = "The worker stopped during this design; it resumed from its checkpoint"
     last_warning = [0.0]
@@ -211,7 +238,7 @@ def run_design(job_dir: str) -> dict[str, Any]:
         except RedisError as exc:  # best-effort: the design goes on without Redis
             if time.monotonic() - last_warning[0] > 30:
                 last_warning[0] = time.monotonic()
-                log.warning("job %s: progress not saved (Redis: %s)", folder.name, exc)
+                log.warning("job %s: progress not saved (Redis: %s)", job_id, exc)
 
     save_meta()
     finished = threading.Lock()
@@ -220,26 +247,31 @@ def run_design(job_dir: str) -> dict[str, Any]:
     def finish(state: str, error: str | None = None, **extra: Any) -> dict[str, Any]:
         with finished:
             status = {"status": state, "error": error, "finished_at": time.time(),
-                      "attempt": attempt, **extra}
-            if not (folder / PARAMS_FILE).is_file():  # deleted meanwhile: leave no trace
+                      "attempt": attempt, "ran_on": ran_on, **extra}
+            if not storage.exists(job_id, PARAMS_FILE):  # deleted meanwhile: leave no trace
                 if job is not None and not recorded:
                     recorded.append(state)
-                    record_end(job.connection, folder, stored, "cancelled", None, None)
+                    record_end(job.connection, storage, job_id, stored, "cancelled", None,
+                               None)
                 return status
-            if (folder / STATUS_FILE).is_file() and state != "succeeded":
-                old = _read_json(folder / STATUS_FILE) or {}
+            if state != "succeeded":
+                old = storage.get_json(job_id, STATUS_FILE) or {}
                 if old.get("status") == "cancelled":
                     return old
-            write_json_atomic(folder / STATUS_FILE, status)
+            storage.put_json(job_id, STATUS_FILE, status)
             meta.update(state=state, error=error)
             save_meta()
             if job is not None and not recorded:
                 recorded.append(state)
-                record_end(job.connection, folder, stored, state, error,
+                record_end(job.connection, storage, job_id, stored, state, error,
                            time.time() - started)
             return status
 
-    watcher = _CancelWatcher(job, folder, lambda: finish("cancelled")) if job else None
+    scratch = settings.effective_scratch_dir / job_id
+    uploader = Uploader(storage, job_id, scratch, extra=(CHECKPOINT_FILE,))
+    watcher = (_CancelWatcher(job, storage, job_id, lambda: finish("cancelled"),
+                              exists_every=1 if storage.kind == "local" else 6)
+               if job else None)
 
     def should_cancel() -> bool:
         return watcher is not None and (watcher.requested.is_set() or watcher.flagged())
@@ -252,25 +284,45 @@ def run_design(job_dir: str) -> dict[str, Any]:
             percent=round(100.0 * float(p.fraction), 1),
         )
         save_meta()
+        uploader.poke()
+
+    def discard(checkpoint: bool) -> None:
+        """Drop the scratch folder (and the stored checkpoint: only a killed design resumes)."""
+        shutil.rmtree(scratch, ignore_errors=True)
+        if checkpoint:
+            try:
+                storage.delete(job_id, CHECKPOINT_FILE)
+            except Exception as exc:  # noqa: BLE001 - the reaper deletes it with the job
+                log.warning("job %s: checkpoint not deleted: %s", job_id, exc)
 
     if watcher is not None:
         watcher.start()
     try:
+        _prepare_scratch(settings, storage, job_id, scratch)
+        uploader.start()
         # Imported here, in the work horse, never in the forking parent (see module doc).
         from worker.engine.design import Cancelled, design
         from worker.engine.images import load_target
         from worker.engine.params import DesignParams
 
         params = DesignParams.model_validate(stored["params"])
-        target = load_target(find_upload(folder))
+        target = load_target(scratch / (upload_name(storage.names(job_id)) or UPLOAD_PREFIX))
         if should_cancel():
+            uploader.stop()
+            discard(True)
             return finish("cancelled")
         try:
-            result = design(target, params, folder, on_progress=on_progress,
+            result = design(target, params, scratch, on_progress=on_progress,
                             should_cancel=should_cancel)
         except Cancelled:
-            log.info("job %s cancelled", folder.name)
+            log.info("job %s cancelled", job_id)
+            uploader.stop()
+            discard(True)
             return finish("cancelled")
+        ran_on["variant"] = (result.get("engine") or {}).get("variant") or ran_on["variant"]
+        meta["ran_on"] = ran_on
+        (scratch / CHECKPOINT_FILE).unlink(missing_ok=True)  # only a stopped design resumes
+        uploader.finish()  # every file is stored before the job counts as succeeded
     except BaseException as exc:
         # Not retried: RQ's Retry is meant for a work horse that died, not for an error.
         if job is not None:
@@ -281,13 +333,44 @@ def run_design(job_dir: str) -> dict[str, Any]:
             message = "The design took longer than the time limit; use a smaller preset"
         else:
             message = f"Internal error in the design worker ({type(exc).__name__}); see its log"
-        log.exception("job %s failed: %s", folder.name, message)
+        log.exception("job %s failed: %s", job_id, message)
+        uploader.stop()
+        discard(True)
         finish("failed", message)
         raise
     finally:
         if watcher is not None:
             watcher.done.set()
-    (folder / CHECKPOINT_FILE).unlink(missing_ok=True)  # only a stopped design resumes
-    finish("succeeded", files=sorted(p.name for p in folder.iterdir() if p.is_file()))
+    discard(True)
+    files = sorted(n for n in storage.names(job_id) if n in uploader.names)
+    finish("succeeded", files=files, stored_bytes=sum(uploader.stored.values()),
+           file_bytes=sum(uploader.plain.values()))
     return {"status": "succeeded", "caustic": "caustic.png",
             "summary": {k: v for k, v in result.items() if isinstance(v, (int, float, str))}}
+
+
+STALE_SCRATCH_S = 24 * 3600
+
+
+def _prepare_scratch(settings: Any, storage: Any, job_id: str, scratch: Path) -> None:
+    """Fill ``scratch`` with the job's inputs: the uploaded image and, when the storage has
+    one, the checkpoint of an earlier attempt (it wins over a local leftover). Refuses (a
+    ValueError for the user) when the scratch disk is nearly full; removes other jobs'
+    scratch folders untouched for a day (left by a killed worker)."""
+    root = scratch.parent
+    root.mkdir(parents=True, exist_ok=True)
+    now = time.time()
+    for d in root.iterdir():
+        try:
+            if d != scratch and d.is_dir() and d.stat().st_mtime < now - STALE_SCRATCH_S:
+                shutil.rmtree(d, ignore_errors=True)
+        except OSError:
+            pass
+    if shutil.disk_usage(root).free < settings.min_free_bytes:
+        raise ValueError("The design worker's scratch disk is nearly full; try again later")
+    scratch.mkdir(exist_ok=True)
+    name = upload_name(storage.names(job_id))
+    if name is None or not storage.fetch(job_id, name, scratch / name):
+        raise ValueError("The job's uploaded image is missing; submit it again")
+    if storage.fetch(job_id, CHECKPOINT_FILE, scratch / CHECKPOINT_FILE):
+        log.info("job %s: resuming from the stored checkpoint", job_id)

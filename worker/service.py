@@ -216,6 +216,14 @@ def _prompt_worker_class() -> type:
             self.pubsub_thread = self.pubsub.run_in_thread(
                 sleep_time=1.0, daemon=True, exception_handler=self._pubsub_exception_handler)
 
+        def get_heartbeat_ttl(self, job, working_time=0.0):  # type: ignore[override]
+            # RQ adds a fixed 60 s; here twice the beat, so that with a short beat
+            # (EDIBLE_CAUSTICS_WORKER_HEARTBEAT_S) a dead worker's job is re-queued soon.
+            beat = self.job_monitoring_interval
+            if job.timeout and job.timeout > 0:
+                beat = min(job.timeout - working_time, beat)
+            return int(beat) + 2 * self.job_monitoring_interval
+
         def heartbeat(self, *args, **kwargs):  # type: ignore[override]
             try:
                 return super().heartbeat(*args, **kwargs)
@@ -270,10 +278,13 @@ def _wait_for_redis_up(url: str) -> None:
             delay = min(delay * 2, 10.0)
 
 
-def run_worker(burst: bool = False) -> bool:
-    """An RQ worker on the configured Redis and queue; returns when stopped (or, with
-    ``burst``, when the queue is empty). Each job runs in a forked work horse that imports
-    the engine itself. A thread of this process delivers the webhooks."""
+def run_worker(burst: bool = False, queues: list[str] | None = None,
+               variant: str | None = None) -> bool:
+    """An RQ worker on the configured Redis and queues (default: the settings' queue);
+    returns when stopped (or, with ``burst``, when the queues are empty). Each job runs in a
+    forked work horse that imports the engine itself, with ``variant`` (e.g. cuda_ad_rgb on
+    a GPU machine; default: the GPU's when one answers, else llvm_ad_rgb). A thread of this
+    process delivers the webhooks."""
     from redis import Redis
     from rq import Queue
 
@@ -282,11 +293,15 @@ def run_worker(burst: bool = False) -> bool:
     _PromptWorker = _prompt_worker_class()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     settings = get_settings()
+    if variant:
+        os.environ["EDIBLE_CAUSTICS_VARIANT"] = variant  # the horse's init_mitsuba reads it
     _wait_for_redis_up(settings.effective_redis_url)
     conn = Redis.from_url(settings.effective_redis_url, socket_connect_timeout=5,
                           socket_timeout=30, health_check_interval=30)
-    queue = Queue(settings.queue_name, connection=conn, default_timeout=settings.job_timeout_s)
-    worker = _PromptWorker([queue], connection=conn, default_result_ttl=settings.redis_ttl_s)
+    names = queues or [settings.queue_name]
+    qs = [Queue(n, connection=conn, default_timeout=settings.job_timeout_s) for n in names]
+    worker = _PromptWorker(qs, connection=conn, default_result_ttl=settings.redis_ttl_s,
+                           job_monitoring_interval=settings.worker_heartbeat_s)
     hooks = (settings.webhook_backoff_s, settings.webhook_timeout_s,
              settings.webhook_allow_private)
     sender = Sender(conn, *hooks)
@@ -302,6 +317,16 @@ def run_worker(burst: bool = False) -> bool:
                 log.warning("webhooks not delivered: %s", exc)
 
 
+def add_worker_options(parser: argparse.ArgumentParser) -> None:
+    """The worker's --queue and --variant (shared with ``edible-caustics worker``)."""
+    parser.add_argument("--queue", action="append", metavar="NAME", help="take jobs from "
+                        "this queue (repeatable; first listed first; default: "
+                        "EDIBLE_CAUSTICS_QUEUE_NAME): a GPU machine serves its own queue, "
+                        "which APIs with EDIBLE_CAUSTICS_QUEUE_NAME=NAME fill")
+    parser.add_argument("--variant", choices=["llvm_ad_rgb", "cuda_ad_rgb"], help="Mitsuba "
+                        "variant (default: cuda_ad_rgb when an NVIDIA GPU answers)")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m worker.service")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -310,11 +335,12 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--port", type=int, default=8000)
     w = sub.add_parser("worker", help="one RQ worker")
     w.add_argument("--burst", action="store_true", help="exit when the queue is empty")
+    add_worker_options(w)
     args = parser.parse_args(argv)
     if args.command == "serve":
         serve(args.host, args.port)
         return 0
-    run_worker(burst=args.burst)
+    run_worker(burst=args.burst, queues=args.queue, variant=args.variant)
     return 0
 
 

@@ -1,4 +1,5 @@
-"""FastAPI dependencies: settings, the Redis connection, the RQ queue and the caller."""
+"""FastAPI dependencies: settings, the Redis connection, the RQ queue, the job storage and
+the caller."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from rq import Queue
 
 from app.core.config import Settings, get_settings
 from app.core.keys import KEYRING, ApiKey
+from app.core.storage import JobStorage, storage_for
 
 
 @lru_cache(maxsize=8)
@@ -40,6 +42,13 @@ async def get_queue(settings: SettingsDep, redis: RedisDep) -> Queue:
 
 
 QueueDep = Annotated[Queue, Depends(get_queue)]
+
+
+async def get_storage(settings: SettingsDep) -> JobStorage:
+    return storage_for(settings)
+
+
+StorageDep = Annotated[JobStorage, Depends(get_storage)]
 
 _bearer = HTTPBearer(auto_error=False, description="An API key (`edible-caustics keys "
                      "create NAME`) or a job's token")

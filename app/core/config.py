@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
+from typing import Literal
 
 from pydantic import AliasChoices, Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -26,7 +27,24 @@ class Settings(BaseSettings):
         description="Redis to use; unset: `serve` starts an embedded one, others use "
         f"{DEFAULT_REDIS_URL}.",
     )
-    storage_dir: Path = Field(Path("storage"), description="Job folders live in here.")
+    storage_dir: Path = Field(Path("storage"), description="Job folders live in here "
+                              "(with an S3 storage URL: only the API keys and, by default, "
+                              "the workers' scratch folder).")
+    storage_url: str | None = Field(
+        None, description="s3://BUCKET/PREFIX: keep every job's files in S3-compatible object "
+        "storage (boto3's AWS_ENDPOINT_URL, AWS_ACCESS_KEY_ID, ... configure it); unset: the "
+        "storage folder.")
+    scratch_dir: Path | None = Field(None, description="Where a worker designs before it "
+                                     "uploads (default: <storage_dir>/.scratch).")
+    downloads: Literal["stream", "redirect"] = Field(
+        "stream", description="With S3: stream files through the API, or answer 307 to a "
+        "presigned URL.")
+    s3_public_url: str | None = Field(None, description="The S3 endpoint as browsers reach "
+                                      "it, for presigned URLs (default: AWS_ENDPOINT_URL).")
+    download_url_expires_s: int = Field(900, ge=10, le=7 * 24 * 3600)
+    worker_heartbeat_s: int = Field(30, ge=1, le=600, description="A worker beats this often; "
+                                    "a job whose worker stops beating for twice as long "
+                                    "again is re-queued.")
     queue_name: str = Field("designs", min_length=1)
     job_timeout_s: int = Field(2 * 3600, ge=10, description="A design is stopped after this.")
     retention_days: float = Field(7.0, gt=0, le=3650, description="Ended jobs and their files "
@@ -56,7 +74,9 @@ class Settings(BaseSettings):
     standard_max_memory_gb: float = Field(6.0, gt=0, description="Memory estimate open to "
                                           "everyone, likewise.")
     min_free_bytes: int = Field(1 << 30, ge=0, description="Refuse new jobs (507) when the "
-                                "storage's disk has less free space than this.")
+                                "storage folder's disk has less free space than this (local "
+                                "storage), and a worker refuses a design when its scratch "
+                                "disk has less.")
     retry_after_s: int = Field(10, ge=1, description="Retry-After of 429 / 503 answers.")
     idempotency_ttl_s: int = Field(DAY_S, ge=60)
     list_page_max: int = Field(100, ge=1, le=1000)
@@ -80,6 +100,20 @@ class Settings(BaseSettings):
         if not v.startswith(("redis://", "rediss://", "unix://")):
             raise ValueError("REDIS_URL must start with redis://, rediss:// or unix://")
         return v
+
+    @field_validator("storage_url")
+    @classmethod
+    def _check_storage_url(cls, v: str | None) -> str | None:
+        if v in (None, ""):
+            return None
+        from app.core.storage import parse_s3_url
+
+        parse_s3_url(v)
+        return v
+
+    @property
+    def effective_scratch_dir(self) -> Path:
+        return self.scratch_dir or self.storage_dir / ".scratch"
 
     @property
     def effective_redis_url(self) -> str:

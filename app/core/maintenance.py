@@ -12,6 +12,7 @@ from collections.abc import Callable
 
 from app.core import store
 from app.core.config import Settings
+from app.core.storage import storage_for
 
 log = logging.getLogger("edible_caustics.maintenance")
 CLEANUP_EVERY_S = 10.0
@@ -42,11 +43,12 @@ class Maintenance(threading.Thread):
                     log.debug("registry clean-up skipped: %s", exc)
             if now - last_reap >= s.reap_interval_s:
                 last_reap = now
+                storage = storage_for(s)
                 try:
-                    gone = store.reap(s.storage_dir, s.retention_s, redis)
+                    gone = store.reap(storage, s.retention_s, redis)
                 except RedisError:
-                    gone = store.reap(s.storage_dir, s.retention_s, None)
-                except OSError as exc:
+                    gone = store.reap(storage, s.retention_s, None)
+                except Exception as exc:  # noqa: BLE001 - disk or S3 trouble: next round
                     log.warning("reaper: %s", exc)
                     gone = []
                 if gone:

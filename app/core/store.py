@@ -1,21 +1,18 @@
-"""A job as the API sees it: its folder under storage/ plus its RQ job in Redis.
+"""A job as the API sees it: its files in the job storage plus its RQ job in Redis.
 
-Redis holds the live state (queue position, progress in ``job.meta``); the folder holds the
-inputs, the owner, the files and ``status.json`` that the worker writes when it ends. A job
-is known when its folder holds ``params.json``, so finished jobs stay listed after Redis has
-expired them, until the reaper deletes them after the retention period.
+Redis holds the live state (queue position, progress in ``job.meta``); the storage
+(``app.core.storage``: a folder or a bucket) holds the inputs, the owner, the files and
+``status.json`` that the worker writes when it ends. A job is known when its params.json is
+stored, so finished jobs stay listed after Redis has expired them, until the reaper deletes
+them after the retention period.
 """
 
 from __future__ import annotations
 
-import json
-import os
 import re
-import shutil
 import threading
 import time
 from collections import OrderedDict
-from pathlib import Path
 from typing import Any
 
 from redis import Redis
@@ -23,19 +20,14 @@ from rq import Queue
 from rq.exceptions import NoSuchJobError
 from rq.job import Job, JobStatus
 
+from app.core.storage import JobStorage
 from worker.engine.files import MEDIA_TYPES
-from worker.jobs import (
-    PARAMS_FILE,
-    STATUS_FILE,
-    WORKER_DIED,
-    cancel_key,
-    write_json_atomic,
-)
+from worker.jobs import PARAMS_FILE, STATUS_FILE, WORKER_DIED, cancel_key
 
 _JOB_ID = re.compile(r"^[0-9a-f]{8}-[0-9a-f]{4}-4[0-9a-f]{3}-[89ab][0-9a-f]{3}-[0-9a-f]{12}$")
 
 # The files a client may download, with their media types: exactly the engine's list
-# (worker/engine/files.py). Nothing else leaves a job folder.
+# (worker/engine/files.py). Nothing else leaves a job's storage.
 FILES: dict[str, str] = MEDIA_TYPES
 ENDED = ("succeeded", "failed", "cancelled")
 
@@ -44,54 +36,53 @@ def valid_job_id(job_id: str) -> bool:
     return bool(_JOB_ID.match(job_id))
 
 
-def job_dir(storage: Path, job_id: str) -> Path | None:
-    """The job's folder, or None for a malformed or unknown id."""
-    if not valid_job_id(job_id):
-        return None
-    d = storage / job_id
-    return d if (d / PARAMS_FILE).is_file() else None
-
-
-def _read_json(path: Path) -> dict[str, Any] | None:
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    return data if isinstance(data, dict) else None
-
-
 class _ParamsCache:
     """params.json never changes once written: keep the last few hundred in memory (status
-    polls read the owner and the token's hash from it on every request)."""
+    polls read the owner and the token's hash from it on every request). Only found ones are
+    kept, so a job is known once its params.json is there."""
 
     def __init__(self, size: int = 2048) -> None:
         self.size = size
         self.lock = threading.Lock()
         self.items: OrderedDict[str, dict[str, Any]] = OrderedDict()
 
-    def get(self, folder: Path) -> dict[str, Any]:
-        key = str(folder)
+    def get(self, storage: JobStorage, job_id: str) -> dict[str, Any] | None:
+        key = storage.where(job_id)
         with self.lock:
             if key in self.items:
                 self.items.move_to_end(key)
                 return self.items[key]
-        data = _read_json(folder / PARAMS_FILE) or {}
+        data = storage.get_json(job_id, PARAMS_FILE)
+        if data is None:
+            return None
         with self.lock:
             self.items[key] = data
             while len(self.items) > self.size:
                 self.items.popitem(last=False)
         return data
 
-    def forget(self, folder: Path) -> None:
+    def cached(self, storage: JobStorage, job_id: str) -> bool:
+        if not valid_job_id(job_id):
+            return False
         with self.lock:
-            self.items.pop(str(folder), None)
+            return storage.where(job_id) in self.items
+
+    def forget(self, storage: JobStorage, job_id: str) -> None:
+        with self.lock:
+            self.items.pop(storage.where(job_id), None)
 
 
 PARAMS = _ParamsCache()
 
 
-def stored(folder: Path) -> dict[str, Any]:
-    return PARAMS.get(folder)
+def job_exists(storage: JobStorage, job_id: str) -> bool:
+    """Whether ``job_id`` is a well-formed id of a job whose params.json is stored."""
+    return valid_job_id(job_id) and PARAMS.get(storage, job_id) is not None
+
+
+def stored(storage: JobStorage, job_id: str) -> dict[str, Any]:
+    """The job's params.json ({} when there is none)."""
+    return PARAMS.get(storage, job_id) or {}
 
 
 def fetch_rq_job(redis: Redis, job_id: str) -> Job | None:
@@ -131,13 +122,13 @@ def _light_state(redis: Redis, job_id: str) -> tuple[str | None, dict[str, Any]]
     return (status.decode() if status else None), meta
 
 
-def describe(redis: Redis, queue: Queue, folder: Path, links: dict[str, Any]) -> dict[str, Any]:
+def describe(redis: Redis, queue: Queue, storage: JobStorage, job_id: str,
+             links: dict[str, Any]) -> dict[str, Any]:
     """Everything GET /api/jobs/{id} answers, as a dict for ``JobInfo``. One or two Redis
     round trips and two small file reads; no registry clean-up (the API's maintenance thread
     does that every few seconds, not every poll)."""
-    job_id = folder.name
-    status_file = _read_json(folder / STATUS_FILE)
-    params = stored(folder)
+    status_file = storage.get_json(job_id, STATUS_FILE)
+    params = stored(storage, job_id)
     info: dict[str, Any] = {"id": job_id, "params": params.get("params"),
                             "created_at": params.get("created_at"), "links": links,
                             "callback_url": params.get("callback_url")}
@@ -170,9 +161,11 @@ def describe(redis: Redis, queue: Queue, folder: Path, links: dict[str, Any]) ->
 
     info["status"] = state
     for key in ("stage", "iteration", "iterations", "loss", "elapsed_s", "eta_s", "attempt",
-                "notice"):
+                "notice", "ran_on"):
         if meta.get(key) is not None:
             info[key] = meta[key]
+    if ended and status_file.get("ran_on"):  # type: ignore[union-attr]
+        info["ran_on"] = status_file["ran_on"]  # type: ignore[index]
     if state == "succeeded":
         info["percent"] = 100.0
         info["eta_s"] = 0.0
@@ -215,65 +208,60 @@ class StatusCache:
 STATUS = StatusCache()
 
 
-def existing_files(folder: Path) -> list[str]:
-    try:
-        present = {e.name for e in os.scandir(folder) if e.is_file()}
-    except OSError:
-        return []
+def existing_files(storage: JobStorage, job_id: str) -> list[str]:
+    present = storage.names(job_id)
     return [name for name in FILES if name in present]
 
 
-def record_cancelled(folder: Path) -> None:
+def record_cancelled(storage: JobStorage, job_id: str) -> None:
     """status.json for a job cancelled before any worker touched it."""
-    write_json_atomic(folder / STATUS_FILE, {"status": "cancelled", "error": None,
-                                             "finished_at": time.time()})
+    storage.put_json(job_id, STATUS_FILE, {"status": "cancelled", "error": None,
+                                           "finished_at": time.time()})
 
 
-def owner_job_dirs(storage: Path, owner: str) -> list[Path]:
-    """The owner's job folders, newest first."""
-    if not storage.is_dir():
-        return []
-    dirs = []
-    for d in storage.iterdir():
-        if valid_job_id(d.name) and (d / PARAMS_FILE).is_file():
-            p = stored(d)
-            if p.get("owner") == owner:
-                dirs.append((p.get("created_at") or 0.0, d))
-    dirs.sort(key=lambda t: t[0], reverse=True)
-    return [d for _, d in dirs]
+def owner_jobs(storage: JobStorage, owner: str) -> list[str]:
+    """The owner's job ids, newest first."""
+    jobs = []
+    for job_id in storage.job_ids():
+        if valid_job_id(job_id):
+            p = PARAMS.get(storage, job_id)
+            if p is not None and p.get("owner") == owner:
+                jobs.append((p.get("created_at") or 0.0, job_id))
+    jobs.sort(key=lambda t: t[0], reverse=True)
+    return [j for _, j in jobs]
 
 
-def remove_job(redis: Redis | None, folder: Path) -> None:
-    """Delete a job's folder (and its RQ record when given a connection)."""
-    PARAMS.forget(folder)
-    STATUS.drop(folder.name)
-    shutil.rmtree(folder, ignore_errors=True)
+def remove_job(redis: Redis | None, storage: JobStorage, job_id: str) -> None:
+    """Delete a job's files (and its RQ record when given a connection)."""
+    PARAMS.forget(storage, job_id)
+    STATUS.drop(job_id)
+    # params.json first: the job stops being a job (and a running design's watcher stops)
+    storage.delete(job_id, PARAMS_FILE)
+    storage.delete_job(job_id)
     if redis is not None:
-        job = fetch_rq_job(redis, folder.name)
+        job = fetch_rq_job(redis, job_id)
         if job is not None and job.get_status(refresh=False) != JobStatus.STARTED:
             job.delete(remove_from_queue=True)
-        redis.delete(cancel_key(folder.name))
+        redis.delete(cancel_key(job_id))
 
 
-def reap(storage: Path, retention_s: float, redis: Redis | None = None,
+def reap(storage: JobStorage, retention_s: float, redis: Redis | None = None,
          now: float | None = None) -> list[str]:
     """Delete ended jobs older than ``retention_s`` (by status.json's finished_at), and
-    leftovers (folders without params.json, a day old); returns the deleted ids."""
+    leftovers (jobs without params.json, a day old); returns the deleted ids."""
     now = time.time() if now is None else now
     removed: list[str] = []
-    if not storage.is_dir():
-        return removed
-    for d in storage.iterdir():
-        if not d.is_dir() or not valid_job_id(d.name):
+    for job_id in storage.job_ids():
+        if not valid_job_id(job_id):
             continue
-        status = _read_json(d / STATUS_FILE)
+        status = storage.get_json(job_id, STATUS_FILE)
         if status is not None and status.get("status") in ENDED:
             expired = float(status.get("finished_at") or 0.0) < now - retention_s
-        elif not (d / PARAMS_FILE).is_file():
-            expired = d.stat().st_mtime < now - 86400
+        elif not storage.exists(job_id, PARAMS_FILE):
+            expired = (storage.modified(job_id) or 0.0) < now - 86400
         else:
             continue
         if expired:
-            remove_job(redis, d)
-            removed.append(d.name)
+            remove_job(redis, storage, job_id)
+            removed.append(job_id)
     return removed

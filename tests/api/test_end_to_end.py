@@ -68,7 +68,12 @@ def test_draft_design_end_to_end(client, start_worker, settings, redis_conn, mon
     r = client.get(files["mold.stl"], headers=auth)
     assert r.status_code == 200
     assert f"mold-{job_id[:8]}.stl" in r.headers["content-disposition"]
-    assert r.content == (settings.storage_dir / job_id / "mold.stl").read_bytes()
+    # stored gzipped (storage.compressed), sent as stored to a client that accepts gzip
+    assert r.headers["content-encoding"] == "gzip"
+    import gzip
+    assert r.content == gzip.decompress(
+        (settings.storage_dir / job_id / "mold.stl.gz").read_bytes())
+    assert not (settings.storage_dir / job_id / "mold.stl").exists()
     mold = trimesh.load(trimesh.util.wrap_as_stream(r.content), file_type="stl")
     assert len(mold.faces) > 100 and mold.area > 0
     pv = client.get(f"/api/jobs/{job_id}/preview.png", headers=auth)

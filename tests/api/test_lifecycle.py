@@ -40,12 +40,14 @@ def test_reaper_deletes_expired_jobs_only(client, settings, redis_conn):
 
 def test_retention_is_configurable(settings, tmp_path):
     from app.core import store
+    from app.core.storage import LocalStorage
 
     folder = settings.storage_dir / "0b7e9a52-3c1d-4f8e-9a6b-2d4c8e1f3a5b"
     folder.mkdir()
     (folder / "params.json").write_text("{}")
     (folder / "status.json").write_text(json.dumps({"status": "succeeded",
                                                     "finished_at": time.time() - 3 * 3600}))
-    assert store.reap(settings.storage_dir, retention_s=4 * 3600) == []
-    assert store.reap(settings.storage_dir, retention_s=2 * 3600) == [folder.name]
+    local = LocalStorage(settings.storage_dir)
+    assert store.reap(local, retention_s=4 * 3600) == []
+    assert store.reap(local, retention_s=2 * 3600) == [folder.name]
     assert not folder.exists()

@@ -8,7 +8,6 @@ import hashlib
 import hmac
 import json
 import secrets
-import shutil
 import time
 import uuid
 from pathlib import Path
@@ -16,7 +15,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse
+from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, StreamingResponse
 from rq import Retry
 from rq.command import send_stop_job_command
 from rq.job import Job, JobStatus
@@ -24,12 +23,13 @@ from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 from starlette.formparsers import FormParser, MultiPartException, MultiPartParser
 
-from app.api.deps import CallerDep, QueueDep, RedisDep, SettingsDep
+from app.api.deps import CallerDep, QueueDep, RedisDep, SettingsDep, StorageDep
 from app.core import store
 from app.core.config import Settings
 from app.core.form import SPECS, build_params, error
 from app.core.keys import digest
 from app.core.metrics import REFUSED, SUBMITTED
+from app.core.storage import JobStorage, Stored
 from app.models import JobCreated, JobInfo, JobLinks, JobList, errors
 from worker.engine.images import TargetImageError, load_target
 from worker.jobs import (
@@ -40,7 +40,6 @@ from worker.jobs import (
     active_key,
     cancel_key,
     record_end,
-    write_json_atomic,
 )
 
 router = APIRouter(prefix="/api/jobs", tags=["jobs"])
@@ -52,9 +51,10 @@ POLL_AFTER_S = 2
 LIVE = {b"queued", b"started", b"scheduled", b"deferred"}
 
 
-def _links(job_id: str, folder: Path | None = None) -> JobLinks:
+def _links(job_id: str, storage: JobStorage | None = None) -> JobLinks:
     base = f"/api/jobs/{job_id}"
-    files = {n: f"{base}/files/{n}" for n in store.existing_files(folder)} if folder else {}
+    files = ({n: f"{base}/files/{n}" for n in store.existing_files(storage, job_id)}
+             if storage is not None else {})
     return JobLinks(self=base, preview=f"{base}/preview.png", cancel=f"{base}/cancel",
                     files=files)
 
@@ -66,18 +66,45 @@ def _refuse(code: int, reason: str, detail: str, retry_after: int | None = None
     return HTTPException(code, detail, headers=headers)
 
 
-def _owned_folder(settings: Settings, caller: Any, job_id: str) -> Path:
-    """The job's folder if it exists and the caller may see it; else 404 (the same answer
+def _owned(storage: JobStorage, caller: Any, job_id: str) -> str:
+    """The job's id if the job exists and the caller may see it; else 404 (the same answer
     for both, so ids cannot be probed)."""
-    folder = store.job_dir(settings.storage_dir, job_id)
-    if folder is None:
+    if not store.job_exists(storage, job_id):
         raise HTTPException(status.HTTP_404_NOT_FOUND, NOT_FOUND)
-    p = store.stored(folder)
+    p = store.stored(storage, job_id)
     if caller.key is not None and p.get("owner") == f"key:{caller.key.name}":
-        return folder
+        return job_id
     if caller.secret and hmac.compare_digest(digest(caller.secret), p.get("token_sha256", "")):
-        return folder
+        return job_id
     raise HTTPException(status.HTTP_404_NOT_FOUND, NOT_FOUND)
+
+
+def _accepts_gzip(request: Request) -> bool:
+    for part in request.headers.get("accept-encoding", "").split(","):
+        token, _, rest = part.strip().partition(";")
+        if token.strip().lower() in ("gzip", "*"):
+            q = rest.strip().lower()
+            return not (q.startswith("q=") and q[2:].strip("0. ") == "")
+    return False
+
+
+def _send(request: Request, obj: Stored, media_type: str, filename: str | None
+          ) -> Response:
+    """A stored file as the answer: as stored (gzip) when the client accepts gzip, else
+    gunzipped on the fly; a plain local file through FileResponse (ranges)."""
+    headers = {"Cache-Control": "no-store"}
+    if filename:
+        headers["Content-Disposition"] = f'attachment; filename="{filename}"'
+    if obj.path is not None and not obj.gzip:
+        return FileResponse(obj.path, media_type=media_type, headers=headers)
+    if obj.gzip:
+        headers["Vary"] = "Accept-Encoding"
+        if not _accepts_gzip(request):
+            return StreamingResponse(obj.plain_chunks(), media_type=media_type,
+                                     headers=headers)
+        headers["Content-Encoding"] = "gzip"
+    headers["Content-Length"] = str(obj.size)
+    return StreamingResponse(obj.chunks(), media_type=media_type, headers=headers)
 
 
 # --- reading the upload: the body limit holds while it streams in, all in memory -----------
@@ -208,11 +235,13 @@ def _needs_large(settings: Settings, params: Any) -> str | None:
                      "links": _JOB_LINKS}},
 )
 async def create_job(request: Request, response: Response, settings: SettingsDep,
-                     redis: RedisDep, queue: QueueDep, caller: CallerDep) -> Any:
+                     redis: RedisDep, queue: QueueDep, caller: CallerDep,
+                     storage: StorageDep) -> Any:
     if caller.key is None and not settings.anonymous:
         raise _refuse(401, "no_key", "This service needs an API key: send it as "
                       "'Authorization: Bearer KEY'", None)
-    if shutil.disk_usage(settings.storage_dir).free < settings.min_free_bytes:
+    free = await run_in_threadpool(storage.free_bytes)  # None: a bucket, no disk of ours
+    if free is not None and free < settings.min_free_bytes:
         raise _refuse(507, "disk", "The service's disk is nearly full; try again later")
     fields, image, body_sha = await _read_form(request, settings.max_upload_bytes
                                                + FORM_OVERHEAD)
@@ -220,17 +249,17 @@ async def create_job(request: Request, response: Response, settings: SettingsDep
     # The rest blocks (Redis, the image decode, the engine's checks, files): the thread pool,
     # so status polls are not held up behind a submission.
     created, headers = await run_in_threadpool(
-        _submit, request.headers.get("idempotency-key"), settings, redis, queue, caller,
-        fields, image.filename if image is not None else None, data, body_sha)
+        _submit, request.headers.get("idempotency-key"), settings, storage, redis, queue,
+        caller, fields, image.filename if image is not None else None, data, body_sha)
     if created is None:  # a replay
         return JSONResponse(headers["response"], status_code=202, headers=headers["headers"])
     response.headers.update(headers)
     return created
 
 
-def _submit(idem: str | None, settings: Settings, redis: Any, queue: Any, caller: Any,
-            fields: dict[str, str], filename: str | None, data: bytes | None, body_sha: str
-            ) -> tuple[JobCreated | None, dict[str, Any]]:
+def _submit(idem: str | None, settings: Settings, storage: JobStorage, redis: Any,
+            queue: Any, caller: Any, fields: dict[str, str], filename: str | None,
+            data: bytes | None, body_sha: str) -> tuple[JobCreated | None, dict[str, Any]]:
     """Idempotency, then admission; (None, the stored answer) for a replay."""
     idem_key = None
     if idem is not None:
@@ -254,7 +283,8 @@ def _submit(idem: str | None, settings: Settings, redis: Any, queue: Any, caller
             REFUSED.labels("replayed").inc()
             return None, seen
     try:
-        created, headers = _admit(settings, redis, queue, caller, fields, filename, data)
+        created, headers = _admit(settings, storage, redis, queue, caller, fields, filename,
+                                  data)
     except BaseException:
         if idem_key is not None:
             redis.delete(idem_key)
@@ -265,8 +295,9 @@ def _submit(idem: str | None, settings: Settings, redis: Any, queue: Any, caller
     return created, headers
 
 
-def _admit(settings: Settings, redis: Any, queue: Any, caller: Any, fields: dict[str, str],
-           filename: str | None, data: bytes | None) -> tuple[JobCreated, dict[str, str]]:
+def _admit(settings: Settings, storage: JobStorage, redis: Any, queue: Any, caller: Any,
+           fields: dict[str, str], filename: str | None, data: bytes | None
+           ) -> tuple[JobCreated, dict[str, str]]:
     callback_url = fields.pop("callback_url", "").strip() or None
     params = build_params(fields)
     if callback_url is not None:
@@ -311,26 +342,25 @@ def _admit(settings: Settings, redis: Any, queue: Any, caller: Any, fields: dict
         job_id = str(uuid.uuid4())
         token = "ect_" + secrets.token_urlsafe(32)
         hook_secret = None
-        folder = settings.storage_dir / job_id
         try:
-            folder.mkdir(parents=True)
             suffix = Path(filename or "").suffix.lower()
             ok = suffix.isascii() and suffix[1:].isalnum() and len(suffix) <= 6
-            (folder / f"{UPLOAD_PREFIX}{suffix if ok else '.img'}").write_bytes(data)
+            storage.put(job_id, f"{UPLOAD_PREFIX}{suffix if ok else '.img'}", data)
             if callback_url is not None:
                 from worker.webhooks import new_secret
 
                 hook_secret = new_secret()
-                write_json_atomic(folder / WEBHOOK_FILE, {"url": callback_url,
-                                                          "secret": hook_secret})
-            # params.json last: a folder counts as a job once it is there.
-            write_json_atomic(folder / PARAMS_FILE, {
+                storage.put_json(job_id, WEBHOOK_FILE, {"url": callback_url,
+                                                        "secret": hook_secret})
+            # params.json last: a job counts as one once it is there.
+            storage.put_json(job_id, PARAMS_FILE, {
                 "id": job_id, "created_at": time.time(), "filename": filename,
                 "image_px": list(target.shape[::-1]), "params": params.model_dump(mode="json"),
                 "owner": owner, "token_sha256": digest(token), "callback_url": callback_url,
             })
+            # The id, never a path: the worker finds the files in its own view of the storage.
             queue.enqueue(
-                "worker.jobs.run_design", str(folder.resolve()), job_id=job_id,
+                "worker.jobs.run_design", job_id, job_id=job_id,
                 job_timeout=settings.job_timeout_s, result_ttl=settings.redis_ttl_s,
                 failure_ttl=settings.redis_ttl_s, ttl=settings.redis_ttl_s,
                 retry=Retry(max=settings.kill_retries) if settings.kill_retries else None,
@@ -338,7 +368,7 @@ def _admit(settings: Settings, redis: Any, queue: Any, caller: Any, fields: dict
             )
             redis.sadd(active_key(owner), job_id)
         except BaseException:
-            store.remove_job(None, folder)  # nothing stays of a job that was not queued
+            store.remove_job(None, storage, job_id)  # nothing stays of a job not queued
             raise
     SUBMITTED.inc()
     created = JobCreated(id=job_id, status="queued", token=token, webhook_secret=hook_secret,
@@ -352,32 +382,37 @@ def _admit(settings: Settings, redis: Any, queue: Any, caller: Any, fields: dict
             "keeps its jobs' tokens and asks for each job.)",
             responses=errors(401, 422, 503))
 def list_jobs(settings: SettingsDep, redis: RedisDep, queue: QueueDep, caller: CallerDep,
-              limit: Annotated[int, Query(ge=1, le=1000)] = 20,
+              storage: StorageDep, limit: Annotated[int, Query(ge=1, le=1000)] = 20,
               offset: Annotated[int, Query(ge=0, le=1_000_000)] = 0) -> JobList:
     if caller.key is None:
         raise HTTPException(401, "Listing jobs needs an API key ('Authorization: Bearer KEY')")
     limit = min(limit, settings.list_page_max)
-    dirs = store.owner_job_dirs(settings.storage_dir, caller.owner)
-    page = dirs[offset:offset + limit]
-    jobs = [JobInfo(**store.describe(redis, queue, d, _links(d.name, d))) for d in page]
+    ids = store.owner_jobs(storage, caller.owner)
+    page = ids[offset:offset + limit]
+    jobs = [JobInfo(**store.describe(redis, queue, storage, i,
+                                     _links(i, storage).model_dump())) for i in page]
     nxt = (f"/api/jobs?limit={limit}&offset={offset + limit}"
-           if offset + limit < len(dirs) else None)
-    return JobList(jobs=jobs, total=len(dirs), next=nxt)
+           if offset + limit < len(ids) else None)
+    return JobList(jobs=jobs, total=len(ids), next=nxt)
 
 
 @router.get("/{job_id}", response_model=JobInfo, operation_id="get_job",
             summary="Status and progress of a job",
             responses=errors(404, 422, 503))
 async def get_job(job_id: str, response: Response, settings: SettingsDep, redis: RedisDep,
-                  queue: QueueDep, caller: CallerDep) -> JobInfo:
+                  queue: QueueDep, caller: CallerDep, storage: StorageDep) -> JobInfo:
     # async: a poll answered from the status cache never leaves the event loop; the Redis
-    # reads and file reads of a miss run in the thread pool.
-    folder = _owned_folder(settings, caller, job_id)
+    # reads and file reads of a miss run in the thread pool (params.json is cached).
+    if store.PARAMS.cached(storage, job_id):
+        _owned(storage, caller, job_id)
+    else:  # a read of params.json (from S3, maybe)
+        await run_in_threadpool(_owned, storage, caller, job_id)
     response.headers["Cache-Control"] = "no-store"
     info = store.STATUS.get(job_id, settings.status_cache_s)
     if info is None:
-        info = await run_in_threadpool(store.describe, redis, queue, folder,
-                                       _links(job_id, folder).model_dump())
+        info = await run_in_threadpool(
+            lambda: store.describe(redis, queue, storage, job_id,
+                                   _links(job_id, storage).model_dump()))
         store.STATUS.put(job_id, info)
     return JobInfo(**info)
 
@@ -386,43 +421,58 @@ async def get_job(job_id: str, response: Response, settings: SettingsDep, redis:
             summary="Latest caustic preview (final render when done)",
             response_class=FileResponse,
             responses={200: {"content": {"image/png": {}}}, **errors(404, 422)})
-def get_preview(job_id: str, settings: SettingsDep, caller: CallerDep) -> FileResponse:
-    folder = _owned_folder(settings, caller, job_id)
+def get_preview(job_id: str, request: Request, caller: CallerDep,
+                storage: StorageDep) -> Response:
+    _owned(storage, caller, job_id)
     for name in ("caustic.png", "preview.png"):
-        if (folder / name).is_file():
-            return FileResponse(folder / name, media_type="image/png",
-                                headers={"Cache-Control": "no-store"})
+        obj = storage.open(job_id, name)
+        if obj is not None:
+            return _send(request, obj, "image/png", None)
     raise HTTPException(status.HTTP_404_NOT_FOUND, "No preview yet")
 
 
 @router.get("/{job_id}/files/{name}", operation_id="get_file",
             summary="Download one of the job's files",
             response_class=FileResponse,
+            description="Served gzip-encoded to clients that accept it (STL, NPY and text are "
+            "stored so). With `EDIBLE_CAUSTICS_DOWNLOADS=redirect` and S3 storage, a link "
+            "followed by a browser or a plain HTTP client (no `Sec-Fetch-Mode` other than "
+            "`navigate`) gets 307 to a presigned URL instead.",
             responses={200: {"content": {t: {} for t in sorted(set(store.FILES.values()))}},
+                       307: {"description": "Redirect to a presigned URL"},
                        **errors(404, 422)})
-def get_file(job_id: str, name: str, settings: SettingsDep, caller: CallerDep) -> FileResponse:
-    folder = _owned_folder(settings, caller, job_id)
+def get_file(job_id: str, name: str, request: Request, settings: SettingsDep,
+             caller: CallerDep, storage: StorageDep) -> Response:
+    _owned(storage, caller, job_id)
     media_type = store.FILES.get(name)
-    if media_type is None or not (folder / name).is_file():
+    if media_type is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, "File not found")
     stem, ext = name.rsplit(".", 1)
     download = f"{stem}-{job_id[:8]}.{ext}" if ext in ("stl", "npy", "csv", "md", "ini") else None
-    return FileResponse(folder / name, media_type=media_type, filename=download,
-                        headers={"Cache-Control": "no-store"})
+    if (settings.downloads == "redirect"
+            and request.headers.get("sec-fetch-mode", "navigate") == "navigate"
+            and storage.exists(job_id, name)):
+        url = storage.url(job_id, name, download, media_type)
+        if url is not None:
+            return RedirectResponse(url, status_code=307, headers={"Cache-Control": "no-store"})
+    obj = storage.open(job_id, name)
+    if obj is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, "File not found")
+    return _send(request, obj, media_type, download)
 
 
-def _stop(redis: Any, folder: Path) -> Job | None:
+def _stop(redis: Any, storage: JobStorage, job_id: str) -> Job | None:
     """Ask a queued or running job to stop; returns its RQ job."""
-    job_id = folder.name
     job = store.fetch_rq_job(redis, job_id)
     state = job.get_status(refresh=False) if job is not None else None
     if state in (JobStatus.QUEUED, JobStatus.SCHEDULED, JobStatus.DEFERRED):
         # The flag too, in case a worker takes the job between these two lines.
         redis.set(cancel_key(job_id), 1, ex=CANCEL_TTL_S)
         job.cancel()  # type: ignore[union-attr]
-        store.record_cancelled(folder)
+        store.record_cancelled(storage, job_id)
         # no worker will see it: its quota place, the metrics and the webhook, from here
-        record_end(redis, folder, store.stored(folder), "cancelled", None, None)
+        record_end(redis, storage, job_id, store.stored(storage, job_id), "cancelled", None,
+                   None)
     elif state == JobStatus.STARTED:
         # The work horse's watcher sees the flag within a second and stops the design.
         redis.set(cancel_key(job_id), 1, ex=CANCEL_TTL_S)
@@ -433,27 +483,28 @@ def _stop(redis: Any, folder: Path) -> Job | None:
              summary="Cancel a queued or running job",
              description="A running design stops within a few seconds, at any stage.",
              responses=errors(403, 404, 422, 503))
-def cancel_job(job_id: str, settings: SettingsDep, redis: RedisDep, queue: QueueDep,
-               caller: CallerDep) -> JobInfo:
-    folder = _owned_folder(settings, caller, job_id)
-    _stop(redis, folder)  # ended jobs are left as they are: cancelling is idempotent
+def cancel_job(job_id: str, redis: RedisDep, queue: QueueDep, caller: CallerDep,
+               storage: StorageDep) -> JobInfo:
+    _owned(storage, caller, job_id)
+    _stop(redis, storage, job_id)  # ended jobs are left as they are: cancelling is idempotent
     store.STATUS.drop(job_id)
-    return JobInfo(**store.describe(redis, queue, folder, _links(job_id, folder)))
+    return JobInfo(**store.describe(redis, queue, storage, job_id,
+                                    _links(job_id, storage).model_dump()))
 
 
 @router.delete("/{job_id}", status_code=status.HTTP_204_NO_CONTENT, operation_id="delete_job",
                response_class=Response,
                summary="Delete a job and its files (a running one is stopped first)",
                responses=errors(403, 404, 422, 503))
-def delete_job(job_id: str, settings: SettingsDep, redis: RedisDep,
-               caller: CallerDep) -> Response:
-    folder = _owned_folder(settings, caller, job_id)
-    job = _stop(redis, folder)
+def delete_job(job_id: str, redis: RedisDep, caller: CallerDep,
+               storage: StorageDep) -> Response:
+    _owned(storage, caller, job_id)
+    job = _stop(redis, storage, job_id)
     if job is not None and job.get_status(refresh=False) == JobStatus.STARTED:
         try:  # the worker kills the horse within a second; the folder goes now
             send_stop_job_command(redis, job_id)
         except Exception:  # noqa: BLE001 - the horse's watcher stops it anyway
             pass
-    store.remove_job(redis, folder)
+    store.remove_job(redis, storage, job_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
