@@ -67,6 +67,7 @@ class JobCreated(BaseModel):
 class RanOn(BaseModel):
     host: str = Field(description="The worker's host name")
     queue: str | None = Field(None, description="The queue it took the job from")
+    worker: str | None = Field(None, description="The RQ worker's name")
     variant: str | None = Field(None, description="Mitsuba variant (llvm_ad_rgb: CPU, "
                                 "cuda_ad_rgb: NVIDIA GPU); known once the engine started")
 

@@ -122,7 +122,8 @@ def record_end(conn: Any, storage: Any, job_id: str, stored: dict[str, Any], sta
 
 class _CancelWatcher(threading.Thread):
     """Polls the cancel flag (and, every ``exists_every`` polls, the job's params.json in the
-    storage: a deleted job stops too). Once set, the
+    storage: a deleted job stops too), and ends the work horse when its worker process has
+    died (the job is then re-queued for another worker). Once the flag is set, the
     design's own check gets ``CANCEL_GRACE_S``; if the work horse is still busy then (in a
     long render, the mesh export, the OT start), the watcher records the job as cancelled
     and asks this job's RQ worker to stop it (``send_stop_job_command``: the job ends
@@ -153,7 +154,14 @@ class _CancelWatcher(threading.Thread):
             return False  # Redis down: keep designing
 
     def run(self) -> None:
+        parent = os.getppid()
         while not self.done.wait(self.interval_s):
+            if os.getppid() != parent:
+                # The worker that forked us is gone (killed with its machine's share of
+                # processes, say): its job is re-queued for another worker, so this horse
+                # must not go on designing it beside that one.
+                log.warning("job %s: the worker process died; stopping its design", self.job_id)
+                os._exit(1)
             if self.flagged():
                 self.requested.set()
                 break
@@ -223,6 +231,7 @@ def run_design(job_ref: str) -> dict[str, Any]:
     attempt = 1 + max(0, retries - left)
     started = time.time()
     ran_on = {"host": socket.gethostname(), "queue": job.origin if job is not None else None,
+              "worker": job.worker_name if job is not None else None,
               "variant": os.environ.get("EDIBLE_CAUSTICS_VARIANT") or None}
     meta.update(state="running", stage="start", attempt=attempt, pid=os.getpid(),
                 started_at=started, error=None, ran_on=ran_on)
