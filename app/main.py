@@ -9,7 +9,7 @@ from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 from starlette.routing import Match, Mount
 
-from app.api import errors
+from app.api import docs, errors
 from app.api.routes import health, jobs, metrics, options
 from app.core.config import get_settings
 from app.core.maintenance import Maintenance
@@ -57,10 +57,11 @@ def create_app() -> FastAPI:
     app = FastAPI(
         title="Edible Caustics",
         summary="Design a jelly whose top surface refracts a lamp's light into your picture.",
-        version="0.2.0", lifespan=lifespan,
+        version="0.2.0", lifespan=lifespan, docs_url=None, redoc_url=None,
     )
     errors.install(app)
-    app.add_middleware(SecurityMiddleware, index_html=FRONTEND_DIR / "index.html")
+    app.add_middleware(SecurityMiddleware, index_html=FRONTEND_DIR / "index.html",
+                       path_csp=docs.install(app))
     for module in (health, jobs, options, metrics):
         app.include_router(module.router)
     _optional_auth(app)

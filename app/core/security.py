@@ -6,7 +6,8 @@
   browsers send neither header and are not affected.
 - Every answer carries ``X-Content-Type-Options: nosniff``, ``Referrer-Policy: no-referrer``
   (job links carry ``?token=``) and a CSP whose ``frame-ancestors 'none'`` forbids framing;
-  the page's CSP allows only its own scripts (and the hash of its one inline import map).
+  the page's CSP allows only its own scripts (and the hash of its one inline import map);
+  ``path_csp`` gives other pages theirs (/docs and /redoc: ``app.api.docs``).
 """
 
 from __future__ import annotations
@@ -34,7 +35,6 @@ def page_csp(index_html: Path | None) -> str:
             "base-uri 'none'; form-action 'self'; frame-ancestors 'none'")
 
 
-DOCS_CSP = "frame-ancestors 'none'"  # /docs loads Swagger UI from its CDN
 
 
 def _cross_site(scope: Scope) -> bool:
@@ -51,16 +51,18 @@ def _cross_site(scope: Scope) -> bool:
 
 
 class SecurityMiddleware:
-    def __init__(self, app: ASGIApp, index_html: Path | None = None) -> None:
+    def __init__(self, app: ASGIApp, index_html: Path | None = None,
+                 path_csp: dict[str, str] | None = None) -> None:
         self.app = app
         self.csp = page_csp(index_html).encode()
+        self.path_csp = {k: v.encode() for k, v in (path_csp or {}).items()}
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
         path: str = scope["path"]
-        csp = DOCS_CSP.encode() if path in ("/docs", "/redoc") else self.csp
+        csp = self.path_csp.get(path, self.csp)
         extra = [(b"x-content-type-options", b"nosniff"), (b"referrer-policy", b"no-referrer"),
                  (b"x-frame-options", b"DENY"), (b"content-security-policy", csp)]
 

@@ -21,11 +21,12 @@ FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-ne
 
 
 class Browser:
-    def __init__(self, timeout_s: float = 30.0) -> None:
+    def __init__(self, timeout_s: float = 30.0, extra_flags: tuple[str, ...] = ()) -> None:
         self.profile = Path(tempfile.mkdtemp(prefix="ec-chromium-"))
-        self.proc = subprocess.Popen([CHROMIUM, *FLAGS, f"--user-data-dir={self.profile}",
-                                      "about:blank"], stdout=subprocess.DEVNULL,
-                                     stderr=subprocess.DEVNULL, start_new_session=True)
+        self.proc = subprocess.Popen([CHROMIUM, *FLAGS, *extra_flags,
+                                      f"--user-data-dir={self.profile}", "about:blank"],
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                     start_new_session=True)
         port_file = self.profile / "DevToolsActivePort"
         deadline = time.monotonic() + timeout_s
         while not (port_file.exists() and port_file.read_text().strip()):
@@ -40,6 +41,7 @@ class Browser:
                                               suppress_origin=True)
         self._id = 0
         self.console: list[str] = []
+        self.requests: list[str] = []  # every URL the page asked for, once Network.enable
         self.send("Page.enable")
         self.send("Runtime.enable")
         # CSP violations are events, not console messages: collect them for the tests
@@ -56,6 +58,8 @@ class Browser:
             if msg.get("method") == "Runtime.consoleAPICalled":
                 self.console.append(" ".join(str(a.get("value", a.get("description", "")))
                                              for a in msg["params"]["args"]))
+            elif msg.get("method") == "Network.requestWillBeSent":
+                self.requests.append(msg["params"]["request"]["url"])
             elif msg.get("method") == "Runtime.exceptionThrown":
                 self.console.append(str(msg["params"]["exceptionDetails"]))
             if msg.get("id") == msg_id:
