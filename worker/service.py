@@ -162,14 +162,42 @@ def _exit_on_signal(signum: int, _frame: object) -> None:
     raise SystemExit(128 + signum)
 
 
-def serve(host: str = "127.0.0.1", port: int = 8000) -> None:
-    """Run the whole service in the foreground until Ctrl-C or SIGTERM."""
+S3_BUCKET = "edible-caustics"
+
+
+def _local_s3(data_dir: Path, port: int):  # -> worker.s3server.S3Server
+    """SeaweedFS on 127.0.0.1:``port`` with its data and its generated secret in
+    ``data_dir`` (kept, so a restart finds its jobs)."""
+    import json
+    import secrets
+
+    from worker.s3server import start_seaweedfs
+
+    data_dir.mkdir(parents=True, exist_ok=True)
+    cred = data_dir / "credentials.json"
+    if not cred.is_file():
+        cred.write_text(json.dumps({"access_key": "edible-caustics",
+                                    "secret_key": secrets.token_urlsafe(24)}))
+        cred.chmod(0o600)
+    c = json.loads(cred.read_text())
+    return start_seaweedfs(data_dir, S3_BUCKET, c["access_key"], c["secret_key"], port)
+
+
+def serve(host: str = "127.0.0.1", port: int = 8000, s3_port: int | None = None) -> None:
+    """Run the whole service in the foreground until Ctrl-C or SIGTERM. With ``s3_port``
+    (and no storage URL set), also a local SeaweedFS on that port, and job files go there."""
     import uvicorn
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     settings = get_settings()
     settings.storage_dir.mkdir(parents=True, exist_ok=True)
     redis_keeper = None
+    s3 = None
+    if s3_port and settings.storage_url is None:
+        s3 = _local_s3(settings.storage_dir / "seaweedfs", s3_port)
+        os.environ.update(s3.env, EDIBLE_CAUSTICS_STORAGE_URL=f"s3://{S3_BUCKET}/jobs")
+        get_settings.cache_clear()
+        log.info("SeaweedFS at %s, job files in s3://%s/jobs", s3.endpoint, S3_BUCKET)
     env = dict(os.environ)
     if settings.redis_url is None:
         redis_keeper = _RedisKeeper(settings.storage_dir / "redis")
@@ -189,6 +217,8 @@ def serve(host: str = "127.0.0.1", port: int = 8000) -> None:
         keeper.stop()
         if redis_keeper is not None:
             redis_keeper.stop()
+        if s3 is not None:
+            s3.stop()
 
 
 def _prompt_worker_class() -> type:
@@ -333,12 +363,15 @@ def main(argv: list[str] | None = None) -> int:
     s = sub.add_parser("serve", help="embedded Redis (unless REDIS_URL) + one worker + the API")
     s.add_argument("--host", default="127.0.0.1")
     s.add_argument("--port", type=int, default=8000)
+    s.add_argument("--s3", type=int, nargs="?", const=8333, metavar="PORT",
+                   help="also run SeaweedFS (S3) on 127.0.0.1:PORT (8333) and keep job files "
+                   "there")
     w = sub.add_parser("worker", help="one RQ worker")
     w.add_argument("--burst", action="store_true", help="exit when the queue is empty")
     add_worker_options(w)
     args = parser.parse_args(argv)
     if args.command == "serve":
-        serve(args.host, args.port)
+        serve(args.host, args.port, args.s3)
         return 0
     run_worker(burst=args.burst, queues=args.queue, variant=args.variant)
     return 0

@@ -168,6 +168,11 @@ class JobStorage:
         """The job's prefix, for result files and logs."""
         raise NotImplementedError
 
+    @property
+    def location(self) -> str:
+        """Where all jobs are: the folder, or s3://BUCKET/PREFIX."""
+        raise NotImplementedError
+
 
 class LocalStorage(JobStorage):
     kind = "local"
@@ -270,6 +275,10 @@ class LocalStorage(JobStorage):
 
     def where(self, job_id: str) -> str:
         return str(self._dir(job_id))
+
+    @property
+    def location(self) -> str:
+        return str(self.root)
 
 
 _CLIENTS: dict[tuple[int, str | None], Any] = {}
@@ -428,6 +437,10 @@ class S3Storage(JobStorage):
     def where(self, job_id: str) -> str:
         return f"s3://{self.bucket}/{self._base(job_id)}"
 
+    @property
+    def location(self) -> str:
+        return f"s3://{self.bucket}/{self.prefix}"
+
 
 def parse_s3_url(url: str) -> tuple[str, str]:
     """``s3://BUCKET/PREFIX`` -> (bucket, prefix); ValueError with what is wrong."""
@@ -458,3 +471,48 @@ def storage_for(settings: Any) -> JobStorage:
         _BY_CONFIG[key] = got
     return got
 
+
+
+def check(settings: Any, create: bool = False) -> str:
+    """Write, read and delete a probe file in the configured storage (creating the bucket
+    first with ``create``); returns where it is, raises with the storage's own error."""
+    st = storage_for(settings)
+    if create and isinstance(st, S3Storage):
+        from botocore.exceptions import ClientError
+
+        try:
+            st.client.create_bucket(Bucket=st.bucket)
+        except ClientError as exc:
+            code = exc.response.get("Error", {}).get("Code", "")
+            if code not in ("BucketAlreadyOwnedByYou", "BucketAlreadyExists"):
+                raise
+    probe = ".probe"
+    st.put(probe, "probe.txt", b"ok")
+    if st.get(probe, "probe.txt") != b"ok":
+        raise RuntimeError(f"{st.where(probe)}: the probe file read back differently")
+    st.delete_job(probe)
+    return st.location
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m app.core.storage [--create-bucket]``: check the configured storage."""
+    import argparse
+    import sys
+
+    from app.core.config import get_settings
+
+    ap = argparse.ArgumentParser(prog="python -m app.core.storage", description=main.__doc__)
+    ap.add_argument("--create-bucket", action="store_true",
+                    help="create the S3 bucket first if it does not exist")
+    args = ap.parse_args(argv)
+    try:
+        where = check(get_settings(), args.create_bucket)
+    except Exception as exc:  # noqa: BLE001 - one line for the operator
+        sys.stderr.write(f"storage check failed: {type(exc).__name__}: {exc}\n")
+        return 1
+    sys.stdout.write(f"storage ok: {where}\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.api.seaweed import start_seaweedfs, stop_seaweedfs
+from tests.api import seaweed
 from tests.conftest import ROOT, TEST_REDIS_URL, bearer, target_png, wait_for
 
 DRAFT = {"shape": "hemisphere", "preset": "draft", "size_mm": "60", "printer": "fdm-0.1"}
@@ -27,9 +27,9 @@ DRAFT = {"shape": "hemisphere", "preset": "draft", "size_mm": "60", "printer": "
 
 @pytest.fixture(scope="module")
 def s3(tmp_path_factory):
-    server = start_seaweedfs(tmp_path_factory.mktemp("seaweedfs"))
+    server = seaweed.start(tmp_path_factory.mktemp("seaweedfs"))
     yield server
-    stop_seaweedfs(server)
+    server.stop()
 
 
 @pytest.fixture
@@ -144,7 +144,7 @@ def test_two_workers_design_over_s3(s3, s3_settings, s3_client, s3_workers, tmp_
 
     job_id, auth = jobs[0]
     # the bucket holds the job's files under keys that carry its id, the STLs gzipped
-    keys = s3.keys(_prefix(s3_settings) + job_id + "/")
+    keys = seaweed.keys(s3, _prefix(s3_settings) + job_id + "/")
     names = {k.rsplit("/", 1)[1] for k in keys}
     assert {"params.json", "status.json", "mold.stl.gz", "jelly.stl.gz", "caustic.png",
             "preview.png", "result.json.gz"} <= names, names
@@ -201,9 +201,9 @@ def test_two_workers_design_over_s3(s3, s3_settings, s3_client, s3_workers, tmp_
 
     # DELETE removes every key of the job
     assert client.delete(f"/api/jobs/{job_id}", headers=auth).status_code == 204
-    assert s3.keys(_prefix(s3_settings) + job_id + "/") == []
+    assert seaweed.keys(s3, _prefix(s3_settings) + job_id + "/") == []
     assert client.get(f"/api/jobs/{job_id}", headers=auth).status_code == 404
-    assert s3.keys(_prefix(s3_settings) + jobs[1][0] + "/")  # the other job is still there
+    assert seaweed.keys(s3, _prefix(s3_settings) + jobs[1][0] + "/")  # the other one stays
 
 
 def test_killed_worker_job_resumes_on_the_other_from_s3(s3, s3_settings, s3_client,
@@ -241,3 +241,72 @@ def test_killed_worker_job_resumes_on_the_other_from_s3(s3, s3_settings, s3_clie
     resumed = r.json()["resumed_from_iteration"]
     assert resumed is not None and resumed >= 10, resumed
     assert not storage.exists(job_id, "checkpoint.npz")
+
+
+def test_storage_check_and_bad_urls(s3, s3_settings, monkeypatch):
+    """`python -m app.core.storage` writes, reads and deletes a probe in the configured
+    bucket; a wrong secret is refused in one line, a malformed URL by the settings."""
+    env = {**os.environ}
+    r = subprocess.run([sys.executable, "-m", "app.core.storage"], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.startswith("storage ok: s3://"), r.stderr
+    env["AWS_SECRET_ACCESS_KEY"] = "wrong"
+    r = subprocess.run([sys.executable, "-m", "app.core.storage"], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and r.stderr.startswith("storage check failed: ClientError")
+    assert r.stderr.count("\n") == 1, r.stderr
+    from pydantic import ValidationError
+
+    from app.core.config import Settings
+
+    for bad in ("/data/jobs", "s3://", "s3://a/b", "s3://Bad_Bucket/x"):
+        monkeypatch.setenv("EDIBLE_CAUSTICS_STORAGE_URL", bad)
+        with pytest.raises(ValidationError, match="STORAGE_URL"):
+            Settings()
+
+
+@pytest.mark.slow
+def test_serve_with_local_s3(tmp_path):
+    """`serve --s3 PORT` (make run S3=1): SeaweedFS beside the embedded Redis; a design's
+    files land in its bucket, none in the storage folder but SeaweedFS's own data."""
+    import httpx
+
+    from tests.conftest import free_port
+
+    port, s3_port = free_port(), free_port()
+    storage = tmp_path / "storage"
+    env = {k: v for k, v in os.environ.items()
+           if not k.startswith(("AWS_", "REDIS_URL", "EDIBLE_CAUSTICS_"))}
+    env.update(EDIBLE_CAUSTICS_STORAGE_DIR=str(storage), PYTHONUNBUFFERED="1")
+    log = open(tmp_path / "serve.log", "wb")
+    proc = subprocess.Popen([sys.executable, "-m", "worker.service", "serve", "--port",
+                             str(port), "--s3", str(s3_port)], cwd=ROOT, env=env, stdout=log,
+                            stderr=subprocess.STDOUT)
+    base = f"http://127.0.0.1:{port}"
+
+    def healthy():
+        try:
+            return httpx.get(f"{base}/api/health", timeout=2).json()["workers"] == 1
+        except (httpx.HTTPError, ValueError, KeyError):
+            return False
+
+    try:
+        wait_for(healthy, 90, 0.5, what="serve --s3 to be up with one worker")
+        r = httpx.post(f"{base}/api/jobs", data=DRAFT,
+                       files={"image": ("t.png", target_png(), "image/png")})
+        assert r.status_code == 202, r.text
+        job_id, auth = r.json()["id"], bearer(r.json()["token"])
+        info = wait_for(lambda: (lambda i: i if i["status"] in ("succeeded", "failed") else
+                                 None)(httpx.get(f"{base}/api/jobs/{job_id}",
+                                                 headers=auth).json()),
+                        240, 0.5, what="the design")
+        assert info["status"] == "succeeded", info
+        mold = httpx.get(f"{base}/api/jobs/{job_id}/files/mold.stl", headers=auth)
+        assert mold.status_code == 200 and len(mold.content) > 10_000
+        assert not (storage / job_id).exists()
+        assert (storage / "seaweedfs" / "weed.log").is_file()
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(60)
+    log.close()
+    assert "SeaweedFS at http://127.0.0.1:" in (tmp_path / "serve.log").read_text()
