@@ -138,11 +138,11 @@ class _CancelWatcher(threading.Thread):
         self.requested = threading.Event()
         self.done = threading.Event()
 
-    def flagged(self) -> bool:
+    def flagged(self, storage_too: bool = False) -> bool:
+        """The cancel flag is set (or, with ``storage_too``, the job is deleted)."""
         from redis.exceptions import RedisError
 
-        self.polls += 1
-        if self.polls % self.exists_every == 0:
+        if storage_too:
             try:
                 if not self.storage.exists(self.job_id, PARAMS_FILE):
                     return True
@@ -156,13 +156,14 @@ class _CancelWatcher(threading.Thread):
     def run(self) -> None:
         parent = os.getppid()
         while not self.done.wait(self.interval_s):
+            self.polls += 1
             if os.getppid() != parent:
                 # The worker that forked us is gone (killed with its machine's share of
                 # processes, say): its job is re-queued for another worker, so this horse
                 # must not go on designing it beside that one.
                 log.warning("job %s: the worker process died; stopping its design", self.job_id)
                 os._exit(1)
-            if self.flagged():
+            if self.flagged(storage_too=self.polls % self.exists_every == 0):
                 self.requested.set()
                 break
         else:
