@@ -353,8 +353,8 @@ def run_design(job_ref: str) -> dict[str, Any]:
             watcher.done.set()
     discard(True)
     files = sorted(n for n in storage.names(job_id) if n in uploader.names)
-    finish("succeeded", files=files, stored_bytes=sum(uploader.stored.values()),
-           file_bytes=sum(uploader.plain.values()))
+    finish("succeeded", files=files, stored_at=storage.where(job_id),
+           stored_bytes=sum(uploader.stored.values()), file_bytes=sum(uploader.plain.values()))
     return {"status": "succeeded", "caustic": "caustic.png",
             "summary": {k: v for k, v in result.items() if isinstance(v, (int, float, str))}}
 

@@ -9,8 +9,8 @@
 
 Files whose type is not compressed already (STL, NPY, CSV, text, JSON results) are stored
 gzipped, as ``<name>.gz`` (in S3 with ``Content-Encoding: gzip``), and served as they are to
-clients that accept gzip: a design's three STLs shrink to about a third (``compressed``
-says which). ``get`` and ``fetch`` always give the plain bytes. The API and the worker both
+clients that accept gzip (``compressed`` says which): a standard design's three 26 MB STLs
+take 43-47 % of that. ``get`` and ``fetch`` always give the plain bytes. The API and the worker both
 use this module; it never imports Mitsuba, and boto3 only when S3 is configured.
 """
 

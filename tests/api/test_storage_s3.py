@@ -310,3 +310,43 @@ def test_serve_with_local_s3(tmp_path):
         proc.wait(60)
     log.close()
     assert "SeaweedFS at http://127.0.0.1:" in (tmp_path / "serve.log").read_text()
+
+
+def test_cancel_reaper_and_scratch_guard_over_s3(s3, s3_settings, s3_client, s3_workers,
+                                                  monkeypatch):
+    """Cancel a running design (its checkpoint leaves the bucket), reap an ended job after
+    the retention period (every key goes), and a worker whose scratch disk is 'full' (a
+    minimum above any disk) refuses a design with a plain reason."""
+    import time
+
+    from app.core import store
+    from app.core.storage import storage_for
+
+    client = s3_client
+    storage = storage_for(s3_settings)
+    job_id, auth = _submit(client, iterations="3000", checkpoint_every="10")
+    a = s3_workers("a")
+    wait_for(lambda: storage.exists(job_id, "checkpoint.npz"), 240, 0.3,
+             what="the design's first checkpoint in the bucket")
+    r = client.post(f"/api/jobs/{job_id}/cancel", headers=auth)
+    assert r.status_code == 200 and r.json()["cancel_requested"] is True
+    info = wait_for(lambda: _ended(client, job_id, auth), 60, 0.3, what="the cancel")
+    assert info["status"] == "cancelled" and info["error"] is None
+    wait_for(lambda: not storage.exists(job_id, "checkpoint.npz"), 20, 0.3,
+             what="the checkpoint to go")
+    assert storage.get_json(job_id, "status.json")["status"] == "cancelled"
+
+    # the reaper: not yet within the retention period, then every key of the job
+    assert store.reap(storage, retention_s=3600) == []
+    assert store.reap(storage, retention_s=3600, now=time.time() + 7200) == [job_id]
+    assert seaweed.keys(s3, _prefix(s3_settings) + job_id + "/") == []
+
+    # the scratch guard: a worker that wants more free disk than any has (and no other)
+    os.killpg(a.pid, signal.SIGTERM)
+    a.wait(30)
+    job_id, auth = _submit(client)
+    monkeypatch.setenv("EDIBLE_CAUSTICS_MIN_FREE_BYTES", str(1 << 60))
+    s3_workers("full")
+    info = wait_for(lambda: _ended(client, job_id, auth), 120, 0.3, what="the refusal")
+    assert info["status"] == "failed"
+    assert info["error"] == "The design worker's scratch disk is nearly full; try again later"

@@ -104,15 +104,16 @@ def test_upload_watch_and_download(server, browser, tmp_path, settings):
     # result.json adds when the engine writes it (keys fixed in the issue; the files are
     # stand-ins copied from this design's own)
     import json
-    import shutil
 
-    folder = storage / job_id
+    from app.core.storage import LocalStorage
+
+    files = LocalStorage(storage)  # the job's files as the service stores them (STLs gzipped)
     for name in ("caustic_raw.png", "caustic_finished.png", "dessert.png"):
-        shutil.copy(folder / "caustic.png", folder / name)
-    shutil.copy(folder / "mold.stl", folder / "master.stl")
-    shutil.copy(folder / "mold.stl", folder / "pour_box.stl")
-    (folder / "prusaslicer.ini").write_text("layer_height = 0.1\n")
-    result = json.loads((folder / "result.json").read_text())
+        files.put(job_id, name, files.get(job_id, "caustic.png"))
+    files.put(job_id, "master.stl", files.get(job_id, "mold.stl"))
+    files.put(job_id, "pour_box.stl", files.get(job_id, "mold.stl"))
+    files.put(job_id, "prusaslicer.ini", b"layer_height = 0.1\n")
+    result = json.loads(files.get(job_id, "result.json"))
     result.update(
         print={"printer": "fdm-0.1", "layer_mm": 0.1, "layer_axis": "x",
                "layer_origin_mm": -52.0, "finish": {"kind": "levelling-coat", "sigma_mm": 0.1}},
@@ -122,7 +123,7 @@ def test_upload_watch_and_download(server, browser, tmp_path, settings):
                    "cases": [{"case": "lamp +2 mm", "correlation": 0.9, "ssim": 0.5}]},
         files={**result.get("files", {}), "master": "master.stl", "pour_box": "pour_box.stl",
                "printer_config": "prusaslicer.ini"})
-    (folder / "result.json").write_text(json.dumps(result))
+    files.put(job_id, "result.json", json.dumps(result).encode())
     browser.goto("about:blank")
     browser.goto(f"{server}/#job={job_id}")
     browser.wait(lambda: browser.eval("!document.getElementById('printed').hidden"), 30,
