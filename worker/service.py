@@ -162,14 +162,42 @@ def _exit_on_signal(signum: int, _frame: object) -> None:
     raise SystemExit(128 + signum)
 
 
-def serve(host: str = "127.0.0.1", port: int = 8000) -> None:
-    """Run the whole service in the foreground until Ctrl-C or SIGTERM."""
+S3_BUCKET = "edible-caustics"
+
+
+def _local_s3(data_dir: Path, port: int):  # -> worker.s3server.S3Server
+    """SeaweedFS on 127.0.0.1:``port`` with its data and its generated secret in
+    ``data_dir`` (kept, so a restart finds its jobs)."""
+    import json
+    import secrets
+
+    from worker.s3server import start_seaweedfs
+
+    data_dir.mkdir(parents=True, exist_ok=True)
+    cred = data_dir / "credentials.json"
+    if not cred.is_file():
+        cred.write_text(json.dumps({"access_key": "edible-caustics",
+                                    "secret_key": secrets.token_urlsafe(24)}))
+        cred.chmod(0o600)
+    c = json.loads(cred.read_text())
+    return start_seaweedfs(data_dir, S3_BUCKET, c["access_key"], c["secret_key"], port)
+
+
+def serve(host: str = "127.0.0.1", port: int = 8000, s3_port: int | None = None) -> None:
+    """Run the whole service in the foreground until Ctrl-C or SIGTERM. With ``s3_port``
+    (and no storage URL set), also a local SeaweedFS on that port, and job files go there."""
     import uvicorn
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     settings = get_settings()
     settings.storage_dir.mkdir(parents=True, exist_ok=True)
     redis_keeper = None
+    s3 = None
+    if s3_port and settings.storage_url is None:
+        s3 = _local_s3(settings.storage_dir / "seaweedfs", s3_port)
+        os.environ.update(s3.env, EDIBLE_CAUSTICS_STORAGE_URL=f"s3://{S3_BUCKET}/jobs")
+        get_settings.cache_clear()
+        log.info("SeaweedFS at %s, job files in s3://%s/jobs", s3.endpoint, S3_BUCKET)
     env = dict(os.environ)
     if settings.redis_url is None:
         redis_keeper = _RedisKeeper(settings.storage_dir / "redis")
@@ -189,6 +217,8 @@ def serve(host: str = "127.0.0.1", port: int = 8000) -> None:
         keeper.stop()
         if redis_keeper is not None:
             redis_keeper.stop()
+        if s3 is not None:
+            s3.stop()
 
 
 def _prompt_worker_class() -> type:
@@ -215,6 +245,14 @@ def _prompt_worker_class() -> type:
             self.pubsub.subscribe(**{self.pubsub_channel_name: self.handle_payload})
             self.pubsub_thread = self.pubsub.run_in_thread(
                 sleep_time=1.0, daemon=True, exception_handler=self._pubsub_exception_handler)
+
+        def get_heartbeat_ttl(self, job, working_time=0.0):  # type: ignore[override]
+            # RQ adds a fixed 60 s; here twice the beat, so that with a short beat
+            # (EDIBLE_CAUSTICS_WORKER_HEARTBEAT_S) a dead worker's job is re-queued soon.
+            beat = self.job_monitoring_interval
+            if job.timeout and job.timeout > 0:
+                beat = min(job.timeout - working_time, beat)
+            return int(beat) + 2 * self.job_monitoring_interval
 
         def heartbeat(self, *args, **kwargs):  # type: ignore[override]
             try:
@@ -270,10 +308,13 @@ def _wait_for_redis_up(url: str) -> None:
             delay = min(delay * 2, 10.0)
 
 
-def run_worker(burst: bool = False) -> bool:
-    """An RQ worker on the configured Redis and queue; returns when stopped (or, with
-    ``burst``, when the queue is empty). Each job runs in a forked work horse that imports
-    the engine itself. A thread of this process delivers the webhooks."""
+def run_worker(burst: bool = False, queues: list[str] | None = None,
+               variant: str | None = None) -> bool:
+    """An RQ worker on the configured Redis and queues (default: the settings' queue);
+    returns when stopped (or, with ``burst``, when the queues are empty). Each job runs in a
+    forked work horse that imports the engine itself, with ``variant`` (e.g. cuda_ad_rgb on
+    a GPU machine; default: the GPU's when one answers, else llvm_ad_rgb). A thread of this
+    process delivers the webhooks."""
     from redis import Redis
     from rq import Queue
 
@@ -282,11 +323,15 @@ def run_worker(burst: bool = False) -> bool:
     _PromptWorker = _prompt_worker_class()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     settings = get_settings()
+    if variant:
+        os.environ["EDIBLE_CAUSTICS_VARIANT"] = variant  # the horse's init_mitsuba reads it
     _wait_for_redis_up(settings.effective_redis_url)
     conn = Redis.from_url(settings.effective_redis_url, socket_connect_timeout=5,
                           socket_timeout=30, health_check_interval=30)
-    queue = Queue(settings.queue_name, connection=conn, default_timeout=settings.job_timeout_s)
-    worker = _PromptWorker([queue], connection=conn, default_result_ttl=settings.redis_ttl_s)
+    names = queues or [settings.queue_name]
+    qs = [Queue(n, connection=conn, default_timeout=settings.job_timeout_s) for n in names]
+    worker = _PromptWorker(qs, connection=conn, default_result_ttl=settings.redis_ttl_s,
+                           job_monitoring_interval=settings.worker_heartbeat_s)
     hooks = (settings.webhook_backoff_s, settings.webhook_timeout_s,
              settings.webhook_allow_private)
     sender = Sender(conn, *hooks)
@@ -302,19 +347,33 @@ def run_worker(burst: bool = False) -> bool:
                 log.warning("webhooks not delivered: %s", exc)
 
 
+def add_worker_options(parser: argparse.ArgumentParser) -> None:
+    """The worker's --queue and --variant (shared with ``edible-caustics worker``)."""
+    parser.add_argument("--queue", action="append", metavar="NAME", help="take jobs from "
+                        "this queue (repeatable; first listed first; default: "
+                        "EDIBLE_CAUSTICS_QUEUE_NAME): a GPU machine serves its own queue, "
+                        "which APIs with EDIBLE_CAUSTICS_QUEUE_NAME=NAME fill")
+    parser.add_argument("--variant", choices=["llvm_ad_rgb", "cuda_ad_rgb"], help="Mitsuba "
+                        "variant (default: cuda_ad_rgb when an NVIDIA GPU answers)")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m worker.service")
     sub = parser.add_subparsers(dest="command", required=True)
     s = sub.add_parser("serve", help="embedded Redis (unless REDIS_URL) + one worker + the API")
     s.add_argument("--host", default="127.0.0.1")
     s.add_argument("--port", type=int, default=8000)
+    s.add_argument("--s3", type=int, nargs="?", const=8333, metavar="PORT",
+                   help="also run SeaweedFS (S3) on 127.0.0.1:PORT (8333) and keep job files "
+                   "there")
     w = sub.add_parser("worker", help="one RQ worker")
     w.add_argument("--burst", action="store_true", help="exit when the queue is empty")
+    add_worker_options(w)
     args = parser.parse_args(argv)
     if args.command == "serve":
-        serve(args.host, args.port)
+        serve(args.host, args.port, args.s3)
         return 0
-    run_worker(burst=args.burst)
+    run_worker(burst=args.burst, queues=args.queue, variant=args.variant)
     return 0
 
 
