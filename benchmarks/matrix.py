@@ -160,6 +160,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--targets", default=",".join(TARGETS),
                     help="names of shipped targets (empty for none)")
     ap.add_argument("--pictures", default="", help="more pictures, comma-separated paths")
+    ap.add_argument("--cells", default="",
+                    help="only these shape:picture pairs, comma-separated (picture names as "
+                    "the targets' and the pictures' file stems)")
     ap.add_argument("--verify-rays", type=int, default=256)
     ap.add_argument("--no-printed", dest="printed", action="store_false",
                     help="skip the judge of the top as printed and finished")
@@ -175,17 +178,26 @@ def main(argv: list[str] | None = None) -> int:
     pics = {n: ROOT / TARGETS[n] for n in a.targets.split(",") if n}
     pics.update({Path(q).stem: Path(q) for q in a.pictures.split(",") if q})
     Path(a.work).mkdir(parents=True, exist_ok=True)
+    cells = [(s, n) for s in shapes for n in pics]
+    if a.cells:
+        cells = [tuple(c.split(":", 1)) for c in a.cells.split(",") if c]
+        for s, n in cells:
+            if s not in SHAPES or n not in pics:
+                ap.error(f"bad cell {s}:{n}; shapes {', '.join(SHAPES)}, pictures "
+                         f"{', '.join(pics)}")
+        shapes = [s for s in SHAPES if any(c[0] == s for c in cells)]
     rows = []
-    for s in shapes:
-        for n, path in pics.items():
-            row = run_cell(s, n, path, a)
-            rows.append(row)
-            fin = row["printed"].get("finished", {})
-            print(f"{s:18s} {n:10s} SSIM {row['ssim']:.3f}  corr {row['correlation']:.3f}  "
-                  f"printed+finished SSIM {fin.get('ssim', float('nan')):.3f}  corr "
-                  f"{fin.get('correlation', float('nan')):.3f}  wall {row['wall_s']:.1f} s",
-                  flush=True)
-    md = table(rows, shapes, list(pics))
+    for s, n in cells:
+        row = run_cell(s, n, pics[n], a)
+        rows.append(row)
+        fin = row["printed"].get("finished", {})
+        stray = row["stray_light"]
+        print(f"{s:18s} {n:10s} SSIM {row['ssim']:.3f}  corr {row['correlation']:.3f}  "
+              f"printed+finished SSIM {fin.get('ssim', float('nan')):.3f}  corr "
+              f"{fin.get('correlation', float('nan')):.3f}  stray light "
+              f"{'-' if stray is None else f'{100 * stray:.1f} %'}  wall {row['wall_s']:.1f} s",
+              flush=True)
+    md = table(rows, shapes, [n for n in pics if any(c[1] == n for c in cells)])
     print(md)
     (Path(a.work) / "matrix.md").write_text(
         f"preset {a.preset}; judge: Mitsuba render of jelly.stl, {a.verify_rays} rays/px, "
