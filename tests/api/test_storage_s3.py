@@ -293,15 +293,15 @@ def test_serve_with_local_s3(tmp_path):
     try:
         wait_for(healthy, 90, 0.5, what="serve --s3 to be up with one worker")
         r = httpx.post(f"{base}/api/jobs", data=DRAFT,
-                       files={"image": ("t.png", target_png(), "image/png")})
+                       files={"image": ("t.png", target_png(), "image/png")}, timeout=30)
         assert r.status_code == 202, r.text
         job_id, auth = r.json()["id"], bearer(r.json()["token"])
         info = wait_for(lambda: (lambda i: i if i["status"] in ("succeeded", "failed") else
                                  None)(httpx.get(f"{base}/api/jobs/{job_id}",
-                                                 headers=auth).json()),
+                                                 headers=auth, timeout=30).json()),
                         240, 0.5, what="the design")
         assert info["status"] == "succeeded", info
-        mold = httpx.get(f"{base}/api/jobs/{job_id}/files/mold.stl", headers=auth)
+        mold = httpx.get(f"{base}/api/jobs/{job_id}/files/mold.stl", headers=auth, timeout=30)
         assert mold.status_code == 200 and len(mold.content) > 10_000
         assert not (storage / job_id).exists()
         assert (storage / "seaweedfs" / "weed.log").is_file()
