@@ -26,7 +26,8 @@ Kind = Literal["number", "integer", "boolean", "choice", "dims"]
 # Extra spellings the CLI has always accepted; the generated --field-name works too.
 CLI_ALIASES: dict[str, tuple[str, ...]] = {
     "size_mm": ("--size",), "extent_mm": ("--extent",), "smoothing": ("--lambda",),
-    "light_height_mm": ("--light-height",), "max_displacement_mm": ("--max-displacement",),
+    "light_height_mm": ("--light-height",), "lamp_diameter_mm": ("--lamp-diameter",),
+    "max_displacement_mm": ("--max-displacement",),
     "mold_wall_mm": ("--wall",),
 }
 HINTS: dict[str, str] = {

@@ -337,7 +337,7 @@ def design(
 
     from .mesh import build_jelly_mesh, mesh_report, write_stl
     from .mold import build_mold
-    from .recipe import recipe, recipe_markdown
+    from .recipe import lamp_guidance, recipe, recipe_markdown
 
     jelly = build_jelly_mesh(p.shape, heightmap, prm.mesh_res)
     write_stl(jelly, out / FILES["jelly"])
@@ -357,7 +357,7 @@ def design(
     printed_mold = trimesh.load(out / FILES["mold"], force="mesh")
     scene = MeshScene(np.asarray(printed.vertices), np.asarray(printed.faces), prm.ior)
     verify = scene.render(prm.light_height_mm, p.extent_mm, p.image_hw, prm.verify_spp,
-                          seed=prm.seed + 1)
+                          seed=prm.seed + 1, lamp_diameter_mm=prm.lamp_diameter_mm)
     caustic = np.asarray(verify.image, np.float64)
     images.save_caustic_png(caustic, out / FILES["caustic"])
     np.save(out / FILES["caustic_npy"], caustic.astype(np.float32))
@@ -403,8 +403,10 @@ def design(
     jelly_info = mesh_report(printed)  # the files as a slicer reads them
     mold_info = mesh_report(printed_mold)
     rec = recipe(jelly_info["volume_ml"], ior=prm.ior)
+    lamp = lamp_guidance(prm.light_height_mm, jelly_info["bbox_mm"][2], prm.ior,
+                         prm.lamp_diameter_mm, tol)
     atomic_write(out / FILES["recipe"], recipe_markdown(
-        rec, silicone=route["silicone"], split_master="parts" in route["master"]))
+        rec, silicone=route["silicone"], split_master="parts" in route["master"], lamp=lamp))
 
     fid = fidelity(caustic, p.target)
     fid_blur = fidelity(caustic, p.target, blur_px=1.0)
@@ -415,6 +417,7 @@ def design(
         "shape": {"kind": p.shape.kind, "size_mm": [p.shape.width_mm, p.shape.depth_mm,
                                                     p.shape.height_mm]},
         "light_position_mm": [0.0, 0.0, prm.light_height_mm],
+        "lamp": {"diameter_mm": prm.lamp_diameter_mm},
         "ior": prm.ior,
         "extent_mm": list(p.extent_mm),
         "preset": prm.preset,
@@ -456,6 +459,7 @@ def design(
         "jelly": jelly_info,
         "mold": mold_info,
         "recipe": rec,
+        "lamp_guidance": lamp,
         "route": route,
         "files": {k: v for k, v in FILES.items() if (out / v).exists() or k == "result"},
         "engine": {"variant": mi.variant(), "python": platform.python_version()},

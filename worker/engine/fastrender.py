@@ -1,6 +1,7 @@
 """A fast differentiable caustic renderer (one refraction, no BVH) written as a Dr.Jit kernel.
 
-Transport: an isotropic point light of 1 W/sr at L = (0, 0, light_height_mm) lights the
+Transport: an isotropic point light of 1 W/sr at L = (0, 0, light_height_mm) (or, with
+``lamp_diameter_mm``, each sample's own point of a horizontal disk lamp there) lights the
 jelly's displaced top ``P = S + fade * h * e_z`` (see ``shapes``). Each sample of the footprint
 carries the flux ``I * max(0, -(P - L) . N) / |P - L|^3 * dx dy`` with ``N = P_x x P_y``
 (the incident irradiance times the surface's area element), times the unpolarized Fresnel
@@ -193,6 +194,8 @@ class FastRenderer:
         self.n_sets = max(1, int(n_sets)) if jitter else 1  # sets a held-out loss averages
         self._seed = int(seed)
         self._calls = 0
+        self.lamp_diameter_mm = 0.0  # > 0: each sample sees its own point of a disk lamp
+        self._lamp_calls = 0
         self.n_samples, self._incident = self._incident_estimate()
 
     def _incident_estimate(self) -> tuple[int, float]:
@@ -415,14 +418,30 @@ class FastRenderer:
         a = 1.0 + csum
         return P, (V(a * N.x, N.y, N.z) if axis == "x" else V(N.x, a * N.y, N.z))
 
+    def _lamp_points(self, n: int):
+        """Where each of ``n`` samples' light comes from: the lamp's centre (0, 0, H), or,
+        for a disk lamp (``lamp_diameter_mm`` > 0), a point drawn uniformly over the
+        horizontal disk, afresh every call: the expected image is the disk lamp's."""
+        mi, dr = self.mi, self.dr
+        H = self.light_height_mm
+        radius = 0.5 * float(self.lamp_diameter_mm)
+        if radius <= 0.0:
+            return mi.Vector3f(0.0, 0.0, H)
+        self._lamp_calls += 1
+        key = dr.opaque(mi.UInt32, (self._seed * 2_654_435 + 104_729 * self._lamp_calls
+                                    + 77) & 0xFFFFFFFF)
+        idx = dr.arange(mi.UInt32, n)
+        rho = radius * dr.sqrt(mi.sample_tea_float32(idx, key, 4))
+        sa, ca = dr.sincos(2.0 * math.pi * mi.sample_tea_float32(idx, key + 1, 4))
+        return mi.Vector3f(rho * ca, rho * sa, H)
+
     def _transport(self, P, N, weight):
         """The caustic image of surface samples at ``P`` with area vectors ``N`` (pointing up
         and out, area per unit of ``weight``): refraction, Fresnel, the walls, the splat.
         With a ``print_block`` the samples are first printed and finished (``_printed``)."""
         mi, dr = self.mi, self.dr
         P, N = self._printed(P, N)
-        V = mi.Vector3f
-        D = P - V(0.0, 0.0, self.light_height_mm)
+        D = P - self._lamp_points(dr.width(P.x))
         dist2 = dr.squared_norm(D)
         dist = dr.sqrt(dist2)
         cosN = -dr.dot(D, N)

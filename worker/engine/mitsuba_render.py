@@ -4,7 +4,8 @@ Two renderers share one light-tracing loop (``_trace``):
 
 * ``render_mesh_caustic`` -- the verification render of a closed triangle mesh exactly as it
   is exported (flat facets, no smoothing). Light paths start at an isotropic point light of
-  1 W/sr at (0, 0, light_height_mm), are intersected with ``scene.ray_intersect`` and
+  1 W/sr at (0, 0, light_height_mm) (or at points spread uniformly over a horizontal disk
+  lamp centred there, ``lamp_diameter_mm``), are intersected with ``scene.ray_intersect`` and
   scattered by Mitsuba's ``dielectric`` BSDF (Fresnel reflection / refraction, total
   internal reflection) in importance (light) transport mode, and end on the plate: a hit on
   the mesh's base (facets at z = 0 facing down, in optical contact with the plate: no
@@ -111,7 +112,8 @@ class _Tracer:
         self.mi, self.scene, self.bsdf = mi, scene, bsdf
         self.light_z = float(light_z)
         self.ex, self.ey = float(extent_mm[0]), float(extent_mm[1])
-        self.lx = self.ly = 0.0  # the light's (x, y); it shines from (lx, ly, light_z)
+        self.lx = self.ly = 0.0  # the lamp's centre (x, y); it shines from (lx, ly, light_z)
+        self.lamp_radius = 0.0  # a horizontal disk of this radius (mm) about it; 0: a point
         self.H, self.W = int(image_hw[0]), int(image_hw[1])
         self.base_eps = float(base_eps)
         self.max_depth = int(max_depth)
@@ -215,7 +217,9 @@ class _Tracer:
         return incident, plate
 
     def _camera_rays(self, idx: Any, k: int, seed: int, cos_max: float) -> Any:
-        """Light rays of the stratified (u, v) samples idx of a k x k grid over the cone."""
+        """Light rays of the stratified (u, v) samples idx of a k x k grid over the cone,
+        each from its own point of the lamp's disk (uniform over its area) when it has one:
+        every point of the disk emits equally in every direction of the cone."""
         import drjit as dr
 
         mi = self.mi
@@ -225,7 +229,11 @@ class _Tracer:
         sin_t = dr.safe_sqrt(1.0 - cos_t * cos_t)
         s, c = dr.sincos(2.0 * math.pi * v)
         d = mi.Vector3f(sin_t * c, sin_t * s, -cos_t)
-        return mi.Ray3f(mi.Point3f(self.lx, self.ly, self.light_z), d)
+        if self.lamp_radius <= 0.0:
+            return mi.Ray3f(mi.Point3f(self.lx, self.ly, self.light_z), d)
+        rho = self.lamp_radius * dr.sqrt(self._rand(idx, seed, 100))
+        sa, ca = dr.sincos(2.0 * math.pi * self._rand(idx, seed, 101))
+        return mi.Ray3f(mi.Point3f(self.lx + rho * ca, self.ly + rho * sa, self.light_z), d)
 
     def _loop(self, img: Any, si: Any, idx: Any, active: Any, seed: int, w: Any) -> Any:
         import drjit as dr
@@ -299,10 +307,13 @@ class MeshScene:
     def render(self, light_height_mm: float, extent_mm: tuple[float, float],
                image_hw: tuple[int, int], rays_per_pixel: int, seed: int = 0,
                max_depth: int = 10, light_offset_mm: tuple[float, float] = (0.0, 0.0),
-               ior: float | None = None) -> CausticRender:
-        """The caustic on the plate z = 0 under a 1 W/sr point light at (offset x, offset y,
-        light_height_mm), the image centred under the jelly; ``ior`` (default the scene's)
-        is the jelly's refractive index for this render. See ``render_mesh_caustic``."""
+               ior: float | None = None, lamp_diameter_mm: float = 0.0) -> CausticRender:
+        """The caustic on the plate z = 0 under a lamp of 1 W/sr centred at (offset x,
+        offset y, light_height_mm), the image centred under the jelly: a point, or a
+        horizontal disk of ``lamp_diameter_mm`` whose every point emits equally in every
+        direction (the lamp's intensity spread uniformly over its area). ``ior`` (default
+        the scene's) is the jelly's refractive index for this render. See
+        ``render_mesh_caustic``."""
         import drjit as dr
 
         t0 = time.perf_counter()
@@ -317,7 +328,13 @@ class MeshScene:
         tracer = _Tracer(mi, self.scene, self.bsdf, light_height_mm, extent_mm, (H, W),
                          base_eps, max_depth)
         tracer.lx, tracer.ly = float(off[0]), float(off[1])
-        cos_max = _cone_cos(self.lo - off, self.hi - off, float(light_height_mm))
+        radius = 0.5 * float(lamp_diameter_mm)
+        if not (math.isfinite(radius) and radius >= 0.0):
+            raise ValueError(f"lamp diameter must be >= 0 mm, got {lamp_diameter_mm!r}")
+        tracer.lamp_radius = radius
+        # the cone from the lamp's centre that covers the box seen from any point of its disk
+        grow = np.array([radius, radius, 0.0])
+        cos_max = _cone_cos(self.lo - off - grow, self.hi - off + grow, float(light_height_mm))
         n_rays = int(rays_per_pixel) * H * W
         img = dr.zeros(mi.Float, H * W)
         incident, plate = tracer.trace_fast(n_rays, int(seed), cos_max, img)
@@ -331,8 +348,10 @@ class MeshScene:
 def render_mesh_caustic(vertices: np.ndarray, faces: np.ndarray, light_height_mm: float,
                         ior: float, extent_mm: tuple[float, float], image_hw: tuple[int, int],
                         rays_per_pixel: int, seed: int = 0, max_depth: int = 10,
-                        light_offset_mm: tuple[float, float] = (0.0, 0.0)) -> CausticRender:
-    """Caustic of a closed triangle mesh (mm) on the plate z = 0 under a 1 W/sr point light.
+                        light_offset_mm: tuple[float, float] = (0.0, 0.0),
+                        lamp_diameter_mm: float = 0.0) -> CausticRender:
+    """Caustic of a closed triangle mesh (mm) on the plate z = 0 under a 1 W/sr point light
+    (or a horizontal disk lamp of ``lamp_diameter_mm``, see ``MeshScene.render``).
 
     ``rays_per_pixel * H * W`` light paths (rounded up to a square number, stratified) are
     sampled uniformly over the cone from the light that covers the mesh's bounding box,
@@ -344,7 +363,7 @@ def render_mesh_caustic(vertices: np.ndarray, faces: np.ndarray, light_height_mm
     """
     return MeshScene(vertices, faces, ior).render(
         light_height_mm, extent_mm, image_hw, rays_per_pixel, seed=seed, max_depth=max_depth,
-        light_offset_mm=light_offset_mm)
+        light_offset_mm=light_offset_mm, lamp_diameter_mm=lamp_diameter_mm)
 
 
 # --- 2. differentiable renderer --------------------------------------------------------------

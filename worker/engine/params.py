@@ -1,7 +1,8 @@
 """The design parameters: one typed model, presets are instances of it.
 
-Units: millimetres for every length, the point light sits at (0, 0, light_height_mm)
-above the screen z = 0 (the jelly's base). Heights of the heightmap are millimetres of
+Units: millimetres for every length, the lamp is centred at (0, 0, light_height_mm)
+above the screen z = 0 (the jelly's base): a point, or a horizontal disk of
+``lamp_diameter_mm``. Heights of the heightmap are millimetres of
 vertical displacement of the jelly's top surface (it stays a heightfield: no undercut).
 """
 
@@ -33,6 +34,12 @@ class DesignParams(BaseModel):
         "accepted when it fits the shape. None takes the shape's default for about 300 ml.",
     )
     light_height_mm: float = Field(300.0, ge=30.0, le=5000.0)
+    lamp_diameter_mm: float = Field(
+        0.0, ge=0.0, le=200.0, description="Diameter in mm of the lamp's emitter: a "
+        "horizontal disk centred at (0, 0, light_height_mm) emitting equally in every "
+        "direction; 0 is a point. The verification, the tolerance report and the optimiser "
+        "render it. A lamp of diameter D blurs the picture by about D z / ((H - z) n).",
+    )
     ior: float = Field(1.35, ge=1.05, le=2.5, description="Refractive index of the jelly.")
     extent_mm: tuple[float, float] | None = Field(
         default=None,

@@ -172,17 +172,102 @@ def recipe(volume_ml: float, ior: float | None = None) -> dict:
     }
 
 
+def lamp_blur_mm(lamp_diameter_mm: float, light_height_mm: float, jelly_height_mm: float,
+                 ior: float) -> float:
+    """How far a lamp of diameter D at height H blurs the picture on the plate through a
+    jelly z tall of index n: about D z / ((H - z) n) mm (the lamp's disk seen through the
+    jelly's top, imaged z below it). The same factor times a lamp's sideways error is how
+    far the picture moves (the other way)."""
+    H, z, n = float(light_height_mm), float(jelly_height_mm), float(ior)
+    if not (H > z > 0 and n > 0):
+        raise ValueError("the lamp must hang above the jelly's top (light height > jelly "
+                         "height > 0) and the ior be positive")
+    return float(lamp_diameter_mm) * z / ((H - z) * n)
+
+
+GUIDE_LAMPS_MM = (10.0, 20.0, 30.0)  # the larger lamps the guidance gives hanging heights for
+
+
+def lamp_guidance(light_height_mm: float, jelly_height_mm: float, ior: float,
+                  lamp_diameter_mm: float = 0.0, tolerance: dict | None = None) -> dict:
+    """Which lamp to use and how to hang it, in figures and in plain words (``lines``).
+
+    ``tolerance`` (``verify.tolerance``'s block) gives the measured figures: the largest lamp
+    that keeps the picture (``largest_lamp_mm``), how far it moved with the lamp 5 mm off the
+    axis and how it scaled with the lamp 10 % higher or lower; without it (or where it lacks
+    a figure) the figures come from ``lamp_blur_mm``'s formula. A larger lamp blurs as
+    little as the largest good one when it hangs higher in proportion: at
+    z + (H - z) D / D_max (the formula's blur is kept)."""
+    H, z, n, D = float(light_height_mm), float(jelly_height_mm), float(ior), \
+        float(lamp_diameter_mm)
+    per_mm = lamp_blur_mm(1.0, H, z, n)  # picture shift per mm of sideways lamp error
+    cases = {c["case"]: c for c in (tolerance or {}).get("cases", [])}
+    off = cases.get("lamp 5 mm off axis")
+    shift_per_mm, shift_source = per_mm, "formula"
+    if off and "shift_mm" in off:
+        shift_per_mm, shift_source = float(np.hypot(*off["shift_mm"])) / 5.0, "measured"
+    hi, lo = cases.get("lamp 10% higher"), cases.get("lamp 10% lower")
+    if hi and lo and "scale" in hi and "scale" in lo:
+        scale_per_cm = abs(hi["scale"] - lo["scale"]) / (0.2 * H) * 10.0 * 100.0  # % per cm
+        scale_source = "measured"
+    else:
+        scale_per_cm = z / ((H - z) ** 2 * n) * 10.0 * 100.0
+        scale_source = "formula"
+    largest = (tolerance or {}).get("largest_lamp_mm")
+    keep = (tolerance or {}).get("keeps_correlation", 0.9)
+    budget = largest if largest else None
+    higher = []
+    if budget:
+        for d in GUIDE_LAMPS_MM:
+            if d > budget:
+                higher.append({"diameter_mm": d,
+                               "light_height_mm": round(z + (H - z) * d / budget, -1)})
+    lamp_words = (f"a lamp {D:g} mm across" if D > 0 else "a point lamp (the smaller the "
+                  "glowing part, the sharper the picture)")
+    lines = [f"This jelly was designed for {lamp_words}, hung with its glowing part "
+             f"{H:g} mm above the plate ({H - z:.0f} mm above the jelly's top)."]
+    if D > 0:
+        lines.append(f"That lamp blurs the picture by about {lamp_blur_mm(D, H, z, n):.1f} mm.")
+    if budget:
+        lines.append(f"Use a lamp whose glowing part is at most {budget:g} mm across (a bare "
+                     "LED or a phone torch is 2-5 mm; a frosted bulb is 50 mm or more); up "
+                     f"to that the picture keeps correlation {keep:g} with yours.")
+    elif largest is None and tolerance is not None:
+        lines.append(f"Even a point lamp keeps correlation below {keep:g}: use the smallest "
+                     "lamp you have (a bare LED or a phone torch).")
+    lines.append(f"Centre the lamp over the jelly: each mm it is off to one side moves the "
+                 f"picture about {shift_per_mm:.2f} mm the other way.")
+    lines.append(f"Hang it at the height given: each cm higher or lower makes the picture "
+                 f"about {scale_per_cm:.1f} % smaller or larger.")
+    if higher:
+        lines.append("A larger lamp must hang higher to blur no more: "
+                     + ", ".join(f"{h['diameter_mm']:g} mm across at {h['light_height_mm']:g} "
+                                 "mm" for h in higher)
+                     + ". The jelly is shaped for its own height, so hung higher the picture "
+                     "also grows smaller and softer: for such a lamp, design the jelly again "
+                     "with that light height and lamp diameter.")
+    return {"lamp_diameter_mm": D, "light_height_mm": H, "jelly_height_mm": round(z, 1),
+            "blur_mm": round(lamp_blur_mm(D, H, z, n), 2),
+            "blur_mm_per_mm_of_lamp": round(per_mm, 4),
+            "largest_lamp_mm": largest,
+            "shift_mm_per_mm_off_axis": round(shift_per_mm, 3), "shift_source": shift_source,
+            "scale_percent_per_cm_of_height": round(scale_per_cm, 2),
+            "scale_source": scale_source,
+            "larger_lamps": higher, "lines": lines}
+
+
 def _fmt(x: float) -> str:
     return f"{x:g}"
 
 
-def recipe_markdown(r: dict, silicone: dict | None = None, split_master: bool = False
-                    ) -> str:
+def recipe_markdown(r: dict, silicone: dict | None = None, split_master: bool = False,
+                    lamp: dict | None = None) -> str:
     """Short, clear steps to make the mold and the jelly and see its caustic, as Markdown.
 
     ``r``: :func:`recipe`; ``silicone``: the route's ``silicone`` block
     (``route.silicone_amounts``), when the print files were written; ``split_master``: the
-    master prints in two halves (the route's ``master`` block has ``parts``).
+    master prints in two halves (the route's ``master`` block has ``parts``); ``lamp``:
+    :func:`lamp_guidance`, for a section on the lamp.
     """
     check = (f"{_fmt(r['brix'])} % Brix" + (f" (refractive index {r['ior']:.4f})"
                                             if "ior" in r else ""))
@@ -258,8 +343,10 @@ def recipe_markdown(r: dict, silicone: dict | None = None, split_master: bool = 
         "mold, turn both over and lift the mold off).",
         "8. Serve on a plate with the flat base down, in a dark room, under a single small "
         "bright lamp (a bare LED or a phone torch) about 30 cm above the jelly, at the "
-        "height the design names; the caustic picture appears on the plate.",
+        "height the design names; the caustic picture appears on the plate."
+        + (" See The lamp below." if lamp else ""),
         "",
+        *(["## The lamp", "", *[f"- {line}" for line in lamp["lines"]], ""] if lamp else []),
         "## Care of the mold",
         "",
         "- Wash the silicone mold in warm soapy water (or the dishwasher's top rack); no "

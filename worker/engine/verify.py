@@ -6,8 +6,10 @@ Three pictures of one design, each a Mitsuba light-tracing render (``mitsuba_ren
 * as printed raw and as printed and finished: that mesh's top measured on a fixed 0.1 mm
   grid, laid in the printer profile's layers and levelled by its finish (``printed``);
 
-and how much the picture suffers when the kitchen is not the design's: the lamp 10 % higher
-or lower, 5 mm off the axis, a refractive index off by 0.01 (``tolerance``).
+all under the design's lamp (a point, or a disk of ``lamp_diameter_mm``); and how much the
+picture suffers, after the best whole-picture shift and scale, when the kitchen is not the
+design's: the lamp 10 % higher or lower, 5 mm off the axis, a refractive index off by 0.01,
+a lamp of another size (``tolerance``).
 """
 
 from __future__ import annotations
@@ -58,7 +60,7 @@ def verify_printed(vertices: np.ndarray, faces: np.ndarray, p: Plan, rays_per_pi
             v, f = top_surface(top, z)
             out.append(np.asarray(render_mesh_caustic(
                 v, f, prm.light_height_mm, prm.ior, p.extent_mm, p.image_hw, rays_per_pixel,
-                seed=seed).image, np.float64))
+                seed=seed, lamp_diameter_mm=prm.lamp_diameter_mm).image, np.float64))
         raw, fin = out
     figures = {"grid_mm": GRID_MM, "raw": _figures(raw, p.target),
                "finished": _figures(fin, p.target)}
@@ -72,29 +74,79 @@ TOLERANCE_CASES: tuple[tuple[str, str, float], ...] = (
     ("ior +0.01", "ior_delta", 0.01),
     ("ior -0.01", "ior_delta", -0.01),
 )
+LAMP_SIZES_MM: tuple[float, ...] = (0.0, 3.0, 5.0, 10.0, 20.0)
+KEEPS_CORRELATION = 0.9  # largest_lamp_mm: the largest lamp whose picture keeps this
+
+
+def largest_lamp_mm(rows: list[dict[str, Any]], keep: float = KEEPS_CORRELATION
+                    ) -> float | None:
+    """The largest lamp diameter (mm) whose picture keeps correlation ``keep``: linear
+    between the first row below it and the one before; the largest row's diameter when
+    none falls below (a lower bound), None when even the smallest lamp's falls below."""
+    rows = sorted(rows, key=lambda r: r["diameter_mm"])
+    if not rows or rows[0]["correlation"] < keep:
+        return None
+    for a, b in zip(rows, rows[1:]):
+        if b["correlation"] < keep:
+            t = (a["correlation"] - keep) / max(1e-12, a["correlation"] - b["correlation"])
+            return round(a["diameter_mm"] + t * (b["diameter_mm"] - a["diameter_mm"]), 1)
+    return float(rows[-1]["diameter_mm"])
 
 
 def tolerance(scene: Any, p: Plan, nominal: np.ndarray, rays_per_pixel: int,
               seed: int) -> dict[str, Any]:
     """How the exported jelly's picture holds up when the lamp or the jelly differ from the
-    design: for each case its fidelity against the target and its correlation with the
-    picture as designed (``nominal``), and a one-line summary. ``scene`` is the exported
-    jelly's ``mitsuba_render.MeshScene`` (built once for all the cases)."""
+    design, as a diner sees it: every figure is after the best whole-picture shift and scale
+    (``align``), reported beside it (shift in mm, scale).
+
+    ``cases``: the lamp (of the design's size) moved or the index changed; ``lamp_sizes``:
+    the design's lamp replaced by one of each of ``LAMP_SIZES_MM``; ``largest_lamp_mm``: the
+    largest that keeps correlation ``KEEPS_CORRELATION`` at the design's height. ``scene``
+    is the exported jelly's ``mitsuba_render.MeshScene`` (built once for all the renders),
+    ``nominal`` its picture as designed."""
+    from .align import aligned_figures
+
     prm = p.params
-    nominal_fig = _figures(nominal, p.target)
+    lamp = prm.lamp_diameter_mm
+
+    def render(light: float, offset: tuple[float, float], ior: float, diameter: float
+               ) -> np.ndarray:
+        return np.asarray(scene.render(light, p.extent_mm, p.image_hw, rays_per_pixel,
+                                       seed=seed, light_offset_mm=offset, ior=ior,
+                                       lamp_diameter_mm=diameter).image, np.float64)
+
+    nominal_fig = aligned_figures(nominal, p.target, p.extent_mm)
     cases = []
     for name, kind, value in TOLERANCE_CASES:
         light = prm.light_height_mm * (value if kind == "light_scale" else 1.0)
         ior = prm.ior + (value if kind == "ior_delta" else 0.0)
         offset = (value if kind == "light_offset_mm" else 0.0, 0.0)
-        img = np.asarray(scene.render(light, p.extent_mm, p.image_hw, rays_per_pixel,
-                                      seed=seed, light_offset_mm=offset, ior=ior).image,
-                         np.float64)
-        cases.append({"case": name, **_figures(img, p.target),
+        img = render(light, offset, ior, lamp)
+        cases.append({"case": name, **aligned_figures(img, p.target, p.extent_mm),
                       "vs_designed": round(pearson(img, nominal), 4)})
+    sizes = []
+    for d in LAMP_SIZES_MM:
+        fig = aligned_figures(render(prm.light_height_mm, (0.0, 0.0), prm.ior, d), p.target,
+                              p.extent_mm)
+        sizes.append({"diameter_mm": d, **fig})
+    largest = largest_lamp_mm(sizes)
     worst = min(cases, key=lambda c: c["correlation"])
-    summary = (f"As designed the picture correlates {nominal_fig['correlation']:.2f} with the "
-               "target; " + "; ".join(f"{c['case']}: {c['correlation']:.2f}" for c in cases)
-               + f". Most sensitive to {worst['case']}.")
-    return {"summary": summary, "designed": nominal_fig, "cases": cases,
-            "rays_per_pixel": rays_per_pixel}
+    lamp_words = f"a {lamp:g} mm lamp" if lamp > 0 else "a point lamp"
+    if largest is None:
+        keep = f"no lamp keeps correlation {KEEPS_CORRELATION:g}"
+    elif largest >= LAMP_SIZES_MM[-1]:
+        keep = f"lamps of {largest:g} mm and more keep correlation {KEEPS_CORRELATION:g}"
+    else:
+        keep = f"lamps up to {largest:g} mm keep correlation {KEEPS_CORRELATION:g}"
+    summary = (
+        f"Under {lamp_words} the picture correlates {nominal_fig['correlation']:.2f} with "
+        "the target. After the best whole-picture shift and scale: "
+        + "; ".join(f"{c['case']}: {c['correlation']:.2f} (moved "
+                    f"{float(np.hypot(*c['shift_mm'])):.1f} mm, scaled {c['scale']:.3f})"
+                    for c in cases)
+        + f". Most sensitive to {worst['case']}. Lamp size: "
+        + ", ".join(f"{r['diameter_mm']:g} mm: {r['correlation']:.2f}" for r in sizes)
+        + f"; {keep} at {prm.light_height_mm:g} mm.")
+    return {"summary": summary, "lamp_diameter_mm": lamp, "designed": nominal_fig,
+            "cases": cases, "lamp_sizes": sizes, "largest_lamp_mm": largest,
+            "keeps_correlation": KEEPS_CORRELATION, "rays_per_pixel": rays_per_pixel}

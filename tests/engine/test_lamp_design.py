@@ -1,0 +1,98 @@
+"""A design for a lamp of a size, from the command line: --lamp-diameter reaches the engine,
+result.json records the lamp, judges the picture under it, and reports the tolerance after
+the best shift and scale with lamp-size rows; the recipe says which lamp to use."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+pytest.importorskip("mitsuba")
+
+from tests.engine.test_design import ring_target  # noqa: E402
+from worker.cli import main  # noqa: E402
+
+TINY = ["--preset", "draft", "--shape", "cube", "--render-res", "48", "--heightmap-res", "48",
+        "--upsampling-steps", "1", "--iterations", "20", "--spp", "4", "--mesh-res", "64",
+        "--verify-spp", "16", "--dessert-px", "0", "--no-verify-printed", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def lamp_design(tmp_path_factory):
+    d = tmp_path_factory.mktemp("lamp")
+    png = d / "ring.png"
+    Image.fromarray((ring_target() * 255).astype(np.uint8)).save(png)
+    out = d / "out"
+    assert main(["design", str(png), "--out", str(out), "--lamp-diameter", "10", *TINY]) == 0
+    return out, json.loads((out / "result.json").read_text())
+
+
+def test_result_records_the_lamp_and_judges_the_picture_under_it(lamp_design):
+    import trimesh
+
+    from worker.engine.design import plan
+    from worker.engine.metrics import pearson
+    from worker.engine.mitsuba_render import MeshScene
+    from worker.engine.params import DesignParams
+
+    out, result = lamp_design
+    assert result["lamp"] == {"diameter_mm": 10.0}
+    assert result["params"]["lamp_diameter_mm"] == 10.0
+    prm = DesignParams(**result["params"])
+    p = plan(np.asarray(Image.open(out / "target.png"), np.float64) / 255.0, prm)
+    jelly = trimesh.load(out / "jelly.stl", force="mesh")
+    scene = MeshScene(np.asarray(jelly.vertices), np.asarray(jelly.faces), prm.ior)
+    args = (prm.light_height_mm, p.extent_mm, p.image_hw, prm.verify_spp)
+    under = scene.render(*args, seed=prm.seed + 1, lamp_diameter_mm=10.0).image
+    point = scene.render(*args, seed=prm.seed + 1).image
+    # the design's verification is that render under the 10 mm lamp (the same rays) ...
+    assert result["fidelity"]["correlation"] == pytest.approx(pearson(under, p.target), abs=2e-3)
+    # ... and not the point lamp's
+    assert abs(pearson(point, p.target) - pearson(under, p.target)) > 5e-3
+
+
+def test_tolerance_is_after_the_best_shift_and_scale_with_lamp_sizes(lamp_design):
+    _, result = lamp_design
+    tol = result["tolerance"]
+    assert tol["lamp_diameter_mm"] == 10.0
+    assert [r["diameter_mm"] for r in tol["lamp_sizes"]] == [0.0, 3.0, 5.0, 10.0, 20.0]
+    for row in (*tol["cases"], *tol["lamp_sizes"]):
+        assert -1.0 <= row["correlation"] <= 1.0 and len(row["shift_mm"]) == 2
+        assert 0.75 <= row["scale"] <= 1.25
+    # the lamp 5 mm off the axis moves the picture the other way (-x), by about
+    # 5 z / ((H - z) n) mm: 5 * 67 / (233 * 1.35) = 1.1 mm for the 67 mm cube
+    off = next(c for c in tol["cases"] if c["case"] == "lamp 5 mm off axis")
+    assert -2.0 < off["shift_mm"][0] < -0.4 and abs(off["shift_mm"][1]) < 0.5
+    # a 20 mm lamp blurs the picture more than a point
+    sizes = {r["diameter_mm"]: r["correlation"] for r in tol["lamp_sizes"]}
+    assert sizes[20.0] < sizes[0.0] - 0.03
+    largest = tol["largest_lamp_mm"]
+    assert largest is None or 0.0 <= largest <= 20.0
+    assert "shift and scale" in tol["summary"] and "20 mm" in tol["summary"]
+
+
+def test_recipe_and_result_carry_the_lamp_guidance(lamp_design):
+    out, result = lamp_design
+    g = result["lamp_guidance"]
+    assert g["lamp_diameter_mm"] == 10.0 and g["light_height_mm"] == 300.0
+    assert g["shift_source"] == "measured"
+    md = (out / "recipe.md").read_text()
+    assert "## The lamp" in md and "10 mm across" in md
+    assert all(line in md for line in g["lines"])
+
+
+@pytest.mark.parametrize("value", ["-1", "500", "ten"])
+def test_a_bad_lamp_diameter_is_refused_before_anything_is_written(tmp_path, capsys, value):
+    png = tmp_path / "ring.png"
+    Image.fromarray((ring_target() * 255).astype(np.uint8)).save(png)
+    argv = ["design", str(png), "--out", str(tmp_path / "out"), "--lamp-diameter", value, *TINY]
+    try:
+        rc = main(argv)
+    except SystemExit as exc:  # argparse refuses what is not a number
+        rc = exc.code
+    assert rc == 2
+    assert "lamp" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
