@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from worker.engine.recipe import lamp_blur_mm, lamp_guidance, recipe, recipe_markdown
-from worker.engine.verify import largest_lamp_mm
+from worker.engine.verify import lamp_range_mm, largest_lamp_mm
 
 
 def test_blur_formula_gives_the_issues_figure_for_the_star_on_the_cube():
@@ -23,6 +23,7 @@ def test_largest_lamp_interpolates_where_the_correlation_falls_below():
     assert largest_lamp_mm(rows) == pytest.approx(5 + 5 * 0.06 / 0.10, abs=0.05)  # 8 mm
     assert largest_lamp_mm([{**r, "correlation": 0.95} for r in rows]) == 20.0  # lower bound
     assert largest_lamp_mm([{**r, "correlation": 0.5} for r in rows]) is None
+    assert lamp_range_mm(rows)[0] == 0.0  # a point design keeps it from a point up
 
 
 def test_guidance_uses_the_measured_figures_and_says_how_high_a_larger_lamp_hangs():
@@ -55,3 +56,14 @@ def test_recipe_has_the_lamp_section_when_given():
     assert "## The lamp" in md
     assert all(f"- {line}" in md for line in g["lines"])
     assert "## The lamp" not in recipe_markdown(r)
+
+
+def test_a_design_for_a_lamp_keeps_the_picture_over_a_range_of_lamps():
+    # a design sharpened for a 10 mm lamp (benchmarks/results-lamp: the star on the cube)
+    rows = [{"diameter_mm": d, "correlation": r}
+            for d, r in ((0, 0.64), (3, 0.72), (5, 0.82), (10, 0.95), (20, 0.79))]
+    lo, hi = lamp_range_mm(rows)
+    assert lo == pytest.approx(5 + 5 * 0.08 / 0.13, abs=0.05)  # 8.1 mm
+    assert hi == pytest.approx(10 + 10 * 0.05 / 0.16, abs=0.05)  # 13.1 mm
+    g = lamp_guidance(300.0, 67.0, 1.35, 10.0, {"largest_lamp_mm": hi, "smallest_lamp_mm": lo})
+    assert f"{lo:g} to {hi:g} mm across" in " ".join(g["lines"])

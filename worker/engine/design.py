@@ -64,6 +64,16 @@ class Progress:
 
 def make_renderer(p: Plan, image_hw: tuple[int, int] | None = None, spp: int | None = None,
                   seed_offset: int = 0, facets: bool = False, printed: bool = False) -> Any:
+    """See ``_make_renderer``; a fast renderer also renders the plan's lamp
+    (``lamp_diameter_mm``: each sample sees its own point of the disk)."""
+    r = _make_renderer(p, image_hw, spp, seed_offset, facets, printed)
+    if p.params.renderer == "fast":
+        r.lamp_diameter_mm = p.params.lamp_diameter_mm
+    return r
+
+
+def _make_renderer(p: Plan, image_hw: tuple[int, int] | None = None, spp: int | None = None,
+                   seed_offset: int = 0, facets: bool = False, printed: bool = False) -> Any:
     """The differentiable renderer the preset asks for (by default at the plan's image size
     and the preset's rays per pixel); ``facets`` renders the exported mesh's flat facets,
     ``printed`` the top as the plan's printer lays and finishes it (fast renderer only):

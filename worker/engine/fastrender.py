@@ -430,9 +430,13 @@ class FastRenderer:
         self._lamp_calls += 1
         key = dr.opaque(mi.UInt32, (self._seed * 2_654_435 + 104_729 * self._lamp_calls
                                     + 77) & 0xFFFFFFFF)
-        idx = dr.arange(mi.UInt32, n)
-        rho = radius * dr.sqrt(mi.sample_tea_float32(idx, key, 4))
-        sa, ca = dr.sincos(2.0 * math.pi * mi.sample_tea_float32(idx, key + 1, 4))
+        a, b = mi.sample_tea_32(dr.arange(mi.UInt32, n), key, 4)  # two words, one hash
+
+        def unit(w):  # 23 random mantissa bits: a float in [0, 1)
+            return dr.reinterpret_array(mi.Float, (w >> 9) | 0x3F800000) - 1.0
+
+        rho = radius * dr.sqrt(unit(a))
+        sa, ca = dr.sincos(2.0 * math.pi * unit(b))
         return mi.Vector3f(rho * ca, rho * sa, H)
 
     def _transport(self, P, N, weight):

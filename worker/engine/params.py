@@ -37,8 +37,9 @@ class DesignParams(BaseModel):
     lamp_diameter_mm: float = Field(
         0.0, ge=0.0, le=200.0, description="Diameter in mm of the lamp's emitter: a "
         "horizontal disk centred at (0, 0, light_height_mm) emitting equally in every "
-        "direction; 0 is a point. The verification, the tolerance report and the optimiser "
-        "render it. A lamp of diameter D blurs the picture by about D z / ((H - z) n).",
+        "direction; 0 is a point. The verification, the tolerance report and the fast "
+        "renderer's optimiser render it (the paper preset optimises for a point). A lamp of "
+        "diameter D blurs the picture by about D z / ((H - z) n).",
     )
     ior: float = Field(1.35, ge=1.05, le=2.5, description="Refractive index of the jelly.")
     extent_mm: tuple[float, float] | None = Field(

@@ -192,12 +192,12 @@ def lamp_guidance(light_height_mm: float, jelly_height_mm: float, ior: float,
                   lamp_diameter_mm: float = 0.0, tolerance: dict | None = None) -> dict:
     """Which lamp to use and how to hang it, in figures and in plain words (``lines``).
 
-    ``tolerance`` (``verify.tolerance``'s block) gives the measured figures: the largest lamp
-    that keeps the picture (``largest_lamp_mm``), how far it moved with the lamp 5 mm off the
-    axis and how it scaled with the lamp 10 % higher or lower; without it (or where it lacks
-    a figure) the figures come from ``lamp_blur_mm``'s formula. A larger lamp blurs as
-    little as the largest good one when it hangs higher in proportion: at
-    z + (H - z) D / D_max (the formula's blur is kept)."""
+    ``tolerance`` (``verify.tolerance``'s block) gives the measured figures: the range of
+    lamps that keep the picture (``smallest_lamp_mm``, ``largest_lamp_mm``), how far it moved
+    with the lamp 5 mm off the axis and how it scaled with the lamp 10 % higher or lower;
+    without it (or where it lacks a figure) the figures come from ``lamp_blur_mm``'s
+    formula. A larger lamp blurs as little as the largest good one when it hangs higher in
+    proportion: at z + (H - z) D / D_max (the formula's blur is kept)."""
     H, z, n, D = float(light_height_mm), float(jelly_height_mm), float(ior), \
         float(lamp_diameter_mm)
     per_mm = lamp_blur_mm(1.0, H, z, n)  # picture shift per mm of sideways lamp error
@@ -228,7 +228,13 @@ def lamp_guidance(light_height_mm: float, jelly_height_mm: float, ior: float,
              f"{H:g} mm above the plate ({H - z:.0f} mm above the jelly's top)."]
     if D > 0:
         lines.append(f"That lamp blurs the picture by about {lamp_blur_mm(D, H, z, n):.1f} mm.")
-    if budget:
+    smallest = (tolerance or {}).get("smallest_lamp_mm")
+    if budget and smallest:
+        lines.append(f"Use a lamp whose glowing part is {smallest:g} to {budget:g} mm across: "
+                     f"the jelly is sharpened for a {D:g} mm lamp, and a much smaller one "
+                     f"shows its edges too hard; in that range the picture keeps correlation "
+                     f"{keep:g} with yours.")
+    elif budget:
         lines.append(f"Use a lamp whose glowing part is at most {budget:g} mm across (a bare "
                      "LED or a phone torch is 2-5 mm; a frosted bulb is 50 mm or more); up "
                      f"to that the picture keeps correlation {keep:g} with yours.")
@@ -249,7 +255,7 @@ def lamp_guidance(light_height_mm: float, jelly_height_mm: float, ior: float,
     return {"lamp_diameter_mm": D, "light_height_mm": H, "jelly_height_mm": round(z, 1),
             "blur_mm": round(lamp_blur_mm(D, H, z, n), 2),
             "blur_mm_per_mm_of_lamp": round(per_mm, 4),
-            "largest_lamp_mm": largest,
+            "largest_lamp_mm": largest, "smallest_lamp_mm": smallest,
             "shift_mm_per_mm_off_axis": round(shift_per_mm, 3), "shift_source": shift_source,
             "scale_percent_per_cm_of_height": round(scale_per_cm, 2),
             "scale_source": scale_source,

@@ -78,19 +78,42 @@ LAMP_SIZES_MM: tuple[float, ...] = (0.0, 3.0, 5.0, 10.0, 20.0)
 KEEPS_CORRELATION = 0.9  # largest_lamp_mm: the largest lamp whose picture keeps this
 
 
+def lamp_range_mm(rows: list[dict[str, Any]], keep: float = KEEPS_CORRELATION
+                  ) -> tuple[float | None, float | None]:
+    """(smallest, largest) lamp diameter (mm) whose picture keeps correlation ``keep``:
+    from the best row down and up to where the correlation falls below ``keep`` (linear
+    between the rows); the end row's diameter where it never falls (a bound); (None, None)
+    when no row keeps it. A design for a point keeps it from 0 mm; one for a larger lamp
+    may need a lamp of about its size (it is sharpened for that lamp's blur)."""
+    rows = sorted(rows, key=lambda r: r["diameter_mm"])
+    if not rows:
+        return None, None
+    best = max(range(len(rows)), key=lambda i: rows[i]["correlation"])
+    if rows[best]["correlation"] < keep:
+        return None, None
+
+    def crossing(a: dict[str, Any], b: dict[str, Any]) -> float:
+        t = (a["correlation"] - keep) / max(1e-12, a["correlation"] - b["correlation"])
+        return round(a["diameter_mm"] + t * (b["diameter_mm"] - a["diameter_mm"]), 1)
+
+    hi = float(rows[-1]["diameter_mm"])
+    for i in range(best, len(rows) - 1):
+        if rows[i + 1]["correlation"] < keep:
+            hi = crossing(rows[i], rows[i + 1])
+            break
+    lo = float(rows[0]["diameter_mm"])
+    for i in range(best, 0, -1):
+        if rows[i - 1]["correlation"] < keep:
+            lo = crossing(rows[i], rows[i - 1])
+            break
+    return lo, hi
+
+
 def largest_lamp_mm(rows: list[dict[str, Any]], keep: float = KEEPS_CORRELATION
                     ) -> float | None:
-    """The largest lamp diameter (mm) whose picture keeps correlation ``keep``: linear
-    between the first row below it and the one before; the largest row's diameter when
-    none falls below (a lower bound), None when even the smallest lamp's falls below."""
-    rows = sorted(rows, key=lambda r: r["diameter_mm"])
-    if not rows or rows[0]["correlation"] < keep:
-        return None
-    for a, b in zip(rows, rows[1:]):
-        if b["correlation"] < keep:
-            t = (a["correlation"] - keep) / max(1e-12, a["correlation"] - b["correlation"])
-            return round(a["diameter_mm"] + t * (b["diameter_mm"] - a["diameter_mm"]), 1)
-    return float(rows[-1]["diameter_mm"])
+    """The largest lamp diameter (mm) whose picture keeps correlation ``keep``
+    (``lamp_range_mm``'s upper end)."""
+    return lamp_range_mm(rows, keep)[1]
 
 
 def tolerance(scene: Any, p: Plan, nominal: np.ndarray, rays_per_pixel: int,
@@ -100,8 +123,10 @@ def tolerance(scene: Any, p: Plan, nominal: np.ndarray, rays_per_pixel: int,
     (``align``), reported beside it (shift in mm, scale).
 
     ``cases``: the lamp (of the design's size) moved or the index changed; ``lamp_sizes``:
-    the design's lamp replaced by one of each of ``LAMP_SIZES_MM``; ``largest_lamp_mm``: the
-    largest that keeps correlation ``KEEPS_CORRELATION`` at the design's height. ``scene``
+    the design's lamp replaced by one of each of ``LAMP_SIZES_MM`` (the design's own size is
+    its verification render); ``largest_lamp_mm`` and ``smallest_lamp_mm``: the range of
+    lamps that keep correlation ``KEEPS_CORRELATION`` at the design's height
+    (``lamp_range_mm``). ``scene``
     is the exported jelly's ``mitsuba_render.MeshScene`` (built once for all the renders),
     ``nominal`` its picture as designed."""
     from .align import aligned_figures
@@ -125,19 +150,20 @@ def tolerance(scene: Any, p: Plan, nominal: np.ndarray, rays_per_pixel: int,
         cases.append({"case": name, **aligned_figures(img, p.target, p.extent_mm),
                       "vs_designed": round(pearson(img, nominal), 4)})
     sizes = []
-    for d in LAMP_SIZES_MM:
-        fig = aligned_figures(render(prm.light_height_mm, (0.0, 0.0), prm.ior, d), p.target,
-                              p.extent_mm)
+    for d in LAMP_SIZES_MM:  # the design's own lamp: its verification render (more rays)
+        fig = nominal_fig if d == lamp else aligned_figures(
+            render(prm.light_height_mm, (0.0, 0.0), prm.ior, d), p.target, p.extent_mm)
         sizes.append({"diameter_mm": d, **fig})
-    largest = largest_lamp_mm(sizes)
+    smallest, largest = lamp_range_mm(sizes)
     worst = min(cases, key=lambda c: c["correlation"])
     lamp_words = f"a {lamp:g} mm lamp" if lamp > 0 else "a point lamp"
     if largest is None:
         keep = f"no lamp keeps correlation {KEEPS_CORRELATION:g}"
-    elif largest >= LAMP_SIZES_MM[-1]:
-        keep = f"lamps of {largest:g} mm and more keep correlation {KEEPS_CORRELATION:g}"
     else:
-        keep = f"lamps up to {largest:g} mm keep correlation {KEEPS_CORRELATION:g}"
+        top = (f"{largest:g} mm and more" if largest >= LAMP_SIZES_MM[-1]
+               else f"{largest:g} mm")
+        span = f"up to {top}" if smallest == 0 else f"from {smallest:g} mm to {top}"
+        keep = f"lamps {span} keep correlation {KEEPS_CORRELATION:g}"
     summary = (
         f"Under {lamp_words} the picture correlates {nominal_fig['correlation']:.2f} with "
         "the target. After the best whole-picture shift and scale: "
@@ -149,4 +175,5 @@ def tolerance(scene: Any, p: Plan, nominal: np.ndarray, rays_per_pixel: int,
         + f"; {keep} at {prm.light_height_mm:g} mm.")
     return {"summary": summary, "lamp_diameter_mm": lamp, "designed": nominal_fig,
             "cases": cases, "lamp_sizes": sizes, "largest_lamp_mm": largest,
+            "smallest_lamp_mm": smallest,
             "keeps_correlation": KEEPS_CORRELATION, "rays_per_pixel": rays_per_pixel}
