@@ -1,4 +1,6 @@
 // The Edible Caustics page: no build step, talks to /api, three.js vendored under vendor/.
+import { renderMarkdown } from "./markdown.js";
+
 const $ = (id) => document.getElementById(id);
 const POLL_MS = 1000;
 const STORE = "edible-caustics:jobs";   // [{id, token, created}] of this browser's jobs
@@ -314,7 +316,7 @@ async function showResult(info) {
     img.src = link("loss.png");
   }
   if (files["recipe.md"]) {
-    try { $("recipe").textContent = await (await fetch(link("recipe.md"))).text(); } catch (e) { /* keep */ }
+    try { renderMarkdown(await (await fetch(link("recipe.md"))).text(), $("recipe")); } catch (e) { /* keep */ }
   }
   let result = null;
   if (files["result.json"]) {
@@ -324,7 +326,56 @@ async function showResult(info) {
   showExtras(id, files, result || {}, link);
   if (files["mold.stl"] && viewerShownFor !== id) {
     viewerShownFor = id;
-    showMold(link("mold.stl"));
+    showModels(files, (result && result.files) || {}, link);
+  }
+}
+
+// What the 3D view can show: what the route prints (the master and the pour box the
+// silicone mold is cast in) first, and the direct-print mold.
+const MODELS = [["master", "Master (print, then cast silicone)"], ["pour_box", "Pour box"],
+                ["mold", "Direct-print mold"]];
+
+function showModels(files, named, link) {
+  const bar = $("viewer-switch");
+  bar.replaceChildren();
+  const have = MODELS.filter(([key]) => { const n = named[key] || `${key}.stl`; return files[n]; });
+  for (const [key, label] of have) {
+    const b = document.createElement("button");
+    b.type = "button"; b.className = "secondary"; b.textContent = label; b.dataset.model = key;
+    b.addEventListener("click", () => pickModel(key, link(named[key] || `${key}.stl`)));
+    bar.appendChild(b);
+  }
+  bar.hidden = have.length < 2;
+  if (have.length) pickModel(have[0][0], link(named[have[0][0]] || `${have[0][0]}.stl`));
+}
+
+function pickModel(key, url) {
+  for (const b of $("viewer-switch").querySelectorAll("button")) {
+    b.setAttribute("aria-pressed", String(b.dataset.model === key));
+  }
+  $("viewer").dataset.model = key;
+  const label = (MODELS.find(([k]) => k === key) || [key, key])[1];
+  $("viewer").setAttribute("aria-label", `3D view: ${label}`);
+  showMold(url);
+}
+
+// The lamp to use and how to hang it (result.json's lamp_guidance), and how the picture holds
+// under lamps of other sizes (its tolerance's lamp_sizes).
+function showLamp(result) {
+  const g = result.lamp_guidance;
+  const box = $("lamp");
+  box.hidden = !(g && g.lines && g.lines.length);
+  if (box.hidden) return;
+  const ul = $("lamp-lines");
+  ul.replaceChildren();
+  for (const line of g.lines) {
+    const li = document.createElement("li"); li.textContent = line; ul.appendChild(li);
+  }
+  const sizes = result.tolerance && result.tolerance.lamp_sizes;
+  $("lamp-sizes").hidden = !(sizes && sizes.length);
+  if (sizes && sizes.length) {
+    $("lamp-sizes").textContent = "Lamp size and the picture (correlation with yours): " + sizes.map((r) =>
+      `${r.diameter_mm ? `${r.diameter_mm} mm` : "a point"} ${Number(r.correlation).toFixed(2)}`).join(" · ") + ".";
   }
 }
 
@@ -351,6 +402,7 @@ function showExtras(id, files, result, link) {
     if (files["caustic_finished.png"]) $("finished-img").src = link("caustic_finished.png");
     $("finished-cap").textContent = `As printed and finished${fmtCorr(printed && printed.finished)}`;
   }
+  showLamp(result);
   const tol = result.tolerance;
   $("tolerance").hidden = !(tol && tol.summary);
   if (tol && tol.summary) $("tolerance").textContent = `Tolerance: ${tol.summary}`;
@@ -381,41 +433,59 @@ $("delete").addEventListener("click", async () => {
   refreshRecent();
 });
 
-// ---- the 3D view of the mold ---------------------------------------------------------
-async function showMold(url) {
-  const box = $("viewer");
-  box.textContent = "Loading the 3D view…";
+// ---- the 3D view of the models ------------------------------------------------------
+let viewer = null;  // {THREE, renderer, scene, camera, controls, mesh}
+let viewerLoad = 0;
+
+async function makeViewer(box) {
   let THREE, STLLoader, OrbitControls;
   try {
     THREE = await import("three");
     ({ STLLoader } = await import("three/addons/STLLoader.js"));
     ({ OrbitControls } = await import("three/addons/OrbitControls.js"));
-  } catch (e) { box.textContent = "The 3D viewer could not be loaded."; return; }
+  } catch (e) { box.textContent = "The 3D viewer could not be loaded."; return null; }
   let renderer;
   try {
     renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
-  } catch (e) { box.textContent = "This browser has no WebGL: download the STL to view it."; return; }
+  } catch (e) { box.textContent = "This browser has no WebGL: download the STL to view it."; return null; }
   const w = box.clientWidth || 600, h = box.clientHeight || 380;
   renderer.setSize(w, h);
-  box.textContent = ""; box.appendChild(renderer.domElement);
   const scene = new THREE.Scene();
   scene.background = new THREE.Color(0xf4efe9);
   const camera = new THREE.PerspectiveCamera(40, w / h, 0.1, 5000);
+  camera.up.set(0, 0, 1);
   scene.add(new THREE.HemisphereLight(0xffffff, 0x806040, 1.2));
   const sun = new THREE.DirectionalLight(0xffffff, 1.5); sun.position.set(1, -1, 2); scene.add(sun);
-  const geometry = await new Promise((ok, fail) => new STLLoader().load(url, ok, undefined, fail))
-    .catch(() => null);
-  if (!geometry) { box.textContent = "The mold could not be loaded."; return; }
-  geometry.computeVertexNormals(); geometry.computeBoundingBox(); geometry.center();
-  const mesh = new THREE.Mesh(geometry, new THREE.MeshStandardMaterial({ color: 0xd9c7b0, roughness: 0.6 }));
-  scene.add(mesh);
-  const size = geometry.boundingBox.getSize(new THREE.Vector3()).length();
-  camera.up.set(0, 0, 1);
-  camera.position.set(size * 0.9, -size * 1.1, size * 0.9);
   const controls = new OrbitControls(camera, renderer.domElement);
   controls.enableDamping = true;
-  box.dataset.loaded = "1";
+  const v = { THREE, STLLoader, renderer, scene, camera, controls, mesh: null };
   (function loop() { controls.update(); renderer.render(scene, camera); requestAnimationFrame(loop); })();
+  return v;
+}
+
+async function showMold(url) {
+  const box = $("viewer");
+  const load = ++viewerLoad;
+  box.dataset.loaded = "";
+  if (!viewer) {
+    box.textContent = "Loading the 3D view…";
+    viewer = await makeViewer(box);
+    if (!viewer) return;
+  }
+  const { THREE, STLLoader, renderer, scene, camera } = viewer;
+  const geometry = await new Promise((ok, fail) => new STLLoader().load(url, ok, undefined, fail))
+    .catch(() => null);
+  if (load !== viewerLoad) return;  // another model was picked meanwhile
+  if (!geometry) { box.textContent = "The model could not be loaded."; viewer = null; return; }
+  geometry.computeVertexNormals(); geometry.computeBoundingBox(); geometry.center();
+  if (viewer.mesh) { scene.remove(viewer.mesh); viewer.mesh.geometry.dispose(); }
+  viewer.mesh = new THREE.Mesh(geometry, new THREE.MeshStandardMaterial({ color: 0xd9c7b0, roughness: 0.6 }));
+  scene.add(viewer.mesh);
+  const size = geometry.boundingBox.getSize(new THREE.Vector3()).length();
+  camera.position.set(size * 0.9, -size * 1.1, size * 0.9);
+  viewer.controls.target.set(0, 0, 0);
+  if (renderer.domElement.parentNode !== box) { box.textContent = ""; box.appendChild(renderer.domElement); }
+  box.dataset.loaded = "1";
 }
 
 // ---- this browser's jobs -----------------------------------------------------------------

@@ -66,6 +66,7 @@ def test_upload_watch_and_download(server, browser, tmp_path, settings):
     assert "ior" in err and "2.5" in err
 
     browser.eval("document.querySelector('[name=ior]').value = '';"
+                 "document.querySelector('[name=lamp_diameter_mm]').value = '5';"
                  "document.getElementById('submit').click()")
     browser.wait(lambda: browser.eval("!document.getElementById('job').hidden"), 10,
                  "the job panel")
@@ -87,6 +88,27 @@ def test_upload_watch_and_download(server, browser, tmp_path, settings):
         "(document.getElementById('viewer'))"), 60, "the 3D view")
     browser.wait(lambda: browser.eval(
         "document.getElementById('recipe').textContent.length > 20"), 10, "the recipe")
+    # the recipe is formatted text: headings and list items, no Markdown marks left
+    assert browser.eval("document.querySelectorAll('#recipe h3, #recipe h4').length") >= 4
+    assert browser.eval("document.querySelectorAll('#recipe ol li').length") >= 8
+    recipe_text = browser.eval("document.getElementById('recipe').innerText")
+    assert "Ingredients" in recipe_text and "The lamp" in recipe_text
+    assert "## " not in recipe_text and "\n- " not in recipe_text
+    # the lamp guidance, for the 5 mm lamp the design was made for
+    browser.wait(lambda: browser.eval("!document.getElementById('lamp').hidden"), 10,
+                 "the lamp guidance")
+    lamp = browser.eval("document.getElementById('lamp').innerText")
+    assert "5 mm across" in lamp and "300 mm above the plate" in lamp
+    assert "the other way" in lamp and "Lamp size" in lamp
+    # the 3D view shows what the route prints first, the master, and switches to the others
+    if browser.eval("document.getElementById('viewer').dataset.loaded === '1'"):
+        assert browser.eval("document.getElementById('viewer').dataset.model") == "master"
+        assert browser.eval("[...document.querySelectorAll('#viewer-switch button')]"
+                            ".map(b => b.dataset.model)") == ["master", "pour_box", "mold"]
+        browser.eval("document.querySelector('#viewer-switch [data-model=pour_box]').click()")
+        browser.wait(lambda: browser.eval(
+            "(v => v.dataset.model === 'pour_box' && v.dataset.loaded === '1')"
+            "(document.getElementById('viewer'))"), 30, "the pour box in the 3D view")
     status = browser.eval(f"fetch('{href}').then(r => r.status)")
     assert status == 200
     assert browser.eval("getComputedStyle(document.getElementById('cancel')).display") == "none"
