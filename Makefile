@@ -23,12 +23,14 @@ lint: setup
 	.venv/bin/ruff check .
 
 ## Speed and fidelity per preset; every shape x the shipped targets; the printed result per
-## printer profile (as designed, printed raw, printed and finished) and the line-width chart.
+## printer profile (as designed, printed raw, printed and finished) and the line-width chart;
+## the lamp chart (correlation and SSIM against lamp diameter, designs for a point and a lamp).
 bench: setup
 	$(PY) benchmarks/run.py
 	$(PY) benchmarks/matrix.py
 	$(PY) benchmarks/printing.py
 	$(PY) benchmarks/printed_judge.py
+	$(PY) benchmarks/lamp.py
 
 ## Status polls while a design runs: p50/p99 and req/s at 200 polls/s from 50 clients.
 bench-polls: setup
