@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -29,26 +29,34 @@ from .plan import PRINTER_BED_MM, Plan, _image_hw, plan
 from .printers import changes_top
 from .shapes import resample_heightmap
 
-__all__ = ["design", "plan", "Plan", "Progress", "Cancelled", "PRINTER_BED_MM"]
+__all__ = ["design", "plan", "Plan", "Progress", "STAGES", "Cancelled", "PRINTER_BED_MM"]
 
 RESULT_VERSION = 1
+
+T = TypeVar("T")
 
 CHECKPOINT = "checkpoint.npz"
 OT_MAX_RES = 128
 MIN_LEVEL_RENDER = 64
 
 
+STAGES = ("start", "init", "optimize", "export", "verify", "verify_printed", "dessert",
+          "tolerance", "done")
+
+
 @dataclass
 class Progress:
-    """Progress of a design, for a terminal bar or a job's status."""
+    """Progress of a design, for a terminal bar or a job's status. Reported at each stage's
+    start and end (``stage`` is one of ``STAGES``) and after each optimisation step."""
 
-    stage: str  # start | init | optimize | verify | export | done
+    stage: str
     iteration: int
     iterations: int
     loss: float | None
     elapsed_s: float
     eta_s: float | None
     preview_path: Path | None = None
+    files: tuple[str, ...] = ()  # FILES keys of the files final so far
 
     @property
     def fraction(self) -> float:
@@ -56,12 +64,354 @@ class Progress:
         if self.stage == "done":
             return 1.0
         opt = self.iteration / self.iterations if self.iterations else 1.0
-        base = {"start": 0.0, "init": 0.02, "optimize": 0.05, "verify": 0.9, "export": 0.95}
+        base = {"start": 0.0, "init": 0.02, "optimize": 0.05, "export": 0.9, "verify": 0.92,
+                "verify_printed": 0.94, "dessert": 0.96, "tolerance": 0.98}
         if self.stage == "optimize":
             return 0.05 + 0.85 * opt
         return base.get(self.stage, 0.0)
 
 
+# --- the pipeline ------------------------------------------------------------------------
+def design(
+    target: np.ndarray,
+    params: DesignParams,
+    out_dir: Path | str,
+    on_progress: Callable[[Progress], None] | None = None,
+    should_cancel: Callable[[], bool] | None = None,
+) -> dict[str, Any]:
+    """Design a jelly for ``target`` ((H, W) grayscale in [0, 1]) and write its files.
+
+    Resumes from ``out_dir/checkpoint.npz`` when it belongs to the same request. Raises
+    ValueError for requests that cannot be made (with a message for the user) and
+    Cancelled when ``should_cancel()`` turns true (between iterations, and before each stage
+    after the optimisation). Returns the dict written to result.json, which is written only
+    when every stage has succeeded.
+    """
+    run = _Run(plan(target, params), Path(out_dir), on_progress, should_cancel)
+    prm = run.p.params
+    start = run.stage("start", _start)
+    if prm.init == "ot":
+        start = run.stage("init", _ot_start, start)
+    opt = run.stage("optimize", _optimise, start)
+    exported = run.stage("export", _export, opt)
+    verified = run.stage("verify", _verify, exported)
+    printed = (run.stage("verify_printed", _verify_printed, exported, verified)
+               if prm.verify_printed else None)
+    dessert = run.stage("dessert", _dessert, exported) if prm.dessert_px else None
+    tol = run.stage("tolerance", _tolerance, verified)
+    return run.finish(_result(run, start, opt, exported, verified, printed, dessert, tol))
+
+
+class _Run:
+    """One design under way: its plan, folder and clock, the stages' times, the files final
+    so far (``FILES`` keys), and the progress reports and cancel checks around each stage."""
+
+    def __init__(self, p: Plan, out: Path, on_progress: Callable[[Progress], None] | None,
+                 should_cancel: Callable[[], bool] | None):
+        self.p, self.out = p, out
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.t0 = time.perf_counter()
+        self.on_progress = on_progress or (lambda _p: None)
+        self.should_cancel = should_cancel
+        self.seconds: dict[str, float] = {}
+        self.final: list[str] = []
+        self.current = "start"
+        self.iteration = 0
+        self.loss: float | None = None
+        self.mi: Any = None
+
+    def path(self, key: str) -> Path:
+        return self.out / FILES[key]
+
+    def made_final(self, *keys: str) -> None:
+        """Mark files as final: written for good, whatever the later stages do."""
+        self.final.extend(k for k in keys if k not in self.final and self.path(k).is_file())
+
+    def report(self, eta_s: float | None = None, preview: Path | None = None) -> None:
+        self.on_progress(Progress(self.current, self.iteration, self.p.params.iterations,
+                                  self.loss, time.perf_counter() - self.t0, eta_s, preview,
+                                  tuple(self.final)))
+
+    def check_cancel(self) -> None:
+        if self.should_cancel is not None and self.should_cancel():
+            raise Cancelled("the design was cancelled")
+
+    def stage(self, name: str, fn: Callable[..., T], *args: Any) -> T:
+        """Run one stage: progress at its start and at its end, its time in ``seconds``.
+        Stages after the optimisation (which checks every iteration) check for a cancel
+        first."""
+        if name not in ("start", "init", "optimize"):
+            self.check_cancel()
+        self.current = name
+        self.report()
+        t = time.perf_counter()
+        value = fn(self, *args)
+        self.seconds[name] = time.perf_counter() - t
+        self.report()
+        return value
+
+    def finish(self, result: dict[str, Any]) -> dict[str, Any]:
+        self.check_cancel()
+        result["seconds"] = {**{k: round(v, 3) for k, v in self.seconds.items()},
+                             "total": round(time.perf_counter() - self.t0, 3)}
+        result["files"] = {k: v for k, v in FILES.items()
+                           if self.path(k).exists() or k == "result"}
+        atomic_write(self.path("result"), json.dumps(result, indent=2, default=_json_default))
+        self.made_final("result", "preview")
+        self.current = "done"
+        self.report(0.0, self.path("caustic"))
+        return result
+
+
+# --- the stages: each takes the run (its plan and folder) and what earlier stages made ----
+@dataclass
+class Start:
+    """Where the optimisation starts: a checkpoint of this very request, or a new state
+    (flat, or the optimal-transport start once ``_ot_start`` has run)."""
+
+    levels: list[tuple[int, int]]
+    state: State
+    resumed_from: int | None  # the checkpoint's iteration, None for a fresh start
+    detail: np.ndarray | None = None  # the OT start at the last level's grid, mm
+
+
+def _start(run: _Run) -> Start:
+    """target.png, Mitsuba, and the checkpoint if it is this request's."""
+    p = run.p
+    images.save_gray_png(p.target, run.path("target"))
+    run.made_final("target")
+    from .backend import init_mitsuba
+
+    run.mi = init_mitsuba()
+    levels = level_resolutions(p.shape, p.params)
+    state = _load_checkpoint(run.out, p.fingerprint)
+    resumed_from = state.iteration if state is not None else None
+    return Start(levels, state if state is not None else State(np.zeros(levels[0])),
+                 resumed_from)
+
+
+def _ot_start(run: _Run, start: Start) -> Start:
+    """The optimal-transport start. The transport map is smooth at the scale of the target's
+    features; it is solved on a grid of at most OT_MAX_RES and resampled to the last level.
+    A resumed design keeps its checkpoint's heights but needs the start's detail band."""
+    from .ot import ot_initial_heightmap
+
+    p, prm = run.p, run.p.params
+    ot_grid = p.shape.grid_shape(min(OT_MAX_RES, max(start.levels[-1])))
+    h = ot_initial_heightmap(p.shape, prm.light_height_mm, prm.ior, p.extent_mm, p.target,
+                             ot_grid, max_abs_mm=prm.max_displacement_mm)
+    detail = resample_heightmap(np.asarray(h, np.float64), *start.levels[-1])
+    state = start.state if start.resumed_from is not None else State(detail)
+    return Start(start.levels, state, start.resumed_from, detail)
+
+
+@dataclass
+class Optimised:
+    state: State  # the final heightmap (mm) and the loss history
+    internal: np.ndarray  # (H, W) the optimiser's own picture of the final heightmap
+    sees: str  # what its last level rendered, in words
+
+
+def _optimise(run: _Run, start: Start) -> Optimised:
+    """The optimisation; heightmap.png/.npy, loss.csv and loss.png are final after it."""
+    p, prm, out = run.p, run.p.params, run.out
+    renderer = _final_renderer(p)
+    t_opt = time.perf_counter()
+    preview_path = run.path("preview")
+
+    def on_step(s: Step) -> None:
+        done = s.iteration - (start.resumed_from or 0)
+        per_it = (time.perf_counter() - t_opt) / max(1, done)
+        eta = per_it * (s.iterations - s.iteration) + 0.1 * per_it * s.iterations
+        shown = None
+        if s.iteration == 1 or s.iteration % prm.preview_every == 0 or s.iteration == s.iterations:
+            images.save_caustic_png(s.image(), preview_path)
+            shown = preview_path
+        run.iteration, run.loss = s.iteration, s.loss
+        run.report(eta, shown)
+
+    state = optimize(renderer, p.target, p.shape, prm, start.state, on_step=on_step,
+                     should_cancel=run.should_cancel,
+                     on_checkpoint=lambda st: _save_checkpoint(out, p.fingerprint, st),
+                     detail=start.detail, views=_level_views(p, renderer, start.levels))
+    _save_checkpoint(out, p.fingerprint, state)
+    run.iteration = prm.iterations
+    run.loss = state.losses[-1][1] if state.losses else None
+    primary = renderer.renderers[0] if isinstance(renderer, _InTurn) else renderer
+    internal = primary.render(run.mi.TensorXf(state.heightmap.astype(np.float32))).numpy()
+    images.save_heightmap_png(state.heightmap, run.path("heightmap_png"))
+    np.save(run.path("heightmap_npy"), state.heightmap.astype(np.float32))
+    atomic_write(run.path("loss_csv"), "iteration,loss,image_loss\n" + "".join(
+        f"{int(i)},{v:.8g},{iv:.8g}\n" for i, v, iv in state.losses))
+    _loss_png(state.losses, run.path("loss_png"))
+    run.made_final("heightmap_png", "heightmap_npy", "loss_csv", "loss_png")
+    return Optimised(state, np.asarray(internal, np.float64), _sees(renderer))
+
+
+@dataclass
+class Exported:
+    """The exported jelly as read back from ``jelly.stl``: what is printed is what is
+    verified."""
+
+    vertices: np.ndarray  # (n, 3) float, mm
+    faces: np.ndarray  # (m, 3) int
+    jelly: dict[str, Any]  # mesh.mesh_report of jelly.stl, as a slicer reads it
+    mold: dict[str, Any]  # the same of mold.stl
+    route: dict[str, Any]  # route.write_print_files' block
+    recipe: dict[str, Any]
+
+
+def _export(run: _Run, opt: Optimised) -> Exported:
+    """jelly.stl, mold.stl, the print files (master, pour box, slicer profile) and recipe.md
+    (scaled to the jelly's volume), all final after this stage."""
+    import trimesh
+
+    from .mesh import build_jelly_mesh, mesh_report, write_stl
+    from .mold import build_mold
+    from .printers import get_printer
+    from .recipe import recipe, recipe_markdown
+    from .route import write_print_files
+
+    p, prm = run.p, run.p.params
+    jelly = build_jelly_mesh(p.shape, opt.state.heightmap, prm.mesh_res)
+    write_stl(jelly, run.path("jelly"))
+    write_stl(build_mold(jelly, wall_mm=prm.mold_wall_mm, bed_mm=PRINTER_BED_MM),
+              run.path("mold"))
+    route = write_print_files(jelly, p.shape, get_printer(prm.printer), run.out)
+    printed = trimesh.load(run.path("jelly"), force="mesh")
+    jelly_info = mesh_report(printed)
+    mold_info = mesh_report(trimesh.load(run.path("mold"), force="mesh"))
+    rec = recipe(jelly_info["volume_ml"], ior=prm.ior)
+    atomic_write(run.path("recipe"), recipe_markdown(
+        rec, silicone=route["silicone"], split_master="parts" in route["master"]))
+    run.made_final("jelly", "mold", "master", "pour_box", "printer_config", "recipe")
+    return Exported(np.asarray(printed.vertices), np.asarray(printed.faces), jelly_info,
+                    mold_info, route, rec)
+
+
+@dataclass
+class Verified:
+    caustic: np.ndarray  # (H, W) flux per extent pixel of jelly.stl, full transport
+    render: Any  # mitsuba_render's render of it (rays, fluxes)
+    scene: Any  # the exported jelly's MeshScene, for the tolerance renders
+
+
+def _verify(run: _Run, exported: Exported) -> Verified:
+    """The caustic of jelly.stl by Mitsuba's full light transport: caustic.png and .npy."""
+    from .mitsuba_render import MeshScene
+
+    p, prm = run.p, run.p.params
+    scene = MeshScene(exported.vertices, exported.faces, prm.ior)
+    render = scene.render(prm.light_height_mm, p.extent_mm, p.image_hw, prm.verify_spp,
+                          seed=prm.seed + 1)
+    caustic = np.asarray(render.image, np.float64)
+    images.save_caustic_png(caustic, run.path("caustic"))
+    np.save(run.path("caustic_npy"), caustic.astype(np.float32))
+    images.save_caustic_png(caustic, run.path("preview"))
+    run.made_final("caustic", "caustic_npy")
+    return Verified(caustic, render, scene)
+
+
+def _verify_printed(run: _Run, exported: Exported, verified: Verified) -> Any:
+    """The top as printed raw and as printed and finished (``verify.verify_printed``):
+    caustic_raw.png and caustic_finished.png."""
+    from .verify import verify_printed
+
+    prm = run.p.params
+    printed = verify_printed(exported.vertices, exported.faces, run.p, prm.verify_spp,
+                             seed=prm.seed + 2, designed=verified.caustic)
+    images.save_caustic_png(printed.raw, run.path("caustic_raw"))
+    images.save_caustic_png(printed.finished, run.path("caustic_finished"))
+    run.made_final("caustic_raw", "caustic_finished")
+    return printed
+
+
+def _dessert(run: _Run, exported: Exported) -> dict[str, Any]:
+    """dessert.png: the jelly on its plate under the lamp, as a diner sees it."""
+    from .dessert import render_dessert
+
+    prm = run.p.params
+    w_px = prm.dessert_px
+    dessert = render_dessert(exported.vertices, exported.faces, prm.light_height_mm, prm.ior,
+                             run.path("dessert"), size_px=(w_px, w_px * 3 // 4),
+                             seed=prm.seed, spp=16 if w_px >= 480 else 4)
+    run.made_final("dessert")
+    return dessert
+
+
+def _tolerance(run: _Run, verified: Verified) -> dict[str, Any]:
+    """The picture with the lamp or the jelly off the design (``verify.tolerance``)."""
+    from .verify import tolerance
+
+    prm = run.p.params
+    return tolerance(verified.scene, run.p, verified.caustic, max(4, prm.verify_spp // 4),
+                     seed=prm.seed + 3)
+
+
+def _result(run: _Run, start: Start, opt: Optimised, exported: Exported, verified: Verified,
+            printed: Any, dessert: dict[str, Any] | None, tol: dict[str, Any]
+            ) -> dict[str, Any]:
+    """result.json's figures (``_Run.finish`` adds the times and the files)."""
+    p, prm = run.p, run.p.params
+    state, caustic, internal = opt.state, verified.caustic, opt.internal
+    fid = fidelity(caustic, p.target)
+    fid_blur = fidelity(caustic, p.target, blur_px=1.0)
+    incident = float(verified.render.incident_flux)
+    heights = (float(state.heightmap.min()), float(state.heightmap.max()))
+    return {
+        "version": RESULT_VERSION,
+        "units": "millimetres, z up, light at (0, 0, light_height_mm), screen z = 0",
+        "shape": {"kind": p.shape.kind, "size_mm": [p.shape.width_mm, p.shape.depth_mm,
+                                                    p.shape.height_mm]},
+        "light_position_mm": [0.0, 0.0, prm.light_height_mm],
+        "ior": prm.ior,
+        "extent_mm": list(p.extent_mm),
+        "preset": prm.preset,
+        "params": json.loads(prm.model_dump_json()),
+        "resolutions": {"render": list(p.image_hw),
+                        "heightmap_levels": [list(g) for g in start.levels],
+                        "mesh": prm.mesh_res},
+        "rays": {"optimizer_spp": prm.spp, "verify_rays_per_pixel": prm.verify_spp,
+                 "verify_rays": int(verified.render.rays)},
+        "lambda": resolved_smoothing(prm.smoothing, p.target, p.shape.kind),
+        "iterations": state.iteration,
+        "resumed_from_iteration": start.resumed_from,
+        "seconds_per_iteration": round(run.seconds["optimize"] / max(
+            1, state.iteration - (start.resumed_from or 0)), 4),
+        "final_loss": state.losses[-1][1] if state.losses else None,
+        "final_image_loss": state.losses[-1][2] if state.losses else None,
+        "fidelity": {
+            "ssim": round(fid["ssim"], 4),
+            "correlation": round(fid["correlation"], 4),
+            "ssim_blur1px": round(fid_blur["ssim"], 4),
+            "correlation_blur1px": round(fid_blur["correlation"], 4),
+            "fraction_in_extent": round(verified.render.flux_in_extent / incident, 4)
+            if incident else 0,
+            "fraction_on_plate": round(verified.render.flux_on_plate / incident, 4)
+            if incident else 0,
+            "rendered_from": FILES["jelly"],
+        },
+        "print": p.print_block,
+        "printed": printed.figures if printed is not None else None,
+        "tolerance": tol,
+        "dessert": dessert,
+        "optimizer_vs_mesh": {
+            "correlation": round(pearson(internal, caustic), 4),
+            "vs_printed_finished": round(pearson(internal, printed.finished), 4)
+            if printed is not None else None,
+            "optimizer_sees": opt.sees,
+            "optimizer_fidelity": {k: round(v, 4) for k, v in fidelity(internal, p.target).items()},
+        },
+        "heightmap_range_mm": list(heights),
+        "jelly": exported.jelly,
+        "mold": exported.mold,
+        "recipe": exported.recipe,
+        "route": exported.route,
+        "engine": {"variant": run.mi.variant(), "python": platform.python_version()},
+    }
+
+
+# --- the optimiser's views ----------------------------------------------------------------
 def make_renderer(p: Plan, image_hw: tuple[int, int] | None = None, spp: int | None = None,
                   seed_offset: int = 0, facets: bool = False, printed: bool = False) -> Any:
     """The differentiable renderer the preset asks for (by default at the plan's image size
@@ -242,227 +592,6 @@ def _loss_png(losses: list[tuple[float, float, float]], path: Path) -> None:
     d.text((m, h - m + 6), "iteration", fill="black")
     d.text((4, 10), "loss", fill="black")
     images._atomic_save(img, path)
-
-
-def design(
-    target: np.ndarray,
-    params: DesignParams,
-    out_dir: Path | str,
-    on_progress: Callable[[Progress], None] | None = None,
-    should_cancel: Callable[[], bool] | None = None,
-) -> dict[str, Any]:
-    """Design a jelly for ``target`` ((H, W) grayscale in [0, 1]) and write its files.
-
-    Resumes from ``out_dir/checkpoint.npz`` when it belongs to the same request. Raises
-    ValueError for requests that cannot be made (with a message for the user) and
-    Cancelled when ``should_cancel()`` turns true between iterations.
-    Returns the dict written to result.json.
-    """
-    p = plan(target, params)
-    prm = p.params
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    report = on_progress or (lambda _p: None)
-
-    def progress(stage: str, it: int, loss: float | None, eta: float | None,
-                 preview: Path | None = None) -> None:
-        report(Progress(stage, it, prm.iterations, loss, time.perf_counter() - t0, eta, preview))
-
-    def check_cancel() -> None:  # between the late stages (optimize checks every iteration)
-        if should_cancel is not None and should_cancel():
-            raise Cancelled("the design was cancelled")
-
-    progress("start", 0, None, None)
-    images.save_gray_png(p.target, out / FILES["target"])
-    from .backend import init_mitsuba
-
-    mi = init_mitsuba()
-    seconds: dict[str, float] = {}
-
-    # --- start: a checkpoint of this very request, the optimal-transport start, or flat ----
-    levels = level_resolutions(p.shape, prm)
-    state = _load_checkpoint(out, p.fingerprint)
-    resumed_from = state.iteration if state is not None else None
-    detail = None
-    t = time.perf_counter()
-    if prm.init == "ot":
-        progress("init", 0, None, None)
-        from .ot import ot_initial_heightmap
-
-        # The transport map is smooth at the scale of the target's features; solving it on a
-        # grid of at most OT_MAX_RES and resampling costs a fraction of the full-size solve.
-        ot_grid = p.shape.grid_shape(min(OT_MAX_RES, max(levels[-1])))
-        start = ot_initial_heightmap(p.shape, prm.light_height_mm, prm.ior, p.extent_mm,
-                                     p.target, ot_grid, max_abs_mm=prm.max_displacement_mm)
-        detail = resample_heightmap(np.asarray(start, np.float64), *levels[-1])
-    if state is None:
-        state = State(detail if detail is not None else np.zeros(levels[0]))
-    seconds["init"] = time.perf_counter() - t
-
-    # --- optimise ----------------------------------------------------------------------
-    renderer = _final_renderer(p)
-    t_opt = time.perf_counter()
-    preview_path = out / FILES["preview"]
-
-    def on_step(s: Step) -> None:
-        done = s.iteration - (resumed_from or 0)
-        per_it = (time.perf_counter() - t_opt) / max(1, done)
-        eta = per_it * (s.iterations - s.iteration) + 0.1 * per_it * s.iterations
-        shown = None
-        if s.iteration == 1 or s.iteration % prm.preview_every == 0 or s.iteration == s.iterations:
-            img = s.image()
-            images.save_caustic_png(img, preview_path)
-            shown = preview_path
-        progress("optimize", s.iteration, s.loss, eta, shown)
-
-    state = optimize(renderer, p.target, p.shape, prm, state, on_step=on_step,
-                     should_cancel=should_cancel,
-                     on_checkpoint=lambda st: _save_checkpoint(out, p.fingerprint, st),
-                     detail=detail, views=_level_views(p, renderer, levels))
-    seconds["optimize"] = time.perf_counter() - t_opt
-    _save_checkpoint(out, p.fingerprint, state)
-    check_cancel()
-    heightmap = state.heightmap
-
-    # --- the optimiser's own view of the final heightmap --------------------------------
-    primary = renderer.renderers[0] if isinstance(renderer, _InTurn) else renderer
-    internal = primary.render(mi.TensorXf(heightmap.astype(np.float32))).numpy()
-    internal = np.asarray(internal, np.float64)
-
-    # --- export the jelly and read it back: what is printed is what we verify -------------
-    progress("export", prm.iterations, state.losses[-1][1] if state.losses else None, None)
-    t = time.perf_counter()
-    import trimesh
-
-    from .mesh import build_jelly_mesh, mesh_report, write_stl
-    from .mold import build_mold
-    from .recipe import recipe, recipe_markdown
-
-    jelly = build_jelly_mesh(p.shape, heightmap, prm.mesh_res)
-    write_stl(jelly, out / FILES["jelly"])
-    mold = build_mold(jelly, wall_mm=prm.mold_wall_mm, bed_mm=PRINTER_BED_MM)
-    write_stl(mold, out / FILES["mold"])
-    from .printers import get_printer
-    from .route import write_print_files
-
-    route = write_print_files(jelly, p.shape, get_printer(prm.printer), out)
-    seconds["export"] = time.perf_counter() - t
-
-    progress("verify", prm.iterations, None, None)
-    t = time.perf_counter()
-    from .mitsuba_render import MeshScene
-
-    printed = trimesh.load(out / FILES["jelly"], force="mesh")
-    printed_mold = trimesh.load(out / FILES["mold"], force="mesh")
-    scene = MeshScene(np.asarray(printed.vertices), np.asarray(printed.faces), prm.ior)
-    verify = scene.render(prm.light_height_mm, p.extent_mm, p.image_hw, prm.verify_spp,
-                          seed=prm.seed + 1)
-    caustic = np.asarray(verify.image, np.float64)
-    images.save_caustic_png(caustic, out / FILES["caustic"])
-    np.save(out / FILES["caustic_npy"], caustic.astype(np.float32))
-    images.save_caustic_png(caustic, preview_path)
-    seconds["verify"] = time.perf_counter() - t
-    check_cancel()
-
-    # --- what the user gets: the top as printed and finished; the kitchen's tolerance ------
-    from .verify import tolerance, verify_printed
-
-    t = time.perf_counter()
-    pv, pf = np.asarray(printed.vertices), np.asarray(printed.faces)
-    as_printed = None
-    if prm.verify_printed:
-        as_printed = verify_printed(pv, pf, p, prm.verify_spp, seed=prm.seed + 2,
-                                    designed=caustic)
-        images.save_caustic_png(as_printed.raw, out / FILES["caustic_raw"])
-        images.save_caustic_png(as_printed.finished, out / FILES["caustic_finished"])
-        seconds["verify_printed"] = time.perf_counter() - t
-    check_cancel()
-    dessert = None
-    if prm.dessert_px:
-        from .dessert import render_dessert
-
-        t = time.perf_counter()
-        w_px = prm.dessert_px
-        dessert = render_dessert(pv, pf, prm.light_height_mm, prm.ior, out / FILES["dessert"],
-                                 size_px=(w_px, w_px * 3 // 4), seed=prm.seed,
-                                 spp=16 if w_px >= 480 else 4)
-        seconds["dessert"] = time.perf_counter() - t
-        check_cancel()
-    t = time.perf_counter()
-    tol = tolerance(scene, p, caustic, max(4, prm.verify_spp // 4), seed=prm.seed + 3)
-    seconds["tolerance"] = time.perf_counter() - t
-    check_cancel()
-
-    # --- the rest of the files ----------------------------------------------------------
-    lo, hi = images.save_heightmap_png(heightmap, out / FILES["heightmap_png"])
-    np.save(out / FILES["heightmap_npy"], heightmap.astype(np.float32))
-    atomic_write(out / FILES["loss_csv"], "iteration,loss,image_loss\n" + "".join(
-        f"{int(i)},{v:.8g},{iv:.8g}\n" for i, v, iv in state.losses))
-    _loss_png(state.losses, out / FILES["loss_png"])
-    jelly_info = mesh_report(printed)  # the files as a slicer reads them
-    mold_info = mesh_report(printed_mold)
-    rec = recipe(jelly_info["volume_ml"], ior=prm.ior)
-    atomic_write(out / FILES["recipe"], recipe_markdown(
-        rec, silicone=route["silicone"], split_master="parts" in route["master"]))
-
-    fid = fidelity(caustic, p.target)
-    fid_blur = fidelity(caustic, p.target, blur_px=1.0)
-    incident = float(verify.incident_flux)
-    result: dict[str, Any] = {
-        "version": RESULT_VERSION,
-        "units": "millimetres, z up, light at (0, 0, light_height_mm), screen z = 0",
-        "shape": {"kind": p.shape.kind, "size_mm": [p.shape.width_mm, p.shape.depth_mm,
-                                                    p.shape.height_mm]},
-        "light_position_mm": [0.0, 0.0, prm.light_height_mm],
-        "ior": prm.ior,
-        "extent_mm": list(p.extent_mm),
-        "preset": prm.preset,
-        "params": json.loads(prm.model_dump_json()),
-        "resolutions": {"render": list(p.image_hw), "heightmap_levels": [list(g) for g in levels],
-                        "mesh": prm.mesh_res},
-        "rays": {"optimizer_spp": prm.spp, "verify_rays_per_pixel": prm.verify_spp,
-                 "verify_rays": int(verify.rays)},
-        "lambda": resolved_smoothing(prm.smoothing, p.target, p.shape.kind),
-        "iterations": state.iteration,
-        "resumed_from_iteration": resumed_from,
-        "seconds": {**{k: round(v, 3) for k, v in seconds.items()},
-                    "total": round(time.perf_counter() - t0, 3)},
-        "seconds_per_iteration": round(seconds["optimize"] / max(1, state.iteration
-                                                                  - (resumed_from or 0)), 4),
-        "final_loss": state.losses[-1][1] if state.losses else None,
-        "final_image_loss": state.losses[-1][2] if state.losses else None,
-        "fidelity": {
-            "ssim": round(fid["ssim"], 4),
-            "correlation": round(fid["correlation"], 4),
-            "ssim_blur1px": round(fid_blur["ssim"], 4),
-            "correlation_blur1px": round(fid_blur["correlation"], 4),
-            "fraction_in_extent": round(verify.flux_in_extent / incident, 4) if incident else 0,
-            "fraction_on_plate": round(verify.flux_on_plate / incident, 4) if incident else 0,
-            "rendered_from": FILES["jelly"],
-        },
-        "print": p.print_block,
-        "printed": as_printed.figures if as_printed is not None else None,
-        "tolerance": tol,
-        "dessert": dessert,
-        "optimizer_vs_mesh": {
-            "correlation": round(pearson(internal, caustic), 4),
-            "vs_printed_finished": round(pearson(internal, as_printed.finished), 4)
-            if as_printed is not None else None,
-            "optimizer_sees": _sees(renderer),
-            "optimizer_fidelity": {k: round(v, 4) for k, v in fidelity(internal, p.target).items()},
-        },
-        "heightmap_range_mm": [lo, hi],
-        "jelly": jelly_info,
-        "mold": mold_info,
-        "recipe": rec,
-        "route": route,
-        "files": {k: v for k, v in FILES.items() if (out / v).exists() or k == "result"},
-        "engine": {"variant": mi.variant(), "python": platform.python_version()},
-    }
-    atomic_write(out / FILES["result"], json.dumps(result, indent=2, default=_json_default))
-    progress("done", prm.iterations, result["final_loss"], 0.0, out / FILES["caustic"])
-    return result
 
 
 def _json_default(o: object) -> object:

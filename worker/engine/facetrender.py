@@ -22,28 +22,9 @@ import functools
 import numpy as np
 
 from .fastrender import INTENSITY_W_PER_SR, FastRenderer, apply_taps, grid_taps, top_geometry
+from .mesh import mesh_top
+from .printed import printed_grid
 from .shapes import Shape, catmull_rom_stencil
-
-
-@functools.lru_cache(maxsize=4)
-def mesh_top(shape: Shape, mesh_res: int) -> tuple[np.ndarray, np.ndarray]:
-    """(xy of the top vertices (n, 2), top triangles (m, 3) into them) of the exported mesh
-    (read-only arrays, built once per shape and resolution).
-
-    The top is what ``build_jelly_mesh`` displaces: the faces of the undisplaced solid that
-    face up (the base faces down, the walls sideways).
-    """
-    from .mesh import build_jelly_mesh
-
-    solid = build_jelly_mesh(shape, np.zeros((2, 2)), mesh_res)
-    v = np.asarray(solid.vertices, float)
-    f = np.asarray(solid.faces, np.int64)
-    nz = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])[:, 2]
-    top = f[nz > 1e-12]
-    used, inverse = np.unique(top, return_inverse=True)
-    xy, tris = v[used, :2], inverse.reshape(top.shape).astype(np.uint32)
-    xy.flags.writeable = tris.flags.writeable = False
-    return xy, tris
 
 
 class FacetRenderer(FastRenderer):
@@ -226,8 +207,6 @@ class PrintedGridRenderer(FacetRenderer):
                  extent_mm: tuple[float, float], image_hw: tuple[int, int], spp: int,
                  mesh_res: int, print_block: dict, seed: int = 0, jitter: bool = True,
                  n_sets: int = 4):
-        from .printed import printed_grid
-
         self.grid = printed_grid(shape, mesh_res, print_block)
         super().__init__(shape, light_height_mm, ior, extent_mm, image_hw, spp, mesh_res,
                          seed=seed, jitter=jitter, n_sets=n_sets, print_block=print_block)

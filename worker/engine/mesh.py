@@ -12,6 +12,7 @@ all faces are wound counter-clockwise seen from outside (outward normals).
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 from pathlib import Path
@@ -358,6 +359,25 @@ def stl_bytes(vertices: np.ndarray, faces: np.ndarray) -> bytes:
     """Binary STL of a triangle mesh: an 80-byte header, the count, 50 bytes a triangle."""
     rec = _stl_records(*_corners_and_normals(vertices, faces))
     return _STL_HEADER + np.uint32(len(rec)).tobytes() + rec.tobytes()
+
+
+@functools.lru_cache(maxsize=4)
+def mesh_top(shape: Shape, mesh_res: int) -> tuple[np.ndarray, np.ndarray]:
+    """(xy of the top vertices (n, 2), top triangles (m, 3) into them) of the exported mesh
+    (read-only arrays, built once per shape and resolution).
+
+    The top is what ``build_jelly_mesh`` displaces: the faces of the undisplaced solid that
+    face up (the base faces down, the walls sideways).
+    """
+    solid = build_jelly_mesh(shape, np.zeros((2, 2)), mesh_res)
+    v = np.asarray(solid.vertices, float)
+    f = np.asarray(solid.faces, np.int64)
+    nz = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])[:, 2]
+    top = f[nz > 1e-12]
+    used, inverse = np.unique(top, return_inverse=True)
+    xy, tris = v[used, :2], inverse.reshape(top.shape).astype(np.uint32)
+    xy.flags.writeable = tris.flags.writeable = False
+    return xy, tris
 
 
 def write_stl(mesh: trimesh.Trimesh, path: str | os.PathLike[str]) -> Path:

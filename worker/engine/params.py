@@ -11,8 +11,9 @@ from typing import ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from .sizes import SHAPES, resolve_size  # noqa: F401 (SHAPES: re-exported)
+
 ShapeKind = Literal["hemisphere", "cube", "half_cylinder", "rectangular_prism"]
-SHAPES: tuple[str, ...] = ("hemisphere", "cube", "half_cylinder", "rectangular_prism")
 RendererKind = Literal["fast", "mitsuba"]
 InitKind = Literal["flat", "ot"]
 PresetName = Literal["draft", "standard", "fine", "paper"]
@@ -112,8 +113,6 @@ class DesignParams(BaseModel):
 
     @model_validator(mode="after")
     def _check(self) -> DesignParams:
-        from .shapes import resolve_size
-
         resolve_size(self.shape, self.size_mm)  # raises ValueError saying what does not fit
         self._check_budget()
         if self.heightmap_res >> self.upsampling_steps < 4:

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .backend import init_mitsuba
+from .mesh import mesh_top
 from .printers import finish_taps, finished_heights, layered_heights
 from .shapes import Shape
 
@@ -209,7 +210,7 @@ def locate(xy: np.ndarray, tris: np.ndarray, px: np.ndarray, py: np.ndarray
 @dataclass
 class PrintedGrid:
     """The top as printed and finished on the fixed grid (``printed_top``'s), as a linear
-    map of the heights of the exported mesh's top vertices (``facetrender.mesh_top``):
+    map of the heights of the exported mesh's top vertices (``mesh.mesh_top``):
 
     ``raw[i] = sum_k weights[i, k] * z_vertex[corners[i, k]]`` (the mesh's flat facets met
     at grid point i's layer point), the finish (``printers.finished_heights``), then rim
@@ -247,7 +248,6 @@ def printed_grid(shape: Shape, mesh_res: int, print_block: dict,
                  grid_mm: float = GRID_MM) -> PrintedGrid:
     """``PrintedGrid`` of the exported mesh at ``mesh_res`` for a profile whose layers stand
     (axis x or y; upright layers are not linear in the heights)."""
-    from .facetrender import mesh_top
     from .printers import layer_points
 
     axis, L = print_block["layer_axis"], float(print_block["layer_mm"])
