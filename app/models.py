@@ -78,6 +78,14 @@ class JobInfo(BaseModel):
     elapsed_s: float | None = None
     eta_s: float | None = None
     attempt: int | None = None
+    final_files: list[str] = Field(default_factory=list, description="Files written for "
+                                   "good: jelly.stl, mold.stl, the print files and recipe.md "
+                                   "once the export has ended, while the checks go on; every "
+                                   "file once the job has succeeded. Still listed, and good, "
+                                   "when a later check fails")
+    figures: dict[str, Any] | None = Field(None, description="result.json's blocks known so "
+                                           "far (engine, print, fidelity, printed, dessert, "
+                                           "tolerance), while the design runs")
     cancel_requested: bool = False
     error: str | None = Field(None, description="One line, only when failed")
     notice: str | None = None

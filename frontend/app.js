@@ -32,6 +32,7 @@ let currentJob = null;
 let lastPreviewKey = null;
 let lossPoints = [];
 let viewerShownFor = null;
+let shown = new Map();  // file name -> the URL shown for it, for the current job
 
 // ---- errors in plain words -----------------------------------------------------------
 function describeError(body, status) {
@@ -198,6 +199,7 @@ function fmtSeconds(s) {
 
 function watch(id) {
   currentJob = id; lastPreviewKey = null; lossPoints = []; viewerShownFor = null;
+  shown = new Map(); $("recipe").textContent = "…";
   location.hash = `job=${id}`;
   $("job").hidden = false; $("result").hidden = true;
   $("job-id").textContent = id.slice(0, 8);
@@ -236,13 +238,15 @@ function render(info) {
   if (info.status === "queued") {
     text = info.position > 0 ? `Waiting in the queue (${info.position} ahead)` : "Waiting for a worker…";
   } else if (info.status === "running") {
-    text = `${info.stage || "starting"} · ${pct.toFixed(0)}%`;
-    if (info.iterations) text += ` · iteration ${info.iteration}/${info.iterations}`;
-    if (info.loss != null) text += ` · loss ${info.loss.toPrecision(3)}`;
+    text = `${STAGE_WORDS[info.stage] || info.stage || "starting"} · ${pct.toFixed(0)}%`;
+    if (info.stage === "optimize" && info.iterations) text += ` · iteration ${info.iteration}/${info.iterations}`;
+    if (info.stage === "optimize" && info.loss != null) text += ` · loss ${info.loss.toPrecision(3)}`;
     if (info.eta_s != null) text += ` · about ${fmtSeconds(info.eta_s)} left`;
     if (info.cancel_requested) text += " · cancelling…";
   } else if (info.status === "succeeded") {
     text = `Done${info.elapsed_s ? ` in ${fmtSeconds(info.elapsed_s)}` : ""}.`;
+    const variant = info.figures && info.figures.engine && info.figures.engine.variant;
+    if (variant) text += ` Mitsuba variant ${variant}.`;
   } else if (info.status === "cancelled") {
     text = "Cancelled.";
   } else {
@@ -269,8 +273,16 @@ function render(info) {
     lossPoints.push([info.iteration, info.loss]);
     drawLoss();
   }
-  if (info.status === "succeeded") showResult(info);
+  showResult(info);
 }
+
+// What the status's stage means, in words.
+const STAGE_WORDS = {
+  start: "starting", init: "optimal-transport start", optimize: "optimising",
+  export: "exporting the jelly, mold and print files", verify: "checking the caustic of jelly.stl",
+  verify_printed: "checking the printed top", dessert: "rendering the dessert",
+  tolerance: "checking the tolerance", done: "done",
+};
 
 function drawLoss() {
   const c = $("loss-canvas"), g = c.getContext("2d");
@@ -299,67 +311,100 @@ function showImage(imgId, url, figure) {
   if (figure) figure.hidden = false;
 }
 
+// The files final so far: every file once the job has succeeded, else the status's list
+// (the export's files while the checks run, and still when a later check fails).
+function finalFiles(info) {
+  const files = (info.links && info.links.files) || {};
+  const names = info.status === "succeeded" ? Object.keys(files) : (info.final_files || []);
+  const out = {};
+  for (const n of names) if (files[n]) out[n] = withToken(files[n], info.id);
+  return out;
+}
+
+// Shows what is final as it arrives: the downloads, the 3D view and the recipe once the
+// export has ended, the pictures and figures as each check ends, result.json at the end.
 async function showResult(info) {
   const id = info.id;
-  const files = info.links.files || {};
-  const link = (name) => files[name] ? withToken(files[name], id) : null;
+  const final = finalFiles(info);
+  if (!final["mold.stl"]) return;
+  const fresh = (name) => final[name] && shown.get(name) !== final[name];
+  const mark = (name) => shown.set(name, final[name]);
   $("result").hidden = false;
-  if (files["mold.stl"]) $("dl-mold").href = link("mold.stl");
-  if (files["jelly.stl"]) $("dl-jelly").href = link("jelly.stl");
-  if (files["loss.png"]) {  // the engine's full curve replaces the one drawn from polling
+  const busy = info.status === "running" || info.status === "queued";
+  $("result-state").hidden = info.status === "succeeded";
+  $("result-state").textContent = busy
+    ? "The mold and its print files are ready to download; the checks of the design are still running."
+    : info.status === "failed" ? "A check failed after these files were made; the files listed here are complete and good to use."
+    : "";
+  $("dl-mold").href = final["mold.stl"];
+  $("dl-jelly").hidden = !final["jelly.stl"];
+  if (final["jelly.stl"]) $("dl-jelly").href = final["jelly.stl"];
+  if (fresh("loss.png")) {  // the engine's full curve replaces the one drawn from polling
+    mark("loss.png");
     const c = $("loss-canvas"), img = new Image();
     img.onload = () => { const g = c.getContext("2d"); g.fillStyle = "#fff"; g.fillRect(0, 0, c.width, c.height);
       const s = Math.min(c.width / img.width, c.height / img.height);
       g.drawImage(img, (c.width - img.width * s) / 2, (c.height - img.height * s) / 2, img.width * s, img.height * s); };
-    img.src = link("loss.png");
+    img.src = final["loss.png"];
   }
-  if (files["recipe.md"]) {
-    try { $("recipe").textContent = await (await fetch(link("recipe.md"))).text(); } catch (e) { /* keep */ }
+  if (fresh("recipe.md")) {
+    mark("recipe.md");
+    try { $("recipe").textContent = await (await fetch(final["recipe.md"])).text(); } catch (e) { shown.delete("recipe.md"); }
+  }
+  if (fresh("mold.stl") && viewerShownFor !== id) {
+    mark("mold.stl");
+    viewerShownFor = id;
+    showMold(final["mold.stl"]);
   }
   let result = null;
-  if (files["result.json"]) {
-    try { result = await (await fetch(link("result.json"))).json(); } catch (e) { /* older job */ }
+  if (final["result.json"]) {
+    try { result = await (await fetch(final["result.json"])).json(); } catch (e) { /* older job */ }
   }
   if (id !== currentJob) return;
-  showExtras(id, files, result || {}, link);
-  if (files["mold.stl"] && viewerShownFor !== id) {
-    viewerShownFor = id;
-    showMold(link("mold.stl"));
-  }
+  showExtras(final, result || info.figures || {}, result ? result.files || {} : {});
 }
 
-// What result.json adds when the engine writes it: the dessert, the printed caustics, the
-// printer and its finish, the tolerance summary and the print files.
-function showExtras(id, files, result, link) {
-  $("dessert").hidden = !files["dessert.png"];
-  if (files["dessert.png"]) $("dessert-img").src = link("dessert.png");
-  const pr = result.print;
+// The figures as they arrive (from the status while the checks run, result.json at the end):
+// the dessert, the printed caustics, the printer and its finish, the tolerance summary, the
+// Mitsuba variant that ran, and the print files.
+function showExtras(final, figures, named) {
+  const setImg = (imgId, name) => {
+    if (final[name] && shown.get(name) !== final[name]) { shown.set(name, final[name]); $(imgId).src = final[name]; }
+  };
+  $("dessert").hidden = !final["dessert.png"];
+  setImg("dessert-img", "dessert.png");
+  const pr = figures.print;
   $("print-info").hidden = !pr;
   if (pr) {
     const finish = pr.finish ? `, finish: ${pr.finish.kind} (levels ${pr.finish.sigma_mm} mm)` : "";
     $("print-info").textContent = `Printer ${pr.printer}: ${pr.layer_mm} mm layers along ${pr.layer_axis}` +
       ` from ${pr.layer_origin_mm} mm${finish}.`;
   }
-  const printed = result.printed;
-  const haveRaw = files["caustic_raw.png"] || files["caustic_finished.png"];
-  $("printed").hidden = !(printed || haveRaw);
+  const printed = figures.printed;
+  const haveRaw = final["caustic_raw.png"] || final["caustic_finished.png"];
+  $("printed").hidden = !(final["caustic.png"] || haveRaw);
   if (!$("printed").hidden) {
-    if (files["caustic.png"]) $("designed-img").src = link("caustic.png");
-    $("designed-cap").textContent = `As designed${fmtCorr(result.fidelity)}`;
-    if (files["caustic_raw.png"]) $("raw-img").src = link("caustic_raw.png");
+    setImg("designed-img", "caustic.png");
+    $("designed-cap").textContent = `As designed${fmtCorr(figures.fidelity)}`;
+    $("raw-fig").hidden = $("finished-fig").hidden = !(printed || haveRaw);
+    setImg("raw-img", "caustic_raw.png");
     $("raw-cap").textContent = `As printed (raw)${fmtCorr(printed && printed.raw)}`;
-    if (files["caustic_finished.png"]) $("finished-img").src = link("caustic_finished.png");
+    setImg("finished-img", "caustic_finished.png");
     $("finished-cap").textContent = `As printed and finished${fmtCorr(printed && printed.finished)}`;
   }
-  const tol = result.tolerance;
+  const tol = figures.tolerance;
   $("tolerance").hidden = !(tol && tol.summary);
   if (tol && tol.summary) $("tolerance").textContent = `Tolerance: ${tol.summary}`;
-  const named = result.files || {};  // key -> file name
+  const variant = figures.engine && figures.engine.variant;
+  $("engine-info").hidden = !variant;
+  if (variant) $("engine-info").textContent = `Rendered with Mitsuba 3, variant ${variant}` +
+    (variant.startsWith("cuda") ? " (GPU)." : " (CPU).");
+  const DEFAULT_NAMES = { master: "master.stl", pour_box: "pour_box.stl", printer_config: "prusaslicer.ini" };
   for (const key of ["master", "pour_box", "printer_config"]) {
     const a = $(`dl-${key}`);
-    const name = named[key];
-    a.hidden = !(name && files[name]);
-    if (!a.hidden) { a.href = link(name); a.textContent = `Download ${name}`; }
+    const name = named[key] || DEFAULT_NAMES[key];
+    a.hidden = !final[name];
+    if (!a.hidden) { a.href = final[name]; a.textContent = `Download ${name}`; }
   }
 }
 

@@ -245,11 +245,14 @@ def run_design(job_dir: str) -> dict[str, Any]:
         return watcher is not None and (watcher.requested.is_set() or watcher.flagged())
 
     def on_progress(p: Any) -> None:
+        from worker.engine.files import FILES
+
         meta.update(
             stage=p.stage, iteration=p.iteration, iterations=p.iterations,
             loss=None if p.loss is None else float(p.loss), elapsed_s=float(p.elapsed_s),
             eta_s=None if p.eta_s is None else float(p.eta_s),
             percent=round(100.0 * float(p.fraction), 1),
+            final_files=[FILES[k] for k in p.files], figures=p.figures,
         )
         save_meta()
 
@@ -275,14 +278,14 @@ def run_design(job_dir: str) -> dict[str, Any]:
         # Not retried: RQ's Retry is meant for a work horse that died, not for an error.
         if job is not None:
             job.retries_left = 0
-        if isinstance(exc, ValueError):
-            message = _one_line(exc)
+        if isinstance(exc, ValueError) or type(exc).__name__ == "CheckFailed":
+            message = _one_line(exc)  # CheckFailed: names the files that are still good
         elif type(exc).__name__ == "JobTimeoutException":
             message = "The design took longer than the time limit; use a smaller preset"
         else:
             message = f"Internal error in the design worker ({type(exc).__name__}); see its log"
         log.exception("job %s failed: %s", folder.name, message)
-        finish("failed", message)
+        finish("failed", message, final_files=meta.get("final_files", []))
         raise
     finally:
         if watcher is not None:

@@ -170,10 +170,13 @@ def describe(redis: Redis, queue: Queue, folder: Path, links: dict[str, Any]) ->
 
     info["status"] = state
     for key in ("stage", "iteration", "iterations", "loss", "elapsed_s", "eta_s", "attempt",
-                "notice"):
+                "notice", "final_files", "figures"):
         if meta.get(key) is not None:
             info[key] = meta[key]
+    if ended and status_file.get("final_files") is not None:  # type: ignore[union-attr]
+        info["final_files"] = status_file["final_files"]  # type: ignore[index]
     if state == "succeeded":
+        info["final_files"] = existing_files(folder)
         info["percent"] = 100.0
         info["eta_s"] = 0.0
     else:

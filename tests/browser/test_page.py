@@ -65,22 +65,40 @@ def test_upload_watch_and_download(server, browser, tmp_path, settings):
         "the error message")
     assert "ior" in err and "2.5" in err
 
+    # the printed verification on (the draft preset leaves it off) gives the checks after the
+    # export several seconds: the mold is offered while they run
     browser.eval("document.querySelector('[name=ior]').value = '';"
+                 "document.querySelector('[name=verify_printed]').value = 'true';"
                  "document.getElementById('submit').click()")
     browser.wait(lambda: browser.eval("!document.getElementById('job').hidden"), 10,
                  "the job panel")
     browser.wait(lambda: browser.eval(
         "(i => !i.hidden && i.naturalWidth > 0)(document.getElementById('preview-img'))"),
         120, "the caustic preview")
-    href = browser.wait(lambda: browser.eval(
-        "(a => !document.getElementById('result').hidden && a.getAttribute('href'))"
-        "(document.getElementById('dl-mold'))"), 240, "the mold download link")
+    early = browser.wait(lambda: browser.eval(
+        "(a => !document.getElementById('result').hidden && a.offsetParent !== null"
+        " && a.getClientRects().length > 0 && a.getAttribute('href')"
+        " && document.getElementById('job').dataset.status === 'running'"
+        " && [a.getAttribute('href'), document.getElementById('job-status').textContent,"
+        "     document.getElementById('result-state').textContent])"
+        "(document.getElementById('dl-mold'))"), 240, "the mold link while the checks run")
+    href, status_text, state_text = early
     assert "/files/mold.stl?token=ect_" in href  # links carry the job's token
+    assert "Done" not in status_text and "still running" in state_text
     job_id = href.split("/")[3]
+    token = href.split("token=")[1]
+    # the service agrees: not yet succeeded, the mold final and served
+    info = browser.eval(f"fetch('/api/jobs/{job_id}?token={token}').then(r => r.json())")
+    assert info["status"] == "running", info
+    assert {"mold.stl", "jelly.stl", "recipe.md"} <= set(info["final_files"]), info
+    assert "result.json" not in info["final_files"]
+    assert browser.eval(f"fetch('{href}').then(r => r.status)") == 200
     stored = browser.eval("JSON.parse(localStorage.getItem('edible-caustics:jobs'))")
     assert stored[0]["id"] == job_id and stored[0]["token"].startswith("ect_")
     browser.wait(lambda: "Done" in browser.eval(
-        "document.getElementById('job-status').textContent"), 10, "the done status")
+        "document.getElementById('job-status').textContent"), 180, "the done status")
+    assert "llvm_ad_rgb" in browser.eval("document.getElementById('engine-info').textContent")
+    assert browser.eval("document.getElementById('result-state').hidden")
     # the 3D view loads the STL (or says plainly that this browser has no WebGL)
     browser.wait(lambda: browser.eval(
         "(v => v.dataset.loaded === '1' || v.textContent.includes('WebGL'))"

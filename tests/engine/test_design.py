@@ -190,3 +190,78 @@ def test_last_level_learning_rate_settles_along_a_half_cosine():
     assert DesignParams.from_preset("paper").final_lr_decay == 1.0
     with pytest.raises(ValueError):
         DesignParams(final_lr_decay=0.0)
+
+
+def test_files_are_final_as_their_stage_ends_and_result_json_last(finished):
+    """The export's files are offered while the checks go on: each progress report names
+    the files final so far; result.json is final only at the end."""
+    out, result, events = finished
+    stages = [e.stage for e in events]
+    assert [s for i, s in enumerate(stages) if i == 0 or s != stages[i - 1]] == [
+        "start", "init", "optimize", "export", "verify", "dessert", "tolerance", "done"]
+    after_export = next(e for e in events if e.stage == "verify")  # the check's start
+    assert {"jelly", "mold", "master", "pour_box", "printer_config", "recipe",
+            "heightmap_npy"} <= set(after_export.files)
+    assert "caustic" not in after_export.files and "result" not in after_export.files
+    assert all("result" not in e.files for e in events[:-1]) and "result" in events[-1].files
+    # every file named final exists, and stays what it was (the later stages don't rewrite it)
+    assert all((out / result["files"][k]).is_file() for k in after_export.files)
+    # the figures arrive with their stage
+    first_fid = next(e for e in events if "fidelity" in e.figures)
+    assert first_fid.stage == "verify" and first_fid.figures["fidelity"] == result["fidelity"]
+    assert events[-1].figures["tolerance"] == result["tolerance"]
+    assert events[0].fraction == 0.0 and events[-1].fraction == 1.0
+    fractions = [e.fraction for e in events]
+    assert fractions == sorted(fractions), "the fraction done never goes back"
+    # at the optimisation's end the ETA still counts the checks that follow
+    end_opt = [e for e in events if e.stage == "optimize"][-1]
+    assert end_opt.eta_s > 0.1 * (events[-1].elapsed_s - end_opt.elapsed_s), end_opt
+    assert result["engine"]["variant"].endswith("_ad_rgb")
+    assert set(result["cpu_seconds"]) >= {"optimize", "export", "verify", "total"}
+
+
+def test_a_check_failing_after_the_export_fails_the_design_and_keeps_its_files(
+        tmp_path, monkeypatch):
+    """A failing dessert render (a stand-in for any check's failure) fails the design with a
+    reason that names the files that are still good; result.json is not written."""
+    from worker.engine import dessert
+    from worker.engine.design import CheckFailed
+
+    def broken(*_a, **_k):
+        raise ValueError("the plate could not be rendered")
+
+    monkeypatch.setattr(dessert, "render_dessert", broken)
+    events: list[Progress] = []
+    with pytest.raises(CheckFailed) as err:
+        design(ring_target(), tiny(iterations=10), tmp_path, on_progress=events.append)
+    assert err.value.stage == "dessert"
+    assert "the plate could not be rendered" in str(err.value)
+    assert "mold.stl" in str(err.value) and "jelly.stl" in str(err.value)
+    assert not (tmp_path / "result.json").exists()
+    assert (tmp_path / "mold.stl").is_file() and (tmp_path / "caustic.png").is_file()
+    assert {"jelly", "mold", "recipe", "caustic"} <= set(events[-1].files)
+
+
+def test_resume_after_the_optimisation_goes_straight_to_the_export(tmp_path):
+    """Stopped once the optimisation has ended, a design resumes at the export: the
+    checkpoint holds the optimiser's own picture, so the OT start and the optimisation are
+    not run again, and the result is the same design."""
+    params = tiny(iterations=12, checkpoint_every=5)
+    ended = {"optimised": False}
+
+    def note(e: Progress) -> None:
+        if e.stage == "optimize" and e.iteration == params.iterations:
+            ended["optimised"] = True
+
+    with pytest.raises(Cancelled):
+        design(ring_target(), params, tmp_path, on_progress=note,
+               should_cancel=lambda: ended["optimised"])
+    assert not (tmp_path / "jelly.stl").exists() and not (tmp_path / "result.json").exists()
+    h = np.load(tmp_path / "heightmap.npy")
+    events: list[Progress] = []
+    result = design(ring_target(), params, tmp_path, on_progress=events.append)
+    assert result["resumed_from_iteration"] == params.iterations
+    assert "optimize" not in result["seconds"] and "init" not in result["seconds"]
+    assert "optimize" not in {e.stage for e in events}
+    assert np.array_equal(np.load(tmp_path / "heightmap.npy"), h)
+    assert result["optimizer_vs_mesh"]["correlation"] > 0.5

@@ -13,7 +13,7 @@ import math
 import platform
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -21,11 +21,12 @@ import numpy as np
 
 from . import images
 from .auto import resolved_smoothing
+from .eta import Clock, optimise_part, stage_estimates
 from .files import FILES, atomic_write
 from .metrics import fidelity, pearson
 from .optimize import Cancelled, State, Step, level_resolutions, optimize
 from .params import DesignParams
-from .plan import PRINTER_BED_MM, Plan, _image_hw, plan
+from .plan import MIN_LEVEL_RENDER, PRINTER_BED_MM, Plan, _image_hw, plan
 from .printers import changes_top
 from .shapes import resample_heightmap
 
@@ -37,7 +38,6 @@ T = TypeVar("T")
 
 CHECKPOINT = "checkpoint.npz"
 OT_MAX_RES = 128
-MIN_LEVEL_RENDER = 64
 
 
 STAGES = ("start", "init", "optimize", "export", "verify", "verify_printed", "dessert",
@@ -54,24 +54,29 @@ class Progress:
     iterations: int
     loss: float | None
     elapsed_s: float
-    eta_s: float | None
+    eta_s: float | None  # seconds left for every stage still to come (``eta.Clock``)
     preview_path: Path | None = None
     files: tuple[str, ...] = ()  # FILES keys of the files final so far
-
-    @property
-    def fraction(self) -> float:
-        """0..1 overall, with the optimisation as the first 85 %."""
-        if self.stage == "done":
-            return 1.0
-        opt = self.iteration / self.iterations if self.iterations else 1.0
-        base = {"start": 0.0, "init": 0.02, "optimize": 0.05, "export": 0.9, "verify": 0.92,
-                "verify_printed": 0.94, "dessert": 0.96, "tolerance": 0.98}
-        if self.stage == "optimize":
-            return 0.05 + 0.85 * opt
-        return base.get(self.stage, 0.0)
+    fraction: float = 0.0  # 0..1 of the design's estimated work done
+    figures: dict[str, Any] = field(default_factory=dict)  # result.json's blocks known so far
 
 
-# --- the pipeline ------------------------------------------------------------------------
+class CheckFailed(Exception):
+    """A check after the export failed; the files made before it are complete and good.
+    ``str()`` is one line for the user; ``stage`` names the check, ``files`` the FILES keys
+    that are final."""
+
+    def __init__(self, stage: str, files: tuple[str, ...], reason: str):
+        names = ", ".join(FILES[k] for k in files if k in _GOOD_AFTER_EXPORT)
+        super().__init__(f"The check '{stage}' failed after the jelly and its mold were made "
+                         f"({reason}); these files are complete and good to use: {names}")
+        self.stage, self.files, self.reason = stage, files, reason
+
+
+_GOOD_AFTER_EXPORT = ("jelly", "mold", "master", "pour_box", "printer_config", "recipe",
+                      "heightmap_png", "heightmap_npy")
+
+
 def design(
     target: np.ndarray,
     params: DesignParams,
@@ -90,9 +95,12 @@ def design(
     run = _Run(plan(target, params), Path(out_dir), on_progress, should_cancel)
     prm = run.p.params
     start = run.stage("start", _start)
-    if prm.init == "ot":
-        start = run.stage("init", _ot_start, start)
-    opt = run.stage("optimize", _optimise, start)
+    if start.optimised is not None:  # resumed after its optimisation had ended
+        opt = start.optimised
+    else:
+        if prm.init == "ot":
+            start = run.stage("init", _ot_start, start)
+        opt = run.stage("optimize", _optimise, start)
     exported = run.stage("export", _export, opt)
     verified = run.stage("verify", _verify, exported)
     printed = (run.stage("verify_printed", _verify_printed, exported, verified)
@@ -104,7 +112,8 @@ def design(
 
 class _Run:
     """One design under way: its plan, folder and clock, the stages' times, the files final
-    so far (``FILES`` keys), and the progress reports and cancel checks around each stage."""
+    so far (``FILES`` keys), the figures known so far, and the progress reports, cancel
+    checks and failure handling around each stage."""
 
     def __init__(self, p: Plan, out: Path, on_progress: Callable[[Progress], None] | None,
                  should_cancel: Callable[[], bool] | None):
@@ -114,7 +123,10 @@ class _Run:
         self.on_progress = on_progress or (lambda _p: None)
         self.should_cancel = should_cancel
         self.seconds: dict[str, float] = {}
+        self.cpu_seconds: dict[str, float] = {}
         self.final: list[str] = []
+        self.figures: dict[str, Any] = {}
+        self.clock = Clock(stage_estimates(p))
         self.current = "start"
         self.iteration = 0
         self.loss: float | None = None
@@ -127,26 +139,41 @@ class _Run:
         """Mark files as final: written for good, whatever the later stages do."""
         self.final.extend(k for k in keys if k not in self.final and self.path(k).is_file())
 
-    def report(self, eta_s: float | None = None, preview: Path | None = None) -> None:
-        self.on_progress(Progress(self.current, self.iteration, self.p.params.iterations,
-                                  self.loss, time.perf_counter() - self.t0, eta_s, preview,
-                                  tuple(self.final)))
+    def report(self, part: float = 0.0, preview: Path | None = None,
+               eta_s: float | None = None) -> None:
+        """Progress now, ``part`` (0..1) of the current stage done."""
+        self.on_progress(Progress(
+            self.current, self.iteration, self.p.params.iterations, self.loss,
+            time.perf_counter() - self.t0, self.clock.eta_s(part) if eta_s is None else eta_s,
+            preview, tuple(self.final), self.clock.fraction(part), dict(self.figures)))
 
     def check_cancel(self) -> None:
         if self.should_cancel is not None and self.should_cancel():
             raise Cancelled("the design was cancelled")
 
     def stage(self, name: str, fn: Callable[..., T], *args: Any) -> T:
-        """Run one stage: progress at its start and at its end, its time in ``seconds``.
+        """Run one stage: progress at its start and at its end, its wall and CPU time.
         Stages after the optimisation (which checks every iteration) check for a cancel
-        first."""
+        first; one that fails once the jelly and its mold are written raises CheckFailed."""
         if name not in ("start", "init", "optimize"):
             self.check_cancel()
         self.current = name
+        self.clock.begin(name)
         self.report()
-        t = time.perf_counter()
-        value = fn(self, *args)
+        t, c = time.perf_counter(), time.process_time()
+        try:
+            value = fn(self, *args)
+        except (Cancelled, KeyboardInterrupt):
+            raise
+        except Exception as exc:
+            if "mold" not in self.final:
+                raise
+            reason = (" ".join(str(exc).split())[:300] if isinstance(exc, ValueError)
+                      else f"internal error: {type(exc).__name__}")
+            raise CheckFailed(name, tuple(self.final), reason) from exc
         self.seconds[name] = time.perf_counter() - t
+        self.cpu_seconds[name] = time.process_time() - c
+        self.clock.end(name, self.seconds[name])
         self.report()
         return value
 
@@ -154,12 +181,14 @@ class _Run:
         self.check_cancel()
         result["seconds"] = {**{k: round(v, 3) for k, v in self.seconds.items()},
                              "total": round(time.perf_counter() - self.t0, 3)}
+        result["cpu_seconds"] = {**{k: round(v, 3) for k, v in self.cpu_seconds.items()},
+                                 "total": round(time.process_time(), 3)}
         result["files"] = {k: v for k, v in FILES.items()
                            if self.path(k).exists() or k == "result"}
         atomic_write(self.path("result"), json.dumps(result, indent=2, default=_json_default))
         self.made_final("result", "preview")
         self.current = "done"
-        self.report(0.0, self.path("caustic"))
+        self.report(preview=self.path("caustic"), eta_s=0.0)
         return result
 
 
@@ -173,6 +202,7 @@ class Start:
     state: State
     resumed_from: int | None  # the checkpoint's iteration, None for a fresh start
     detail: np.ndarray | None = None  # the OT start at the last level's grid, mm
+    optimised: Optimised | None = None  # the checkpoint's, when its optimisation had ended
 
 
 def _start(run: _Run) -> Start:
@@ -183,11 +213,18 @@ def _start(run: _Run) -> Start:
     from .backend import init_mitsuba
 
     run.mi = init_mitsuba()
+    run.figures["engine"] = {"variant": run.mi.variant()}
+    run.figures["print"] = p.print_block
     levels = level_resolutions(p.shape, p.params)
-    state = _load_checkpoint(run.out, p.fingerprint)
-    resumed_from = state.iteration if state is not None else None
-    return Start(levels, state if state is not None else State(np.zeros(levels[0])),
-                 resumed_from)
+    saved = _load_checkpoint(run.out, p.fingerprint)
+    if saved is None:
+        return Start(levels, State(np.zeros(levels[0])), None)
+    state, optimised = saved
+    if optimised is not None:  # the optimisation had ended: its files again, then export
+        run.iteration = state.iteration
+        run.loss = state.losses[-1][1] if state.losses else None
+        _write_optimised(run, state)
+    return Start(levels, state, state.iteration, optimised=optimised)
 
 
 def _ot_start(run: _Run, start: Start) -> Start:
@@ -216,36 +253,40 @@ def _optimise(run: _Run, start: Start) -> Optimised:
     """The optimisation; heightmap.png/.npy, loss.csv and loss.png are final after it."""
     p, prm, out = run.p, run.p.params, run.out
     renderer = _final_renderer(p)
-    t_opt = time.perf_counter()
     preview_path = run.path("preview")
 
+    first = start.resumed_from or 0
+
     def on_step(s: Step) -> None:
-        done = s.iteration - (start.resumed_from or 0)
-        per_it = (time.perf_counter() - t_opt) / max(1, done)
-        eta = per_it * (s.iterations - s.iteration) + 0.1 * per_it * s.iterations
         shown = None
         if s.iteration == 1 or s.iteration % prm.preview_every == 0 or s.iteration == s.iterations:
             images.save_caustic_png(s.image(), preview_path)
             shown = preview_path
         run.iteration, run.loss = s.iteration, s.loss
-        run.report(eta, shown)
+        run.report(optimise_part(p, s.iteration, first), shown)
 
     state = optimize(renderer, p.target, p.shape, prm, start.state, on_step=on_step,
                      should_cancel=run.should_cancel,
                      on_checkpoint=lambda st: _save_checkpoint(out, p.fingerprint, st),
                      detail=start.detail, views=_level_views(p, renderer, start.levels))
-    _save_checkpoint(out, p.fingerprint, state)
     run.iteration = prm.iterations
     run.loss = state.losses[-1][1] if state.losses else None
     primary = renderer.renderers[0] if isinstance(renderer, _InTurn) else renderer
     internal = primary.render(run.mi.TensorXf(state.heightmap.astype(np.float32))).numpy()
+    done = Optimised(state, np.asarray(internal, np.float64), _sees(renderer))
+    _write_optimised(run, state)
+    _save_checkpoint(out, p.fingerprint, state, done)
+    return done
+
+
+def _write_optimised(run: _Run, state: State) -> None:
+    """heightmap.png/.npy, loss.csv and loss.png of the final state: final from here on."""
     images.save_heightmap_png(state.heightmap, run.path("heightmap_png"))
     np.save(run.path("heightmap_npy"), state.heightmap.astype(np.float32))
     atomic_write(run.path("loss_csv"), "iteration,loss,image_loss\n" + "".join(
         f"{int(i)},{v:.8g},{iv:.8g}\n" for i, v, iv in state.losses))
     _loss_png(state.losses, run.path("loss_png"))
     run.made_final("heightmap_png", "heightmap_npy", "loss_csv", "loss_png")
-    return Optimised(state, np.asarray(internal, np.float64), _sees(renderer))
 
 
 @dataclass
@@ -309,6 +350,18 @@ def _verify(run: _Run, exported: Exported) -> Verified:
     np.save(run.path("caustic_npy"), caustic.astype(np.float32))
     images.save_caustic_png(caustic, run.path("preview"))
     run.made_final("caustic", "caustic_npy")
+    fid = fidelity(caustic, p.target)
+    fid_blur = fidelity(caustic, p.target, blur_px=1.0)
+    incident = float(render.incident_flux)
+    run.figures["fidelity"] = {
+        "ssim": round(fid["ssim"], 4),
+        "correlation": round(fid["correlation"], 4),
+        "ssim_blur1px": round(fid_blur["ssim"], 4),
+        "correlation_blur1px": round(fid_blur["correlation"], 4),
+        "fraction_in_extent": round(render.flux_in_extent / incident, 4) if incident else 0,
+        "fraction_on_plate": round(render.flux_on_plate / incident, 4) if incident else 0,
+        "rendered_from": FILES["jelly"],
+    }
     return Verified(caustic, render, scene)
 
 
@@ -323,6 +376,7 @@ def _verify_printed(run: _Run, exported: Exported, verified: Verified) -> Any:
     images.save_caustic_png(printed.raw, run.path("caustic_raw"))
     images.save_caustic_png(printed.finished, run.path("caustic_finished"))
     run.made_final("caustic_raw", "caustic_finished")
+    run.figures["printed"] = printed.figures
     return printed
 
 
@@ -336,6 +390,7 @@ def _dessert(run: _Run, exported: Exported) -> dict[str, Any]:
                              run.path("dessert"), size_px=(w_px, w_px * 3 // 4),
                              seed=prm.seed, spp=16 if w_px >= 480 else 4)
     run.made_final("dessert")
+    run.figures["dessert"] = dessert
     return dessert
 
 
@@ -344,8 +399,10 @@ def _tolerance(run: _Run, verified: Verified) -> dict[str, Any]:
     from .verify import tolerance
 
     prm = run.p.params
-    return tolerance(verified.scene, run.p, verified.caustic, max(4, prm.verify_spp // 4),
-                     seed=prm.seed + 3)
+    tol = tolerance(verified.scene, run.p, verified.caustic, max(4, prm.verify_spp // 4),
+                    seed=prm.seed + 3)
+    run.figures["tolerance"] = tol
+    return tol
 
 
 def _result(run: _Run, start: Start, opt: Optimised, exported: Exported, verified: Verified,
@@ -354,9 +411,6 @@ def _result(run: _Run, start: Start, opt: Optimised, exported: Exported, verifie
     """result.json's figures (``_Run.finish`` adds the times and the files)."""
     p, prm = run.p, run.p.params
     state, caustic, internal = opt.state, verified.caustic, opt.internal
-    fid = fidelity(caustic, p.target)
-    fid_blur = fidelity(caustic, p.target, blur_px=1.0)
-    incident = float(verified.render.incident_flux)
     heights = (float(state.heightmap.min()), float(state.heightmap.max()))
     return {
         "version": RESULT_VERSION,
@@ -376,21 +430,11 @@ def _result(run: _Run, start: Start, opt: Optimised, exported: Exported, verifie
         "lambda": resolved_smoothing(prm.smoothing, p.target, p.shape.kind),
         "iterations": state.iteration,
         "resumed_from_iteration": start.resumed_from,
-        "seconds_per_iteration": round(run.seconds["optimize"] / max(
+        "seconds_per_iteration": round(run.seconds.get("optimize", 0.0) / max(
             1, state.iteration - (start.resumed_from or 0)), 4),
         "final_loss": state.losses[-1][1] if state.losses else None,
         "final_image_loss": state.losses[-1][2] if state.losses else None,
-        "fidelity": {
-            "ssim": round(fid["ssim"], 4),
-            "correlation": round(fid["correlation"], 4),
-            "ssim_blur1px": round(fid_blur["ssim"], 4),
-            "correlation_blur1px": round(fid_blur["correlation"], 4),
-            "fraction_in_extent": round(verified.render.flux_in_extent / incident, 4)
-            if incident else 0,
-            "fraction_on_plate": round(verified.render.flux_on_plate / incident, 4)
-            if incident else 0,
-            "rendered_from": FILES["jelly"],
-        },
+        "fidelity": run.figures["fidelity"],
         "print": p.print_block,
         "printed": printed.figures if printed is not None else None,
         "tolerance": tol,
@@ -407,7 +451,7 @@ def _result(run: _Run, start: Start, opt: Optimised, exported: Exported, verifie
         "mold": exported.mold,
         "recipe": exported.recipe,
         "route": exported.route,
-        "engine": {"variant": run.mi.variant(), "python": platform.python_version()},
+        "engine": {**run.figures["engine"], "python": platform.python_version()},
     }
 
 
@@ -544,15 +588,20 @@ def _sees(renderer: Any) -> str:
             + ", and as exported, in turn")
 
 
-def _save_checkpoint(out: Path, fingerprint: str, st: State) -> None:
+def _save_checkpoint(out: Path, fingerprint: str, st: State,
+                     done: Optimised | None = None) -> None:
+    """checkpoint.npz: the state, and once the optimisation has ended (``done``) its own
+    picture of the result, so that a resumed design goes straight on to the export."""
     buf = io.BytesIO()
+    extra = {} if done is None else {"internal": done.internal, "sees": done.sees}
     np.savez(buf, heightmap=st.heightmap, iteration=st.iteration,
              losses=np.array(st.losses, np.float64).reshape(-1, 3),
-             elapsed_s=st.elapsed_s, fingerprint=fingerprint)
+             elapsed_s=st.elapsed_s, fingerprint=fingerprint, **extra)
     atomic_write(out / CHECKPOINT, buf.getvalue())
 
 
-def _load_checkpoint(out: Path, fingerprint: str) -> State | None:
+def _load_checkpoint(out: Path, fingerprint: str) -> tuple[State, Optimised | None] | None:
+    """The checkpoint of this request (the optimisation's result too, once it ended)."""
     path = out / CHECKPOINT
     if not path.is_file():
         return None
@@ -561,8 +610,11 @@ def _load_checkpoint(out: Path, fingerprint: str) -> State | None:
             if str(z["fingerprint"]) != fingerprint:
                 return None
             losses = [tuple(float(v) for v in row) for row in z["losses"]]
-            return State(np.array(z["heightmap"], np.float64), int(z["iteration"]),
-                         losses, float(z["elapsed_s"]))  # type: ignore[arg-type]
+            st = State(np.array(z["heightmap"], np.float64), int(z["iteration"]),
+                       losses, float(z["elapsed_s"]))  # type: ignore[arg-type]
+            done = (Optimised(st, np.array(z["internal"], np.float64), str(z["sees"]))
+                    if "internal" in z.files else None)
+            return st, done
     except (OSError, KeyError, ValueError):
         return None
 

@@ -19,6 +19,7 @@ from .recipe import check_ior
 from .shapes import Shape
 
 PRINTER_BED_MM = BED_MM  # the poster's Creality Ender-3 S1 Pro
+MIN_LEVEL_RENDER = 64  # a coarse level's caustic image, long side, px, at the least
 
 
 @dataclass(frozen=True)
