@@ -113,6 +113,15 @@ def test_exported_jelly_and_mold_are_watertight_and_agree(finished):
     box = np.prod(mold.bounds[1] - mold.bounds[0])
     cavity = box - mold.volume
     assert cavity == pytest.approx(jelly.volume, rel=0.005)
+    # result.json's reports (read_stl's own reading of the files) are trimesh's
+    from worker.engine.mesh import mesh_report
+
+    for m, key in ((jelly, "jelly"), (mold, "mold")):
+        want, got = mesh_report(m), result[key]
+        assert {k: got[k] for k in ("watertight", "is_volume", "bodies", "triangles")} == \
+            {k: want[k] for k in ("watertight", "is_volume", "bodies", "triangles")}
+        assert got["volume_ml"] == pytest.approx(want["volume_ml"], rel=1e-6)
+        assert got["bbox_mm"] == pytest.approx(want["bbox_mm"], abs=1e-4)
 
 
 def test_caustic_of_the_exported_mesh_shows_the_target(finished):

@@ -205,6 +205,33 @@ def test_printed_grid_is_the_verification_s_printed_top(kind, size) -> None:
     assert np.abs(top.finished - top.designed).max() > 0.01
 
 
+@pytest.mark.parametrize("kind,size,res", [("hemisphere", (104.0,), 256), ("cube", (30.0,), 128)])
+def test_verification_measures_the_read_back_stl_through_the_grid(kind, size, res, tmp_path
+                                                                  ) -> None:
+    """The verification reads the printed top of jelly.stl as read back (float32) through
+    the grid model (the heights of the STL's own top vertices, found by their (x, y)) and
+    casts only the rim's points, where the hemisphere stands vertical: that gives the
+    heights that casting rays onto that STL everywhere measures. A mesh of another
+    resolution is not taken for the plan's."""
+    from worker.engine.design import plan
+    from worker.engine.mesh import build_jelly_mesh, read_stl, write_stl
+    from worker.engine.params import DesignParams
+    from worker.engine.printed import printed_top, top_vertex_heights
+    from worker.engine.verify import measured_top
+
+    p = plan(np.ones((32, 32)), DesignParams.from_preset("draft", shape=kind, size_mm=size,
+                                                         mesh_res=res, printer="fdm-0.1"))
+    write_stl(build_jelly_mesh(p.shape, _bumps(p.shape, amp=1.5), res), tmp_path / "j.stl")
+    v, f = read_stl(tmp_path / "j.stl")
+    top = measured_top(v, f, p)
+    assert top.designed is None, "measured through the grid, not by casts everywhere"
+    cast = printed_top(v, f, p.shape, p.print_block)
+    assert np.abs(top.finished - cast.finished).max() < 2e-3
+    assert np.abs(top.raw - cast.raw).max() < 2e-3
+    assert np.abs(cast.finished - cast.raw).max() > 1e-3  # the finish does level the layers
+    assert top_vertex_heights(v, p.shape, res // 2) is None
+
+
 def test_printed_grid_renderer_runs_the_model_on_the_device_with_its_gradient() -> None:
     """On the device the grid's heights are the numpy model's, and the gradient of a sum
     over them (the rim weighted heavily) is the linear map's own."""

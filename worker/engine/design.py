@@ -105,7 +105,7 @@ def design(
     verified = run.stage("verify", _verify, exported)
     printed = (run.stage("verify_printed", _verify_printed, exported, verified)
                if prm.verify_printed else None)
-    dessert = run.stage("dessert", _dessert, exported) if prm.dessert_px else None
+    dessert = run.stage("dessert", _dessert, exported, verified) if prm.dessert_px else None
     tol = run.stage("tolerance", _tolerance, verified)
     return run.finish(_result(run, start, opt, exported, verified, printed, dessert, tol))
 
@@ -304,10 +304,9 @@ class Exported:
 
 def _export(run: _Run, opt: Optimised) -> Exported:
     """jelly.stl, mold.stl, the print files (master, pour box, slicer profile) and recipe.md
-    (scaled to the jelly's volume), all final after this stage."""
-    import trimesh
-
-    from .mesh import build_jelly_mesh, mesh_report, write_stl
+    (scaled to the jelly's volume), all final after this stage. jelly.stl and mold.stl are
+    read back once, as a slicer reads them, for their report and the checks."""
+    from .mesh import build_jelly_mesh, mesh_report_arrays, read_stl, write_stl
     from .mold import build_mold
     from .printers import get_printer
     from .recipe import recipe, recipe_markdown
@@ -319,15 +318,14 @@ def _export(run: _Run, opt: Optimised) -> Exported:
     write_stl(build_mold(jelly, wall_mm=prm.mold_wall_mm, bed_mm=PRINTER_BED_MM),
               run.path("mold"))
     route = write_print_files(jelly, p.shape, get_printer(prm.printer), run.out)
-    printed = trimesh.load(run.path("jelly"), force="mesh")
-    jelly_info = mesh_report(printed)
-    mold_info = mesh_report(trimesh.load(run.path("mold"), force="mesh"))
+    vertices, faces = read_stl(run.path("jelly"))
+    jelly_info = mesh_report_arrays(vertices, faces)
+    mold_info = mesh_report_arrays(*read_stl(run.path("mold")))
     rec = recipe(jelly_info["volume_ml"], ior=prm.ior)
     atomic_write(run.path("recipe"), recipe_markdown(
         rec, silicone=route["silicone"], split_master="parts" in route["master"]))
     run.made_final("jelly", "mold", "master", "pour_box", "printer_config", "recipe")
-    return Exported(np.asarray(printed.vertices), np.asarray(printed.faces), jelly_info,
-                    mold_info, route, rec)
+    return Exported(vertices, faces, jelly_info, mold_info, route, rec)
 
 
 @dataclass
@@ -372,7 +370,8 @@ def _verify_printed(run: _Run, exported: Exported, verified: Verified) -> Any:
 
     prm = run.p.params
     printed = verify_printed(exported.vertices, exported.faces, run.p, prm.verify_spp,
-                             seed=prm.seed + 2, designed=verified.caustic)
+                             seed=prm.seed + 2, designed=verified.caustic,
+                             scene=verified.scene.scene)
     images.save_caustic_png(printed.raw, run.path("caustic_raw"))
     images.save_caustic_png(printed.finished, run.path("caustic_finished"))
     run.made_final("caustic_raw", "caustic_finished")
@@ -380,15 +379,17 @@ def _verify_printed(run: _Run, exported: Exported, verified: Verified) -> Any:
     return printed
 
 
-def _dessert(run: _Run, exported: Exported) -> dict[str, Any]:
-    """dessert.png: the jelly on its plate under the lamp, as a diner sees it."""
+def _dessert(run: _Run, exported: Exported, verified: Verified) -> dict[str, Any]:
+    """dessert.png: the jelly on its plate under the lamp, as a diner sees it (its light
+    pass in the verification's scene)."""
     from .dessert import render_dessert
 
     prm = run.p.params
     w_px = prm.dessert_px
     dessert = render_dessert(exported.vertices, exported.faces, prm.light_height_mm, prm.ior,
                              run.path("dessert"), size_px=(w_px, w_px * 3 // 4),
-                             seed=prm.seed, spp=16 if w_px >= 480 else 4)
+                             seed=prm.seed, spp=16 if w_px >= 480 else 4,
+                             scene=verified.scene)
     run.made_final("dessert")
     run.figures["dessert"] = dessert
     return dessert

@@ -224,7 +224,7 @@ def render_dessert(vertices: np.ndarray, faces: np.ndarray, light_height_mm: flo
                    ior: float, path: Path | str, size_px: tuple[int, int] = (640, 480),
                    seed: int = 0, spp: int = SPP, bake_res: int = BAKE_RES,
                    bake_rays_per_px: int = BAKE_RAYS_PER_PX,
-                   elevation_deg: float = ELEVATION_DEG) -> dict[str, Any]:
+                   elevation_deg: float = ELEVATION_DEG, scene: Any = None) -> dict[str, Any]:
     """Render the jelly on a white plate under its lamp, seen by a diner, to ``path`` (PNG).
 
     vertices : (n, 3) float, millimetres -- the exported jelly (``jelly.stl`` as read back),
@@ -235,6 +235,8 @@ def render_dessert(vertices: np.ndarray, faces: np.ndarray, light_height_mm: flo
     spp : camera samples per pixel; bake_res, bake_rays_per_px : the plate texture of the
         light pass (its side in texels, lamp rays per texel).
     elevation_deg : the camera's height above the table as seen from the jelly (5..90).
+    scene : the jelly's ``mitsuba_render.MeshScene`` for the light pass, if one is built
+        already (the verification's): its BVH is not built again.
 
     Writes ``path`` atomically (a temporary file renamed). Deterministic for a given seed.
     Returns a small JSON-able dict for result.json (seconds, samples, camera).
@@ -247,7 +249,7 @@ def render_dessert(vertices: np.ndarray, faces: np.ndarray, light_height_mm: flo
     rgb, info = render_dessert_hdr(vertices, faces, light_height_mm, ior, size_px, seed=seed,
                                    spp=spp, bake_res=bake_res,
                                    bake_rays_per_px=bake_rays_per_px,
-                                   elevation_deg=elevation_deg)
+                                   elevation_deg=elevation_deg, scene=scene)
     from PIL import Image
 
     from .images import _atomic_save
@@ -262,8 +264,8 @@ def render_dessert_hdr(vertices: np.ndarray, faces: np.ndarray, light_height_mm:
                        ior: float, size_px: tuple[int, int] = (640, 480), seed: int = 0,
                        spp: int = SPP, bake_res: int = BAKE_RES,
                        bake_rays_per_px: int = BAKE_RAYS_PER_PX,
-                       elevation_deg: float = ELEVATION_DEG, with_jelly: bool = True
-                       ) -> tuple[np.ndarray, dict[str, Any]]:
+                       elevation_deg: float = ELEVATION_DEG, with_jelly: bool = True,
+                       scene: Any = None) -> tuple[np.ndarray, dict[str, Any]]:
     """``render_dessert``'s picture before tone mapping: (height, width, 3) float64 linear
     radiance for a lamp whose direct irradiance at the plate's centre is 1 (W/mm^2), and the
     info dict (with ``plate_radiance``, the white plate's radiance there under the lamp alone,
@@ -277,7 +279,7 @@ def render_dessert_hdr(vertices: np.ndarray, faces: np.ndarray, light_height_mm:
         raise ValueError(f"elevation_deg must be in 5..90 degrees, got {elevation_deg}")
     t0 = time.perf_counter()
     from .backend import init_mitsuba
-    from .mitsuba_render import _make_mesh, _signed_volume, render_mesh_caustic
+    from .mitsuba_render import MeshScene, _make_mesh, _signed_volume
 
     mi = init_mitsuba()
     if _signed_volume(v, f) < 0:  # the dielectric needs outward normals
@@ -294,8 +296,9 @@ def render_dessert_hdr(vertices: np.ndarray, faces: np.ndarray, light_height_mm:
     lost = 0.0
     rays = 0
     if with_jelly:
-        bake = render_mesh_caustic(v, f, light_z, float(ior), (2 * r_plate, 2 * r_plate),
-                                   (n_tex, n_tex), int(bake_rays_per_px), seed=int(seed))
+        bake = (scene if scene is not None else MeshScene(v, f, float(ior))).render(
+            light_z, (2 * r_plate, 2 * r_plate), (n_tex, n_tex), int(bake_rays_per_px),
+            seed=int(seed), ior=float(ior))
         irradiance = _density(bake.image) * (intensity / texel_mm**2)  # W/mm^2
         rays = int(bake.rays)
         if bake.flux_on_plate:  # light through the jelly landing off the plate's disc

@@ -398,6 +398,58 @@ def write_stl(mesh: trimesh.Trimesh, path: str | os.PathLike[str]) -> Path:
                         + memoryview(rec).cast("B").tobytes())
 
 
+def read_stl(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (n, 3) float64 mm, faces (m, 3) int64) of a binary STL as a slicer reads
+    it: the float32 corners merged by exact position, faces with a repeated corner dropped
+    (what ``write_stl`` checked it would be). Raises ValueError for a file that is not a
+    binary STL."""
+    raw = Path(path).read_bytes()
+    if len(raw) < 84:
+        raise ValueError(f"{Path(path).name} is not a binary STL")
+    n = int.from_bytes(raw[80:84], "little")
+    if len(raw) != 84 + 50 * n:
+        raise ValueError(f"{Path(path).name} is not a binary STL of {n} triangles")
+    rec = np.frombuffer(raw, np.dtype([("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")]),
+                        count=n, offset=84)
+    corners = np.ascontiguousarray(rec["v"].reshape(-1, 3)) + np.float32(0.0)  # -0 -> +0
+    bits = corners.view(np.uint32)  # exact positions, bit for bit
+    order = np.lexsort((bits[:, 2], bits[:, 1], bits[:, 0]))
+    sorted_bits = bits[order]
+    new = np.r_[True, np.any(sorted_bits[1:] != sorted_bits[:-1], axis=1)]
+    inverse = np.empty(len(bits), np.int64)
+    inverse[order] = np.cumsum(new) - 1
+    v = corners[order[new]].astype(np.float64)
+    f = inverse.reshape(-1, 3)
+    keep = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
+    return v, f[keep]
+
+
+def mesh_report_arrays(vertices: np.ndarray, faces: np.ndarray) -> dict:
+    """``mesh_report`` of (vertices, faces) as ``read_stl`` gives them: watertight (every
+    edge in exactly two faces), is_volume (watertight, consistently wound, positive volume),
+    bodies (connected parts), volume_ml, bbox_mm, triangles."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+    a, b = f.ravel(), f[:, [1, 2, 0]].ravel()
+    edges = np.sort(np.minimum(a, b) * np.int64(len(v)) + np.maximum(a, b))
+    # each edge in exactly two faces: the sorted keys come in equal pairs, distinct pairs
+    watertight = bool(len(f) > 0 and len(edges) % 2 == 0 and np.all(edges[0::2] == edges[1::2])
+                      and np.all(edges[2::2] != edges[1:-1:2]))
+    volume = signed_volume_mm3(v, f)
+    graph = coo_matrix((np.ones(len(a), np.int8), (a, b)), shape=(len(v), len(v)))
+    bodies = connected_components(graph, directed=False)[0]
+    return {
+        "watertight": watertight,
+        "is_volume": bool(watertight and closed_oriented(f, len(v)) and volume > 0),
+        "bodies": int(bodies),
+        "volume_ml": float(volume) / 1000.0,
+        "bbox_mm": [float(x) for x in (v.max(axis=0) - v.min(axis=0))],
+        "triangles": int(len(f)),
+    }
+
+
 def mesh_report(mesh: trimesh.Trimesh) -> dict:
     """Printability facts: watertight, is_volume, bodies, volume_ml, bbox_mm, triangles."""
     return {

@@ -11,6 +11,7 @@ for the full-transport render of ``mitsuba_render.render_mesh_caustic``.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,7 +30,7 @@ class PrintedTop:
 
     x: np.ndarray
     y: np.ndarray
-    designed: np.ndarray
+    designed: np.ndarray | None  # None when measured through the grid model
     raw: np.ndarray
     finished: np.ndarray
     tris: np.ndarray  # (m, 3) triangles of the grid (flattened index), normals up
@@ -37,16 +38,20 @@ class PrintedTop:
 
 
 class MeshHeights:
-    """Heights of a mesh's top seen from above: the first hit of a ray cast straight down."""
+    """Heights of a mesh's top seen from above: the first hit of a ray cast straight down.
+    ``scene``: a Mitsuba scene of that very mesh, if one is built already (its BVH is then
+    not built again)."""
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, scene: object = None):
         from .mitsuba_render import _make_mesh
 
         self.mi = mi = init_mitsuba()
         v = np.asarray(vertices, np.float64)
-        bsdf = mi.load_dict({"type": "diffuse"})
-        self.scene = mi.load_dict({"type": "scene",
-                                   "m": _make_mesh(mi, "m", v, np.asarray(faces), bsdf)})
+        if scene is None:
+            bsdf = mi.load_dict({"type": "diffuse"})
+            scene = mi.load_dict({"type": "scene",
+                                  "m": _make_mesh(mi, "m", v, np.asarray(faces), bsdf)})
+        self.scene = scene
         self.z_top = float(v[:, 2].max()) + 1.0
 
     def _cast(self, xf: np.ndarray, yf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -235,19 +240,38 @@ class PrintedGrid:
             return []
         return [finish_taps(self.sigma_mm / d) for d in self.spacing_mm]
 
-    def heights(self, z_vertex: np.ndarray) -> np.ndarray:
-        """The printed and finished heights (ny, nx) for top-vertex heights ``z_vertex``."""
+    def heights(self, z_vertex: np.ndarray, finish: bool = True) -> np.ndarray:
+        """The printed and finished heights (ny, nx) for top-vertex heights ``z_vertex``
+        (printed raw with ``finish=False``)."""
         zv = np.asarray(z_vertex, np.float64)
         z = (self.weights * zv[self.corners]).sum(1).reshape(self.x.shape)
-        z = finished_heights(z, self.spacing_mm, self.sigma_mm)
+        if finish:
+            z = finished_heights(z, self.spacing_mm, self.sigma_mm)
         at = (self.rim_weights * zv[self.rim_corners]).sum(1).reshape(self.x.shape)
         return np.where(self.rim.reshape(self.x.shape), at, z)
+
+
+_GRIDS: dict[tuple, PrintedGrid] = {}
 
 
 def printed_grid(shape: Shape, mesh_res: int, print_block: dict,
                  grid_mm: float = GRID_MM) -> PrintedGrid:
     """``PrintedGrid`` of the exported mesh at ``mesh_res`` for a profile whose layers stand
-    (axis x or y; upright layers are not linear in the heights)."""
+    (axis x or y; upright layers are not linear in the heights). The last one built is kept
+    (its arrays read-only): the design's optimiser and its verification share it."""
+    key = (shape, int(mesh_res), json.dumps(print_block, sort_keys=True), float(grid_mm))
+    if key not in _GRIDS:
+        grid = _build_printed_grid(shape, mesh_res, print_block, grid_mm)
+        for a in vars(grid).values():
+            if isinstance(a, np.ndarray):
+                a.flags.writeable = False
+        _GRIDS.clear()
+        _GRIDS[key] = grid
+    return _GRIDS[key]
+
+
+def _build_printed_grid(shape: Shape, mesh_res: int, print_block: dict,
+                        grid_mm: float) -> PrintedGrid:
     from .printers import layer_points
 
     axis, L = print_block["layer_axis"], float(print_block["layer_mm"])
@@ -266,3 +290,30 @@ def printed_grid(shape: Shape, mesh_res: int, print_block: dict,
     rc[rim], rw[rim] = corners[n:], weights[n:]
     return PrintedGrid(x, y, tris, spacing, corners[:n], weights[:n],
                        float(print_block["finish"]["sigma_mm"]), rim, rc, rw)
+
+
+def top_vertex_heights(vertices: np.ndarray, shape: Shape, mesh_res: int) -> np.ndarray | None:
+    """The heights of ``mesh.mesh_top``'s vertices read off an exported jelly's vertices
+    (n, 3) mm (``jelly.stl`` as read back, float32): at each top vertex's (x, y) the highest
+    vertex there (a box's base corners lie under its top's rim). None when some top vertex
+    has no vertex at its (x, y): not a jelly exported at ``mesh_res``."""
+    xy, _ = mesh_top(shape, mesh_res)
+
+    def keys(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        # float32 bit patterns, as the STL stores the coordinates (+ 0.0 folds -0.0 into 0.0)
+        bx = (x.astype(np.float32) + np.float32(0.0)).view(np.uint32).astype(np.uint64)
+        by = (y.astype(np.float32) + np.float32(0.0)).view(np.uint32).astype(np.uint64)
+        return (bx << np.uint64(32)) | by
+
+    v = np.asarray(vertices, np.float64)
+    k = keys(v[:, 0], v[:, 1])
+    order = np.lexsort((v[:, 2], k))  # by key, then z: the last of each key is the highest
+    k, z = k[order], v[order, 2]
+    last = np.r_[k[1:] != k[:-1], True]
+    k, z = k[last], z[last]
+    want = keys(xy[:, 0], xy[:, 1])
+    at = np.searchsorted(k, want)
+    at = np.minimum(at, len(k) - 1)
+    if not np.array_equal(k[at], want):
+        return None
+    return z[at]

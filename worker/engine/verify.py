@@ -35,15 +35,17 @@ class PrintedRenders:
 
 
 def verify_printed(vertices: np.ndarray, faces: np.ndarray, p: Plan, rays_per_pixel: int,
-                   seed: int, designed: np.ndarray | None = None) -> PrintedRenders:
+                   seed: int, designed: np.ndarray | None = None,
+                   scene: Any = None) -> PrintedRenders:
     """Render the exported jelly's top as printed raw and as printed and finished.
 
     ``designed`` (the as-designed render) stands in for both when the printer is ``ideal``
-    (its layers and finish change nothing)."""
+    (its layers and finish change nothing); ``scene`` a Mitsuba scene of the mesh, if built
+    already (``measured_top``)."""
     import time
 
     from .mitsuba_render import render_mesh_caustic
-    from .printed import GRID_MM, printed_top, top_surface
+    from .printed import GRID_MM, top_surface
     from .printers import changes_top
 
     t0 = time.perf_counter()
@@ -52,7 +54,7 @@ def verify_printed(vertices: np.ndarray, faces: np.ndarray, p: Plan, rays_per_pi
     if not changes_top(block) and designed is not None:
         raw = fin = designed
     else:
-        top = printed_top(vertices, faces, p.shape, block, GRID_MM)
+        top = measured_top(vertices, faces, p, scene)
         out = []
         for z in (top.raw, top.finished):
             v, f = top_surface(top, z)
@@ -63,6 +65,44 @@ def verify_printed(vertices: np.ndarray, faces: np.ndarray, p: Plan, rays_per_pi
     figures = {"grid_mm": GRID_MM, "raw": _figures(raw, p.target),
                "finished": _figures(fin, p.target)}
     return PrintedRenders(raw, fin, figures, time.perf_counter() - t0)
+
+
+def measured_top(vertices: np.ndarray, faces: np.ndarray, p: Plan,
+                 scene: Any = None) -> Any:
+    """The exported jelly's top on the fixed grid, printed raw and finished
+    (``printed.PrintedTop``). For standing layers through the grid model
+    (``printed.printed_grid``, which the optimiser has built already) from the exported
+    vertices' own heights, the rim's points (where a curved top stands vertical and a
+    micrometre moves the height by tenths of a millimetre) cast onto the mesh as
+    ``printed_top`` casts them; else (upright layers, or a mesh not of the plan's
+    ``mesh_res``) every point by casting (``printed.printed_top``). The two agree to 2e-3
+    mm (tests/engine/test_printing.py). ``scene``: a Mitsuba scene of the mesh to cast on
+    (the verification's)."""
+    from .printed import (
+        GRID_MM,
+        MeshHeights,
+        PrintedTop,
+        onto_top,
+        printed_grid,
+        printed_top,
+        top_vertex_heights,
+    )
+
+    block = p.print_block
+    zv = None
+    if block["layer_axis"] != "z" or float(block["layer_mm"]) <= 0:
+        zv = top_vertex_heights(vertices, p.shape, p.params.mesh_res)
+    if zv is None:
+        top = printed_top(vertices, faces, p.shape, block, GRID_MM)
+    else:
+        g = printed_grid(p.shape, p.params.mesh_res, block, GRID_MM)
+        raw, fin = g.heights(zv, finish=False), g.heights(zv)
+        rim = g.rim.reshape(g.x.shape)
+        if rim.any():
+            z = MeshHeights(vertices, faces, scene)(*onto_top(p.shape, g.x[rim], g.y[rim]))
+            raw[rim] = fin[rim] = z
+        top = PrintedTop(g.x, g.y, None, raw, fin, g.tris, g.spacing_mm)
+    return top
 
 
 TOLERANCE_CASES: tuple[tuple[str, str, float], ...] = (
