@@ -1,6 +1,7 @@
 """A design for a lamp of a size, from the command line: --lamp-diameter reaches the engine,
 result.json records the lamp, judges the picture under it, and reports the tolerance after
-the best shift and scale with lamp-size rows; the recipe says which lamp to use."""
+the best shift and scale with lamp-size rows; the recipe and result.json say which lamp to
+use."""
 
 from __future__ import annotations
 
@@ -76,12 +77,15 @@ def test_tolerance_is_after_the_best_shift_and_scale_with_lamp_sizes(lamp_design
 
 def test_recipe_and_result_carry_the_lamp_guidance(lamp_design):
     out, result = lamp_design
-    g = result["lamp_guidance"]
+    g = result["lamp_guidance"]  # after the tolerance report: its measured figures
     assert g["lamp_diameter_mm"] == 10.0 and g["light_height_mm"] == 300.0
-    assert g["shift_source"] == "measured"
+    assert g["shift_source"] == "measured" and g["lamp_source"] == "measured"
+    # recipe.md is final at the export, before the checks: the same guidance from the
+    # formula, the lamp named by the size the jelly was made for
     md = (out / "recipe.md").read_text()
-    assert "## The lamp" in md and "10 mm across" in md
-    assert all(line in md for line in g["lines"])
+    assert "## The lamp" in md and g["lines"][0] in md
+    assert "Use a lamp about 10 mm across, the size the jelly was designed for" in md
+    assert "mm the other way" in md
 
 
 @pytest.mark.parametrize("value", ["-1", "500", "ten"])

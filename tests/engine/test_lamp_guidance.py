@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from worker.engine.recipe import lamp_blur_mm, lamp_guidance, recipe, recipe_markdown
@@ -67,3 +68,20 @@ def test_a_design_for_a_lamp_keeps_the_picture_over_a_range_of_lamps():
     assert hi == pytest.approx(10 + 10 * 0.05 / 0.16, abs=0.05)  # 13.1 mm
     g = lamp_guidance(300.0, 67.0, 1.35, 10.0, {"largest_lamp_mm": hi, "smallest_lamp_mm": lo})
     assert f"{lo:g} to {hi:g} mm across" in " ".join(g["lines"])
+
+
+def test_a_perfect_jelly_bounds_the_lamp_by_the_pictures_detail():
+    """The target blurred by the lamp's disk: fine lines tolerate a smaller lamp than a
+    broad ring, and the estimate falls as the jelly grows taller (the blur grows with z)."""
+    from worker.engine.recipe import perfect_jelly_lamp_mm
+
+    yy, xx = np.mgrid[0:128, 0:128]
+    rr = np.hypot(xx - 63.5, yy - 63.5)
+    thin = ((rr > 38) & (rr < 41)).astype(float)  # 3 px = 1.2 mm lines over 50 mm
+    broad = ((rr > 30) & (rr < 50)).astype(float)  # 8 mm band
+    a = perfect_jelly_lamp_mm(thin, (50.0, 50.0), 300.0, 60.0, 1.35)
+    b = perfect_jelly_lamp_mm(broad, (50.0, 50.0), 300.0, 60.0, 1.35)
+    assert 0.0 < a < b
+    # the lines keep correlation 0.9 until the lamp's blur is about their own width (1.2 mm)
+    assert 0.6 < lamp_blur_mm(a, 300.0, 60.0, 1.35) < 2.4
+    assert perfect_jelly_lamp_mm(thin, (50.0, 50.0), 300.0, 90.0, 1.35) < a

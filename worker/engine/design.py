@@ -13,59 +13,462 @@ import math
 import platform
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
 from . import images
 from .auto import resolved_smoothing
+from .eta import Clock, optimise_part, stage_estimates
 from .files import FILES, atomic_write
 from .metrics import fidelity, pearson
 from .optimize import Cancelled, State, Step, level_resolutions, optimize
 from .params import DesignParams
-from .plan import PRINTER_BED_MM, Plan, _image_hw, plan
+from .plan import MIN_LEVEL_RENDER, PRINTER_BED_MM, Plan, _image_hw, plan
 from .printers import changes_top
 from .shapes import resample_heightmap
 
-__all__ = ["design", "plan", "Plan", "Progress", "Cancelled", "PRINTER_BED_MM"]
+__all__ = ["design", "plan", "Plan", "Progress", "STAGES", "Cancelled", "PRINTER_BED_MM"]
 
 RESULT_VERSION = 1
 
+T = TypeVar("T")
+
 CHECKPOINT = "checkpoint.npz"
 OT_MAX_RES = 128
-MIN_LEVEL_RENDER = 64
+
+
+STAGES = ("start", "init", "optimize", "export", "verify", "verify_printed", "dessert",
+          "tolerance", "done")
 
 
 @dataclass
 class Progress:
-    """Progress of a design, for a terminal bar or a job's status."""
+    """Progress of a design, for a terminal bar or a job's status. Reported at each stage's
+    start and end (``stage`` is one of ``STAGES``) and after each optimisation step."""
 
-    stage: str  # start | init | optimize | verify | export | done
+    stage: str
     iteration: int
     iterations: int
     loss: float | None
     elapsed_s: float
-    eta_s: float | None
+    eta_s: float | None  # seconds left for every stage still to come (``eta.Clock``)
     preview_path: Path | None = None
-
-    @property
-    def fraction(self) -> float:
-        """0..1 overall, with the optimisation as the first 85 %."""
-        if self.stage == "done":
-            return 1.0
-        opt = self.iteration / self.iterations if self.iterations else 1.0
-        base = {"start": 0.0, "init": 0.02, "optimize": 0.05, "verify": 0.9, "export": 0.95}
-        if self.stage == "optimize":
-            return 0.05 + 0.85 * opt
-        return base.get(self.stage, 0.0)
+    files: tuple[str, ...] = ()  # FILES keys of the files final so far
+    fraction: float = 0.0  # 0..1 of the design's estimated work done
+    figures: dict[str, Any] = field(default_factory=dict)  # result.json's blocks known so far
 
 
+class CheckFailed(Exception):
+    """A check after the export failed; the files made before it are complete and good.
+    ``str()`` is one line for the user; ``stage`` names the check, ``files`` the FILES keys
+    that are final."""
+
+    def __init__(self, stage: str, files: tuple[str, ...], reason: str):
+        names = ", ".join(FILES[k] for k in files if k in _GOOD_AFTER_EXPORT)
+        super().__init__(f"The check '{stage}' failed after the jelly and its mold were made "
+                         f"({reason}); these files are complete and good to use: {names}")
+        self.stage, self.files, self.reason = stage, files, reason
+
+
+_GOOD_AFTER_EXPORT = ("jelly", "mold", "master", "pour_box", "printer_config", "recipe",
+                      "heightmap_png", "heightmap_npy")
+
+
+def design(
+    target: np.ndarray,
+    params: DesignParams,
+    out_dir: Path | str,
+    on_progress: Callable[[Progress], None] | None = None,
+    should_cancel: Callable[[], bool] | None = None,
+) -> dict[str, Any]:
+    """Design a jelly for ``target`` ((H, W) grayscale in [0, 1]) and write its files.
+
+    Resumes from ``out_dir/checkpoint.npz`` when it belongs to the same request. Raises
+    ValueError for requests that cannot be made (with a message for the user) and
+    Cancelled when ``should_cancel()`` turns true (between iterations, and before each stage
+    after the optimisation). Returns the dict written to result.json, which is written only
+    when every stage has succeeded.
+    """
+    run = _Run(plan(target, params), Path(out_dir), on_progress, should_cancel)
+    prm = run.p.params
+    start = run.stage("start", _start)
+    if start.optimised is not None:  # resumed after its optimisation had ended
+        opt = start.optimised
+    else:
+        if prm.init == "ot":
+            start = run.stage("init", _ot_start, start)
+        opt = run.stage("optimize", _optimise, start)
+    exported = run.stage("export", _export, opt)
+    verified = run.stage("verify", _verify, exported)
+    printed = (run.stage("verify_printed", _verify_printed, exported, verified)
+               if prm.verify_printed else None)
+    dessert = run.stage("dessert", _dessert, exported, verified) if prm.dessert_px else None
+    tol = run.stage("tolerance", _tolerance, verified)
+    return run.finish(_result(run, start, opt, exported, verified, printed, dessert, tol))
+
+
+class _Run:
+    """One design under way: its plan, folder and clock, the stages' times, the files final
+    so far (``FILES`` keys), the figures known so far, and the progress reports, cancel
+    checks and failure handling around each stage."""
+
+    def __init__(self, p: Plan, out: Path, on_progress: Callable[[Progress], None] | None,
+                 should_cancel: Callable[[], bool] | None):
+        self.p, self.out = p, out
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.t0 = time.perf_counter()
+        self.on_progress = on_progress or (lambda _p: None)
+        self.should_cancel = should_cancel
+        self.seconds: dict[str, float] = {}
+        self.cpu_seconds: dict[str, float] = {}
+        self.final: list[str] = []
+        self.figures: dict[str, Any] = {}
+        self.clock = Clock(stage_estimates(p))
+        self.current = "start"
+        self.iteration = 0
+        self.loss: float | None = None
+        self.mi: Any = None
+
+    def path(self, key: str) -> Path:
+        return self.out / FILES[key]
+
+    def made_final(self, *keys: str) -> None:
+        """Mark files as final: written for good, whatever the later stages do."""
+        self.final.extend(k for k in keys if k not in self.final and self.path(k).is_file())
+
+    def report(self, part: float = 0.0, preview: Path | None = None,
+               eta_s: float | None = None) -> None:
+        """Progress now, ``part`` (0..1) of the current stage done."""
+        self.on_progress(Progress(
+            self.current, self.iteration, self.p.params.iterations, self.loss,
+            time.perf_counter() - self.t0, self.clock.eta_s(part) if eta_s is None else eta_s,
+            preview, tuple(self.final), self.clock.fraction(part), dict(self.figures)))
+
+    def check_cancel(self) -> None:
+        if self.should_cancel is not None and self.should_cancel():
+            raise Cancelled("the design was cancelled")
+
+    def stage(self, name: str, fn: Callable[..., T], *args: Any) -> T:
+        """Run one stage: progress at its start and at its end, its wall and CPU time.
+        Stages after the optimisation (which checks every iteration) check for a cancel
+        first; one that fails once the jelly and its mold are written raises CheckFailed."""
+        if name not in ("start", "init", "optimize"):
+            self.check_cancel()
+        self.current = name
+        self.clock.begin(name)
+        self.report()
+        t, c = time.perf_counter(), time.process_time()
+        try:
+            value = fn(self, *args)
+        except (Cancelled, KeyboardInterrupt):
+            raise
+        except Exception as exc:
+            if "mold" not in self.final:
+                raise
+            reason = (" ".join(str(exc).split())[:300] if isinstance(exc, ValueError)
+                      else f"internal error: {type(exc).__name__}")
+            raise CheckFailed(name, tuple(self.final), reason) from exc
+        self.seconds[name] = time.perf_counter() - t
+        self.cpu_seconds[name] = time.process_time() - c
+        self.clock.end(name, self.seconds[name])
+        self.report()
+        return value
+
+    def finish(self, result: dict[str, Any]) -> dict[str, Any]:
+        self.check_cancel()
+        result["seconds"] = {**{k: round(v, 3) for k, v in self.seconds.items()},
+                             "total": round(time.perf_counter() - self.t0, 3)}
+        result["cpu_seconds"] = {**{k: round(v, 3) for k, v in self.cpu_seconds.items()},
+                                 "total": round(time.process_time(), 3)}
+        result["files"] = {k: v for k, v in FILES.items()
+                           if self.path(k).exists() or k == "result"}
+        atomic_write(self.path("result"), json.dumps(result, indent=2, default=_json_default))
+        self.made_final("result", "preview")
+        self.current = "done"
+        self.report(preview=self.path("caustic"), eta_s=0.0)
+        return result
+
+
+# --- the stages: each takes the run (its plan and folder) and what earlier stages made ----
+@dataclass
+class Start:
+    """Where the optimisation starts: a checkpoint of this very request, or a new state
+    (flat, or the optimal-transport start once ``_ot_start`` has run)."""
+
+    levels: list[tuple[int, int]]
+    state: State
+    resumed_from: int | None  # the checkpoint's iteration, None for a fresh start
+    detail: np.ndarray | None = None  # the OT start at the last level's grid, mm
+    optimised: Optimised | None = None  # the checkpoint's, when its optimisation had ended
+
+
+def _start(run: _Run) -> Start:
+    """target.png, Mitsuba, and the checkpoint if it is this request's."""
+    p = run.p
+    images.save_gray_png(p.target, run.path("target"))
+    run.made_final("target")
+    from .backend import init_mitsuba
+
+    run.mi = init_mitsuba()
+    run.figures["engine"] = {"variant": run.mi.variant()}
+    run.figures["print"] = p.print_block
+    levels = level_resolutions(p.shape, p.params)
+    saved = _load_checkpoint(run.out, p.fingerprint)
+    if saved is None:
+        return Start(levels, State(np.zeros(levels[0])), None)
+    state, optimised = saved
+    if optimised is not None:  # the optimisation had ended: its files again, then export
+        run.iteration = state.iteration
+        run.loss = state.losses[-1][1] if state.losses else None
+        _write_optimised(run, state)
+    return Start(levels, state, state.iteration, optimised=optimised)
+
+
+def _ot_start(run: _Run, start: Start) -> Start:
+    """The optimal-transport start. The transport map is smooth at the scale of the target's
+    features; it is solved on a grid of at most OT_MAX_RES and resampled to the last level.
+    A resumed design keeps its checkpoint's heights but needs the start's detail band."""
+    from .ot import ot_initial_heightmap
+
+    p, prm = run.p, run.p.params
+    ot_grid = p.shape.grid_shape(min(OT_MAX_RES, max(start.levels[-1])))
+    h = ot_initial_heightmap(p.shape, prm.light_height_mm, prm.ior, p.extent_mm, p.target,
+                             ot_grid, max_abs_mm=prm.max_displacement_mm)
+    detail = resample_heightmap(np.asarray(h, np.float64), *start.levels[-1])
+    state = start.state if start.resumed_from is not None else State(detail)
+    return Start(start.levels, state, start.resumed_from, detail)
+
+
+@dataclass
+class Optimised:
+    state: State  # the final heightmap (mm) and the loss history
+    internal: np.ndarray  # (H, W) the optimiser's own picture of the final heightmap
+    sees: str  # what its last level rendered, in words
+
+
+def _optimise(run: _Run, start: Start) -> Optimised:
+    """The optimisation; heightmap.png/.npy, loss.csv and loss.png are final after it."""
+    p, prm, out = run.p, run.p.params, run.out
+    renderer = _final_renderer(p)
+    preview_path = run.path("preview")
+
+    first = start.resumed_from or 0
+
+    def on_step(s: Step) -> None:
+        shown = None
+        if s.iteration == 1 or s.iteration % prm.preview_every == 0 or s.iteration == s.iterations:
+            images.save_caustic_png(s.image(), preview_path)
+            shown = preview_path
+        run.iteration, run.loss = s.iteration, s.loss
+        run.report(optimise_part(p, s.iteration, first), shown)
+
+    state = optimize(renderer, p.target, p.shape, prm, start.state, on_step=on_step,
+                     should_cancel=run.should_cancel,
+                     on_checkpoint=lambda st: _save_checkpoint(out, p.fingerprint, st),
+                     detail=start.detail, views=_level_views(p, renderer, start.levels))
+    run.iteration = prm.iterations
+    run.loss = state.losses[-1][1] if state.losses else None
+    primary = renderer.renderers[0] if isinstance(renderer, _InTurn) else renderer
+    internal = primary.render(run.mi.TensorXf(state.heightmap.astype(np.float32))).numpy()
+    done = Optimised(state, np.asarray(internal, np.float64), _sees(renderer))
+    _write_optimised(run, state)
+    _save_checkpoint(out, p.fingerprint, state, done)
+    return done
+
+
+def _write_optimised(run: _Run, state: State) -> None:
+    """heightmap.png/.npy, loss.csv and loss.png of the final state: final from here on."""
+    images.save_heightmap_png(state.heightmap, run.path("heightmap_png"))
+    np.save(run.path("heightmap_npy"), state.heightmap.astype(np.float32))
+    atomic_write(run.path("loss_csv"), "iteration,loss,image_loss\n" + "".join(
+        f"{int(i)},{v:.8g},{iv:.8g}\n" for i, v, iv in state.losses))
+    _loss_png(state.losses, run.path("loss_png"))
+    run.made_final("heightmap_png", "heightmap_npy", "loss_csv", "loss_png")
+
+
+@dataclass
+class Exported:
+    """The exported jelly as read back from ``jelly.stl``: what is printed is what is
+    verified."""
+
+    vertices: np.ndarray  # (n, 3) float, mm
+    faces: np.ndarray  # (m, 3) int
+    jelly: dict[str, Any]  # mesh.mesh_report of jelly.stl, as a slicer reads it
+    mold: dict[str, Any]  # the same of mold.stl
+    route: dict[str, Any]  # route.write_print_files' block
+    recipe: dict[str, Any]
+
+
+def _export(run: _Run, opt: Optimised) -> Exported:
+    """jelly.stl, mold.stl, the print files (master, pour box, slicer profile) and recipe.md
+    (scaled to the jelly's volume), all final after this stage. jelly.stl and mold.stl are
+    read back once, as a slicer reads them, for their report and the checks."""
+    from .mesh import build_jelly_mesh, mesh_report_arrays, read_stl, write_stl
+    from .mold import build_mold
+    from .printers import get_printer
+    from .recipe import lamp_guidance, recipe, recipe_markdown
+    from .route import write_print_files
+
+    p, prm = run.p, run.p.params
+    jelly = build_jelly_mesh(p.shape, opt.state.heightmap, prm.mesh_res)
+    write_stl(jelly, run.path("jelly"))
+    write_stl(build_mold(jelly, wall_mm=prm.mold_wall_mm, bed_mm=PRINTER_BED_MM),
+              run.path("mold"))
+    route = write_print_files(jelly, p.shape, get_printer(prm.printer), run.out)
+    vertices, faces = read_stl(run.path("jelly"))
+    jelly_info = mesh_report_arrays(vertices, faces)
+    mold_info = mesh_report_arrays(*read_stl(run.path("mold")))
+    rec = recipe(jelly_info["volume_ml"], ior=prm.ior)
+    lamp = lamp_guidance(prm.light_height_mm, jelly_info["bbox_mm"][2], prm.ior,
+                         prm.lamp_diameter_mm, target=p.target, extent_mm=p.extent_mm)
+    atomic_write(run.path("recipe"), recipe_markdown(
+        rec, silicone=route["silicone"], split_master="parts" in route["master"], lamp=lamp))
+    run.made_final("jelly", "mold", "master", "pour_box", "printer_config", "recipe")
+    return Exported(vertices, faces, jelly_info, mold_info, route, rec)
+
+
+@dataclass
+class Verified:
+    caustic: np.ndarray  # (H, W) flux per extent pixel of jelly.stl, full transport
+    render: Any  # mitsuba_render's render of it (rays, fluxes)
+    scene: Any  # the exported jelly's MeshScene, for the tolerance renders
+
+
+def _verify(run: _Run, exported: Exported) -> Verified:
+    """The caustic of jelly.stl by Mitsuba's full light transport: caustic.png and .npy."""
+    from .mitsuba_render import MeshScene
+
+    p, prm = run.p, run.p.params
+    scene = MeshScene(exported.vertices, exported.faces, prm.ior)
+    render = scene.render(prm.light_height_mm, p.extent_mm, p.image_hw, prm.verify_spp,
+                          seed=prm.seed + 1, lamp_diameter_mm=prm.lamp_diameter_mm)
+    caustic = np.asarray(render.image, np.float64)
+    images.save_caustic_png(caustic, run.path("caustic"))
+    np.save(run.path("caustic_npy"), caustic.astype(np.float32))
+    images.save_caustic_png(caustic, run.path("preview"))
+    run.made_final("caustic", "caustic_npy")
+    fid = fidelity(caustic, p.target)
+    fid_blur = fidelity(caustic, p.target, blur_px=1.0)
+    incident = float(render.incident_flux)
+    run.figures["fidelity"] = {
+        "ssim": round(fid["ssim"], 4),
+        "correlation": round(fid["correlation"], 4),
+        "ssim_blur1px": round(fid_blur["ssim"], 4),
+        "correlation_blur1px": round(fid_blur["correlation"], 4),
+        "fraction_in_extent": round(render.flux_in_extent / incident, 4) if incident else 0,
+        "fraction_on_plate": round(render.flux_on_plate / incident, 4) if incident else 0,
+        "rendered_from": FILES["jelly"],
+    }
+    return Verified(caustic, render, scene)
+
+
+def _verify_printed(run: _Run, exported: Exported, verified: Verified) -> Any:
+    """The top as printed raw and as printed and finished (``verify.verify_printed``):
+    caustic_raw.png and caustic_finished.png."""
+    from .verify import verify_printed
+
+    prm = run.p.params
+    printed = verify_printed(exported.vertices, exported.faces, run.p, prm.verify_spp,
+                             seed=prm.seed + 2, designed=verified.caustic,
+                             scene=verified.scene.scene)
+    images.save_caustic_png(printed.raw, run.path("caustic_raw"))
+    images.save_caustic_png(printed.finished, run.path("caustic_finished"))
+    run.made_final("caustic_raw", "caustic_finished")
+    run.figures["printed"] = printed.figures
+    return printed
+
+
+def _dessert(run: _Run, exported: Exported, verified: Verified) -> dict[str, Any]:
+    """dessert.png: the jelly on its plate under the lamp, as a diner sees it (its light
+    pass in the verification's scene)."""
+    from .dessert import render_dessert
+
+    prm = run.p.params
+    w_px = prm.dessert_px
+    dessert = render_dessert(exported.vertices, exported.faces, prm.light_height_mm, prm.ior,
+                             run.path("dessert"), size_px=(w_px, w_px * 3 // 4),
+                             seed=prm.seed, spp=16 if w_px >= 480 else 4,
+                             scene=verified.scene)
+    run.made_final("dessert")
+    run.figures["dessert"] = dessert
+    return dessert
+
+
+def _tolerance(run: _Run, verified: Verified) -> dict[str, Any]:
+    """The picture with the lamp or the jelly off the design (``verify.tolerance``)."""
+    from .verify import tolerance
+
+    prm = run.p.params
+    from .recipe import lamp_guidance
+
+    tol = tolerance(verified.scene, run.p, verified.caustic, max(4, prm.verify_spp // 4),
+                    seed=prm.seed + 3)
+    run.figures["tolerance"] = tol
+    run.figures["lamp_guidance"] = lamp_guidance(  # recipe.md's, with the measured figures
+        prm.light_height_mm, float(verified.scene.hi[2]), prm.ior, prm.lamp_diameter_mm, tol)
+    return tol
+
+
+def _result(run: _Run, start: Start, opt: Optimised, exported: Exported, verified: Verified,
+            printed: Any, dessert: dict[str, Any] | None, tol: dict[str, Any]
+            ) -> dict[str, Any]:
+    """result.json's figures (``_Run.finish`` adds the times and the files)."""
+    p, prm = run.p, run.p.params
+    state, caustic, internal = opt.state, verified.caustic, opt.internal
+    heights = (float(state.heightmap.min()), float(state.heightmap.max()))
+    return {
+        "version": RESULT_VERSION,
+        "units": "millimetres, z up, light at (0, 0, light_height_mm), screen z = 0",
+        "shape": {"kind": p.shape.kind, "size_mm": [p.shape.width_mm, p.shape.depth_mm,
+                                                    p.shape.height_mm]},
+        "light_position_mm": [0.0, 0.0, prm.light_height_mm],
+        "lamp": {"diameter_mm": prm.lamp_diameter_mm},
+        "ior": prm.ior,
+        "extent_mm": list(p.extent_mm),
+        "preset": prm.preset,
+        "params": json.loads(prm.model_dump_json()),
+        "resolutions": {"render": list(p.image_hw),
+                        "heightmap_levels": [list(g) for g in start.levels],
+                        "mesh": prm.mesh_res},
+        "rays": {"optimizer_spp": prm.spp, "verify_rays_per_pixel": prm.verify_spp,
+                 "verify_rays": int(verified.render.rays)},
+        "lambda": resolved_smoothing(prm.smoothing, p.target, p.shape.kind),
+        "iterations": state.iteration,
+        "resumed_from_iteration": start.resumed_from,
+        "seconds_per_iteration": round(run.seconds.get("optimize", 0.0) / max(
+            1, state.iteration - (start.resumed_from or 0)), 4),
+        "final_loss": state.losses[-1][1] if state.losses else None,
+        "final_image_loss": state.losses[-1][2] if state.losses else None,
+        "fidelity": run.figures["fidelity"],
+        "print": p.print_block,
+        "printed": printed.figures if printed is not None else None,
+        "tolerance": tol,
+        "dessert": dessert,
+        "optimizer_vs_mesh": {
+            "correlation": round(pearson(internal, caustic), 4),
+            "vs_printed_finished": round(pearson(internal, printed.finished), 4)
+            if printed is not None else None,
+            "optimizer_sees": opt.sees,
+            "optimizer_fidelity": {k: round(v, 4) for k, v in fidelity(internal, p.target).items()},
+        },
+        "heightmap_range_mm": list(heights),
+        "jelly": exported.jelly,
+        "mold": exported.mold,
+        "recipe": exported.recipe,
+        "lamp_guidance": run.figures["lamp_guidance"],
+        "route": exported.route,
+        "engine": {**run.figures["engine"], "python": platform.python_version()},
+    }
+
+
+# --- the optimiser's views ----------------------------------------------------------------
 def make_renderer(p: Plan, image_hw: tuple[int, int] | None = None, spp: int | None = None,
                   seed_offset: int = 0, facets: bool = False, printed: bool = False) -> Any:
     """See ``_make_renderer``; a fast renderer also renders the plan's lamp
-    (``lamp_diameter_mm``: each sample sees its own point of the disk)."""
+    (``lamp_diameter_mm``: each sample sees its own point of the disk; benchmarks/lamp.py)."""
     r = _make_renderer(p, image_hw, spp, seed_offset, facets, printed)
     if p.params.renderer == "fast":
         r.lamp_diameter_mm = p.params.lamp_diameter_mm
@@ -204,15 +607,20 @@ def _sees(renderer: Any) -> str:
             + ", and as exported, in turn")
 
 
-def _save_checkpoint(out: Path, fingerprint: str, st: State) -> None:
+def _save_checkpoint(out: Path, fingerprint: str, st: State,
+                     done: Optimised | None = None) -> None:
+    """checkpoint.npz: the state, and once the optimisation has ended (``done``) its own
+    picture of the result, so that a resumed design goes straight on to the export."""
     buf = io.BytesIO()
+    extra = {} if done is None else {"internal": done.internal, "sees": done.sees}
     np.savez(buf, heightmap=st.heightmap, iteration=st.iteration,
              losses=np.array(st.losses, np.float64).reshape(-1, 3),
-             elapsed_s=st.elapsed_s, fingerprint=fingerprint)
+             elapsed_s=st.elapsed_s, fingerprint=fingerprint, **extra)
     atomic_write(out / CHECKPOINT, buf.getvalue())
 
 
-def _load_checkpoint(out: Path, fingerprint: str) -> State | None:
+def _load_checkpoint(out: Path, fingerprint: str) -> tuple[State, Optimised | None] | None:
+    """The checkpoint of this request (the optimisation's result too, once it ended)."""
     path = out / CHECKPOINT
     if not path.is_file():
         return None
@@ -221,8 +629,11 @@ def _load_checkpoint(out: Path, fingerprint: str) -> State | None:
             if str(z["fingerprint"]) != fingerprint:
                 return None
             losses = [tuple(float(v) for v in row) for row in z["losses"]]
-            return State(np.array(z["heightmap"], np.float64), int(z["iteration"]),
-                         losses, float(z["elapsed_s"]))  # type: ignore[arg-type]
+            st = State(np.array(z["heightmap"], np.float64), int(z["iteration"]),
+                       losses, float(z["elapsed_s"]))  # type: ignore[arg-type]
+            done = (Optimised(st, np.array(z["internal"], np.float64), str(z["sees"]))
+                    if "internal" in z.files else None)
+            return st, done
     except (OSError, KeyError, ValueError):
         return None
 
@@ -252,231 +663,6 @@ def _loss_png(losses: list[tuple[float, float, float]], path: Path) -> None:
     d.text((m, h - m + 6), "iteration", fill="black")
     d.text((4, 10), "loss", fill="black")
     images._atomic_save(img, path)
-
-
-def design(
-    target: np.ndarray,
-    params: DesignParams,
-    out_dir: Path | str,
-    on_progress: Callable[[Progress], None] | None = None,
-    should_cancel: Callable[[], bool] | None = None,
-) -> dict[str, Any]:
-    """Design a jelly for ``target`` ((H, W) grayscale in [0, 1]) and write its files.
-
-    Resumes from ``out_dir/checkpoint.npz`` when it belongs to the same request. Raises
-    ValueError for requests that cannot be made (with a message for the user) and
-    Cancelled when ``should_cancel()`` turns true between iterations.
-    Returns the dict written to result.json.
-    """
-    p = plan(target, params)
-    prm = p.params
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    report = on_progress or (lambda _p: None)
-
-    def progress(stage: str, it: int, loss: float | None, eta: float | None,
-                 preview: Path | None = None) -> None:
-        report(Progress(stage, it, prm.iterations, loss, time.perf_counter() - t0, eta, preview))
-
-    def check_cancel() -> None:  # between the late stages (optimize checks every iteration)
-        if should_cancel is not None and should_cancel():
-            raise Cancelled("the design was cancelled")
-
-    progress("start", 0, None, None)
-    images.save_gray_png(p.target, out / FILES["target"])
-    from .backend import init_mitsuba
-
-    mi = init_mitsuba()
-    seconds: dict[str, float] = {}
-
-    # --- start: a checkpoint of this very request, the optimal-transport start, or flat ----
-    levels = level_resolutions(p.shape, prm)
-    state = _load_checkpoint(out, p.fingerprint)
-    resumed_from = state.iteration if state is not None else None
-    detail = None
-    t = time.perf_counter()
-    if prm.init == "ot":
-        progress("init", 0, None, None)
-        from .ot import ot_initial_heightmap
-
-        # The transport map is smooth at the scale of the target's features; solving it on a
-        # grid of at most OT_MAX_RES and resampling costs a fraction of the full-size solve.
-        ot_grid = p.shape.grid_shape(min(OT_MAX_RES, max(levels[-1])))
-        start = ot_initial_heightmap(p.shape, prm.light_height_mm, prm.ior, p.extent_mm,
-                                     p.target, ot_grid, max_abs_mm=prm.max_displacement_mm)
-        detail = resample_heightmap(np.asarray(start, np.float64), *levels[-1])
-    if state is None:
-        state = State(detail if detail is not None else np.zeros(levels[0]))
-    seconds["init"] = time.perf_counter() - t
-
-    # --- optimise ----------------------------------------------------------------------
-    renderer = _final_renderer(p)
-    t_opt = time.perf_counter()
-    preview_path = out / FILES["preview"]
-
-    def on_step(s: Step) -> None:
-        done = s.iteration - (resumed_from or 0)
-        per_it = (time.perf_counter() - t_opt) / max(1, done)
-        eta = per_it * (s.iterations - s.iteration) + 0.1 * per_it * s.iterations
-        shown = None
-        if s.iteration == 1 or s.iteration % prm.preview_every == 0 or s.iteration == s.iterations:
-            img = s.image()
-            images.save_caustic_png(img, preview_path)
-            shown = preview_path
-        progress("optimize", s.iteration, s.loss, eta, shown)
-
-    state = optimize(renderer, p.target, p.shape, prm, state, on_step=on_step,
-                     should_cancel=should_cancel,
-                     on_checkpoint=lambda st: _save_checkpoint(out, p.fingerprint, st),
-                     detail=detail, views=_level_views(p, renderer, levels))
-    seconds["optimize"] = time.perf_counter() - t_opt
-    _save_checkpoint(out, p.fingerprint, state)
-    check_cancel()
-    heightmap = state.heightmap
-
-    # --- the optimiser's own view of the final heightmap --------------------------------
-    primary = renderer.renderers[0] if isinstance(renderer, _InTurn) else renderer
-    internal = primary.render(mi.TensorXf(heightmap.astype(np.float32))).numpy()
-    internal = np.asarray(internal, np.float64)
-
-    # --- export the jelly and read it back: what is printed is what we verify -------------
-    progress("export", prm.iterations, state.losses[-1][1] if state.losses else None, None)
-    t = time.perf_counter()
-    import trimesh
-
-    from .mesh import build_jelly_mesh, mesh_report, write_stl
-    from .mold import build_mold
-    from .recipe import lamp_guidance, recipe, recipe_markdown
-
-    jelly = build_jelly_mesh(p.shape, heightmap, prm.mesh_res)
-    write_stl(jelly, out / FILES["jelly"])
-    mold = build_mold(jelly, wall_mm=prm.mold_wall_mm, bed_mm=PRINTER_BED_MM)
-    write_stl(mold, out / FILES["mold"])
-    from .printers import get_printer
-    from .route import write_print_files
-
-    route = write_print_files(jelly, p.shape, get_printer(prm.printer), out)
-    seconds["export"] = time.perf_counter() - t
-
-    progress("verify", prm.iterations, None, None)
-    t = time.perf_counter()
-    from .mitsuba_render import MeshScene
-
-    printed = trimesh.load(out / FILES["jelly"], force="mesh")
-    printed_mold = trimesh.load(out / FILES["mold"], force="mesh")
-    scene = MeshScene(np.asarray(printed.vertices), np.asarray(printed.faces), prm.ior)
-    verify = scene.render(prm.light_height_mm, p.extent_mm, p.image_hw, prm.verify_spp,
-                          seed=prm.seed + 1, lamp_diameter_mm=prm.lamp_diameter_mm)
-    caustic = np.asarray(verify.image, np.float64)
-    images.save_caustic_png(caustic, out / FILES["caustic"])
-    np.save(out / FILES["caustic_npy"], caustic.astype(np.float32))
-    images.save_caustic_png(caustic, preview_path)
-    seconds["verify"] = time.perf_counter() - t
-    check_cancel()
-
-    # --- what the user gets: the top as printed and finished; the kitchen's tolerance ------
-    from .verify import tolerance, verify_printed
-
-    t = time.perf_counter()
-    pv, pf = np.asarray(printed.vertices), np.asarray(printed.faces)
-    as_printed = None
-    if prm.verify_printed:
-        as_printed = verify_printed(pv, pf, p, prm.verify_spp, seed=prm.seed + 2,
-                                    designed=caustic)
-        images.save_caustic_png(as_printed.raw, out / FILES["caustic_raw"])
-        images.save_caustic_png(as_printed.finished, out / FILES["caustic_finished"])
-        seconds["verify_printed"] = time.perf_counter() - t
-    check_cancel()
-    dessert = None
-    if prm.dessert_px:
-        from .dessert import render_dessert
-
-        t = time.perf_counter()
-        w_px = prm.dessert_px
-        dessert = render_dessert(pv, pf, prm.light_height_mm, prm.ior, out / FILES["dessert"],
-                                 size_px=(w_px, w_px * 3 // 4), seed=prm.seed,
-                                 spp=16 if w_px >= 480 else 4)
-        seconds["dessert"] = time.perf_counter() - t
-        check_cancel()
-    t = time.perf_counter()
-    tol = tolerance(scene, p, caustic, max(4, prm.verify_spp // 4), seed=prm.seed + 3)
-    seconds["tolerance"] = time.perf_counter() - t
-    check_cancel()
-
-    # --- the rest of the files ----------------------------------------------------------
-    lo, hi = images.save_heightmap_png(heightmap, out / FILES["heightmap_png"])
-    np.save(out / FILES["heightmap_npy"], heightmap.astype(np.float32))
-    atomic_write(out / FILES["loss_csv"], "iteration,loss,image_loss\n" + "".join(
-        f"{int(i)},{v:.8g},{iv:.8g}\n" for i, v, iv in state.losses))
-    _loss_png(state.losses, out / FILES["loss_png"])
-    jelly_info = mesh_report(printed)  # the files as a slicer reads them
-    mold_info = mesh_report(printed_mold)
-    rec = recipe(jelly_info["volume_ml"], ior=prm.ior)
-    lamp = lamp_guidance(prm.light_height_mm, jelly_info["bbox_mm"][2], prm.ior,
-                         prm.lamp_diameter_mm, tol)
-    atomic_write(out / FILES["recipe"], recipe_markdown(
-        rec, silicone=route["silicone"], split_master="parts" in route["master"], lamp=lamp))
-
-    fid = fidelity(caustic, p.target)
-    fid_blur = fidelity(caustic, p.target, blur_px=1.0)
-    incident = float(verify.incident_flux)
-    result: dict[str, Any] = {
-        "version": RESULT_VERSION,
-        "units": "millimetres, z up, light at (0, 0, light_height_mm), screen z = 0",
-        "shape": {"kind": p.shape.kind, "size_mm": [p.shape.width_mm, p.shape.depth_mm,
-                                                    p.shape.height_mm]},
-        "light_position_mm": [0.0, 0.0, prm.light_height_mm],
-        "lamp": {"diameter_mm": prm.lamp_diameter_mm},
-        "ior": prm.ior,
-        "extent_mm": list(p.extent_mm),
-        "preset": prm.preset,
-        "params": json.loads(prm.model_dump_json()),
-        "resolutions": {"render": list(p.image_hw), "heightmap_levels": [list(g) for g in levels],
-                        "mesh": prm.mesh_res},
-        "rays": {"optimizer_spp": prm.spp, "verify_rays_per_pixel": prm.verify_spp,
-                 "verify_rays": int(verify.rays)},
-        "lambda": resolved_smoothing(prm.smoothing, p.target, p.shape.kind),
-        "iterations": state.iteration,
-        "resumed_from_iteration": resumed_from,
-        "seconds": {**{k: round(v, 3) for k, v in seconds.items()},
-                    "total": round(time.perf_counter() - t0, 3)},
-        "seconds_per_iteration": round(seconds["optimize"] / max(1, state.iteration
-                                                                  - (resumed_from or 0)), 4),
-        "final_loss": state.losses[-1][1] if state.losses else None,
-        "final_image_loss": state.losses[-1][2] if state.losses else None,
-        "fidelity": {
-            "ssim": round(fid["ssim"], 4),
-            "correlation": round(fid["correlation"], 4),
-            "ssim_blur1px": round(fid_blur["ssim"], 4),
-            "correlation_blur1px": round(fid_blur["correlation"], 4),
-            "fraction_in_extent": round(verify.flux_in_extent / incident, 4) if incident else 0,
-            "fraction_on_plate": round(verify.flux_on_plate / incident, 4) if incident else 0,
-            "rendered_from": FILES["jelly"],
-        },
-        "print": p.print_block,
-        "printed": as_printed.figures if as_printed is not None else None,
-        "tolerance": tol,
-        "dessert": dessert,
-        "optimizer_vs_mesh": {
-            "correlation": round(pearson(internal, caustic), 4),
-            "vs_printed_finished": round(pearson(internal, as_printed.finished), 4)
-            if as_printed is not None else None,
-            "optimizer_sees": _sees(renderer),
-            "optimizer_fidelity": {k: round(v, 4) for k, v in fidelity(internal, p.target).items()},
-        },
-        "heightmap_range_mm": [lo, hi],
-        "jelly": jelly_info,
-        "mold": mold_info,
-        "recipe": rec,
-        "lamp_guidance": lamp,
-        "route": route,
-        "files": {k: v for k, v in FILES.items() if (out / v).exists() or k == "result"},
-        "engine": {"variant": mi.variant(), "python": platform.python_version()},
-    }
-    atomic_write(out / FILES["result"], json.dumps(result, indent=2, default=_json_default))
-    progress("done", prm.iterations, result["final_loss"], 0.0, out / FILES["caustic"])
-    return result
 
 
 def _json_default(o: object) -> object:

@@ -188,16 +188,56 @@ def lamp_blur_mm(lamp_diameter_mm: float, light_height_mm: float, jelly_height_m
 GUIDE_LAMPS_MM = (10.0, 20.0, 30.0)  # the larger lamps the guidance gives hanging heights for
 
 
+def perfect_jelly_lamp_mm(target: np.ndarray, extent_mm: tuple[float, float],
+                          light_height_mm: float, jelly_height_mm: float, ior: float,
+                          keep: float = 0.9, max_mm: float = 50.0) -> float:
+    """The largest lamp (mm, to 0.1) under which even a perfect jelly's picture keeps
+    correlation ``keep`` with ``target``: the target blurred by a disk of the lamp's blur
+    (``lamp_blur_mm``) on the plate. ``target`` is (H, W) over ``extent_mm``; ``max_mm``
+    when even that lamp keeps it. An upper bound for a design made for a point: its own
+    picture is not perfect (the tolerance report measures the real one)."""
+    t = np.asarray(target, np.float64)
+    h, w = t.shape
+    px = 0.5 * (float(extent_mm[0]) / w + float(extent_mm[1]) / h)
+    shape = (2 * h, 2 * w)  # zero-padded: the plate is dark beyond the extent
+    ft = np.fft.rfft2(t, s=shape)
+    yy, xx = np.mgrid[0:shape[0], 0:shape[1]]
+    yy, xx = np.minimum(yy, shape[0] - yy), np.minimum(xx, shape[1] - xx)  # wrapped offsets
+    rho = np.hypot(xx, yy)
+
+    def corr(d_mm: float) -> float:
+        r = 0.5 * lamp_blur_mm(d_mm, light_height_mm, jelly_height_mm, ior) / px
+        if r < 0.5:
+            return 1.0
+        disk = (rho <= r).astype(np.float64)
+        b = np.fft.irfft2(ft * np.fft.rfft2(disk / disk.sum()), s=shape)[:h, :w]
+        a, c = t - t.mean(), b - b.mean()
+        den = math.sqrt(float((a * a).sum() * (c * c).sum()))
+        return float((a * c).sum() / den) if den > 0 else 1.0
+
+    if corr(max_mm) >= keep:
+        return max_mm
+    lo, hi = 0.0, max_mm
+    while hi - lo > 0.05:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if corr(mid) >= keep else (lo, mid)
+    return round(lo, 1)
+
+
 def lamp_guidance(light_height_mm: float, jelly_height_mm: float, ior: float,
-                  lamp_diameter_mm: float = 0.0, tolerance: dict | None = None) -> dict:
+                  lamp_diameter_mm: float = 0.0, tolerance: dict | None = None,
+                  target: np.ndarray | None = None,
+                  extent_mm: tuple[float, float] | None = None) -> dict:
     """Which lamp to use and how to hang it, in figures and in plain words (``lines``).
 
     ``tolerance`` (``verify.tolerance``'s block) gives the measured figures: the range of
     lamps that keep the picture (``smallest_lamp_mm``, ``largest_lamp_mm``), how far it moved
     with the lamp 5 mm off the axis and how it scaled with the lamp 10 % higher or lower;
     without it (or where it lacks a figure) the figures come from ``lamp_blur_mm``'s
-    formula. A larger lamp blurs as little as the largest good one when it hangs higher in
-    proportion: at z + (H - z) D / D_max (the formula's blur is kept)."""
+    formula. Without a measured range, ``target`` (over ``extent_mm``) gives an estimate of the
+    largest lamp (``perfect_jelly_lamp_mm``). A larger lamp D' blurs as little as the design's
+    own lamp D (or, for a point design, the largest good one) when it hangs higher in
+    proportion, at z + (H - z) D' / D (the formula's blur is kept)."""
     H, z, n, D = float(light_height_mm), float(jelly_height_mm), float(ior), \
         float(lamp_diameter_mm)
     per_mm = lamp_blur_mm(1.0, H, z, n)  # picture shift per mm of sideways lamp error
@@ -215,13 +255,20 @@ def lamp_guidance(light_height_mm: float, jelly_height_mm: float, ior: float,
         scale_source = "formula"
     largest = (tolerance or {}).get("largest_lamp_mm")
     keep = (tolerance or {}).get("keeps_correlation", 0.9)
+    lamp_source = "measured" if tolerance is not None else None
+    if tolerance is None and target is not None and extent_mm is not None:
+        largest = perfect_jelly_lamp_mm(target, extent_mm, H, z, n, keep)
+        lamp_source = "perfect-jelly estimate"
     budget = largest if largest else None
+    # the blur to keep: the design's own lamp's (it is sharpened for it), else the largest
+    # good lamp's at this height
+    ref = D if D > 0 else budget
     higher = []
-    if budget:
+    if ref:
         for d in GUIDE_LAMPS_MM:
-            if d > budget:
+            if d > max(ref, budget or 0.0):
                 higher.append({"diameter_mm": d,
-                               "light_height_mm": round(z + (H - z) * d / budget, -1)})
+                               "light_height_mm": round(z + (H - z) * d / ref, -1)})
     lamp_words = (f"a lamp {D:g} mm across" if D > 0 else "a point lamp (the smaller the "
                   "glowing part, the sharper the picture)")
     lines = [f"This jelly was designed for {lamp_words}, hung with its glowing part "
@@ -229,7 +276,16 @@ def lamp_guidance(light_height_mm: float, jelly_height_mm: float, ior: float,
     if D > 0:
         lines.append(f"That lamp blurs the picture by about {lamp_blur_mm(D, H, z, n):.1f} mm.")
     smallest = (tolerance or {}).get("smallest_lamp_mm")
-    if budget and smallest:
+    if lamp_source == "perfect-jelly estimate" and D > 0:
+        lines.append(f"Use a lamp about {D:g} mm across, the size the jelly was designed for: "
+                     "it is sharpened for that lamp's blur, so a much smaller one shows its "
+                     "edges too hard and a larger one blurs it.")
+    elif lamp_source == "perfect-jelly estimate" and budget:
+        lines.append(f"Use a lamp whose glowing part is at most {budget:g} mm across (a bare "
+                     "LED or a phone torch is 2-5 mm; a frosted bulb is 50 mm or more): "
+                     "beyond that even a perfect jelly's picture would fall below "
+                     f"correlation {keep:g} with yours.")
+    elif budget and smallest:
         lines.append(f"Use a lamp whose glowing part is {smallest:g} to {budget:g} mm across: "
                      f"the jelly is sharpened for a {D:g} mm lamp, and a much smaller one "
                      f"shows its edges too hard; in that range the picture keeps correlation "
@@ -256,6 +312,7 @@ def lamp_guidance(light_height_mm: float, jelly_height_mm: float, ior: float,
             "blur_mm": round(lamp_blur_mm(D, H, z, n), 2),
             "blur_mm_per_mm_of_lamp": round(per_mm, 4),
             "largest_lamp_mm": largest, "smallest_lamp_mm": smallest,
+            "lamp_source": lamp_source,
             "shift_mm_per_mm_off_axis": round(shift_per_mm, 3), "shift_source": shift_source,
             "scale_percent_per_cm_of_height": round(scale_per_cm, 2),
             "scale_source": scale_source,
