@@ -53,7 +53,10 @@ def stage_estimates(p: Plan) -> dict[str, float]:
         spp = 16 if w >= 480 else 4
         est["dessert"] = (BVH_S_PER_TRIANGLE * jelly_tris + VERIFY_S_PER_RAY * 512**2 * 8
                           + DESSERT_S_PER_SAMPLE * w * (w * 3 // 4) * spp)
-    est["tolerance"] = 5 * VERIFY_S_PER_RAY * max(4, prm.verify_spp // 4) * px
+    from .verify import LAMP_SIZES_MM, TOLERANCE_CASES
+
+    renders = len(TOLERANCE_CASES) + len(LAMP_SIZES_MM) - (prm.lamp_diameter_mm in LAMP_SIZES_MM)
+    est["tolerance"] = renders * VERIFY_S_PER_RAY * max(4, prm.verify_spp // 4) * px
     return est
 
 
