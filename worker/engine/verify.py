@@ -115,7 +115,7 @@ TOLERANCE_CASES: tuple[tuple[str, str, float], ...] = (
     ("ior -0.01", "ior_delta", -0.01),
 )
 LAMP_SIZES_MM: tuple[float, ...] = (0.0, 3.0, 5.0, 10.0, 20.0)
-KEEPS_CORRELATION = 0.9  # largest_lamp_mm: the largest lamp whose picture keeps this
+KEEPS_CORRELATION = 0.9  # the lamps the tolerance report names keep this correlation
 
 
 def lamp_range_mm(rows: list[dict[str, Any]], keep: float = KEEPS_CORRELATION
@@ -166,9 +166,9 @@ def tolerance(scene: Any, p: Plan, nominal: np.ndarray, rays_per_pixel: int,
     the design's lamp replaced by one of each of ``LAMP_SIZES_MM`` (the design's own size is
     its verification render); ``largest_lamp_mm`` and ``smallest_lamp_mm``: the range of
     lamps that keep correlation ``KEEPS_CORRELATION`` at the design's height
-    (``lamp_range_mm``). ``scene``
-    is the exported jelly's ``mitsuba_render.MeshScene`` (built once for all the renders),
-    ``nominal`` its picture as designed."""
+    (``lamp_range_mm``); ``vs_designed``: a case's plain correlation with the picture as
+    designed. ``scene`` is the exported jelly's ``mitsuba_render.MeshScene`` (built once for
+    all the renders), ``nominal`` its picture as designed."""
     from .align import aligned_figures
 
     prm = p.params
