@@ -17,7 +17,8 @@ under its own lamp (``fidelity`` and the ``tolerance.lamp_sizes`` row of that si
 design's wall time. Pictures come from ``benchmarks/unseen_pictures.py`` (made when missing).
 
 Results: results.md (the tables), results.json and chart.png (correlation and SSIM against
-lamp diameter, one line per design) under --results.
+the judge's lamp diameter, a panel per case, a line per design lamp) under --results;
+``--chart-only`` redraws the chart from results.json.
 """
 
 from __future__ import annotations
@@ -79,42 +80,54 @@ def run_case(name: str, shape: str, design_lamp: float, a: argparse.Namespace) -
 
 
 def chart(rows: list[dict], path: Path) -> None:
-    """Two panels (correlation, SSIM against lamp diameter), a line per design, with Pillow."""
+    """A panel per case and figure (rows: target / shape; columns: correlation, SSIM) against
+    the judge's lamp diameter, a line per design lamp (colour), drawn with Pillow."""
     from PIL import Image, ImageDraw
 
-    W, Hh, m = 900, 380, 50
+    cases = list(dict.fromkeys((r["target"], r["shape"]) for r in rows))
+    lamps = sorted({r["design_lamp_mm"] for r in rows})
+    palette = [(40, 40, 40), (40, 90, 200), (220, 120, 20), (200, 40, 40), (30, 150, 90),
+               (140, 60, 170)]
+    colour = {d: palette[i % len(palette)] for i, d in enumerate(lamps)}
+    dmax = max(j["diameter_mm"] for r in rows for j in r["judge"]) or 1.0
+    pw, ph, m, top = 380, 220, 50, 40
+    W, Hh = 2 * pw + 3 * m, top + len(cases) * (ph + m) + 10
     img = Image.new("RGB", (W, Hh), "white")
     d = ImageDraw.Draw(img)
-    colours = [(200, 60, 40), (40, 90, 200), (230, 140, 20), (30, 150, 90), (140, 60, 170),
-               (90, 90, 90)]
-    dmax = max(j["diameter_mm"] for r in rows for j in r["judge"]) or 1.0
-    panels = (("correlation", 0.4, 1.0), ("ssim", 0.0, 1.0))
-    pw = (W - 3 * m) // 2
-    for k, (key, lo, hi) in enumerate(panels):
-        x0, y0, x1, y1 = m + k * (pw + m), 20, m + k * (pw + m) + pw, Hh - m
+    x = m
+    d.text((m, 8), "designed for:", fill="black")
+    x = m + 90
+    for lamp in lamps:
+        d.line([(x, 14), (x + 20, 14)], fill=colour[lamp], width=3)
+        d.text((x + 24, 8), f"{lamp:g} mm" if lamp else "a point", fill=colour[lamp])
+        x += 90
+    for ci, case in enumerate(cases):
+        for k, (key, lo, hi) in enumerate((("correlation", 0.6, 1.0), ("ssim", 0.3, 0.8))):
+            x0, y0 = m + k * (pw + m), top + ci * (ph + m) + 10
+            x1, y1 = x0 + pw, y0 + ph
 
-        def xy(dm: float, v: float, x0=x0, y0=y0, x1=x1, y1=y1, lo=lo, hi=hi):
-            return (x0 + (x1 - x0) * dm / dmax,
-                    y1 - (y1 - y0) * (min(max(v, lo), hi) - lo) / (hi - lo))
+            def xy(dm: float, v: float, x0=x0, y1=y1, lo=lo, hi=hi):
+                return (x0 + pw * dm / dmax, y1 - ph * (min(max(v, lo), hi) - lo) / (hi - lo))
 
-        d.rectangle([x0, y0, x1, y1], outline=(170, 170, 170))
-        for t in range(5):
-            v = lo + (hi - lo) * t / 4
-            d.text((x0 - 34, xy(0, v)[1] - 6), f"{v:.2f}", fill="black")
-        for j in rows[0]["judge"]:
-            d.text((xy(j["diameter_mm"], lo)[0] - 6, y1 + 4), f"{j['diameter_mm']:g}",
-                   fill="black")
-        d.text((x0 + pw // 2 - 60, y1 + 20), f"lamp diameter, mm: {key}", fill="black")
-        for i, r in enumerate(rows):
-            pts = [xy(j["diameter_mm"], j[key]) for j in r["judge"]]
-            c = colours[i % len(colours)]
-            d.line(pts, fill=c, width=2)
-            for px, py in pts:
-                d.ellipse([px - 3, py - 3, px + 3, py + 3], fill=c)
-            if k == 0:
-                label = (f"{r['target']} / {r['shape']}, designed for "
-                         + (f"{r['design_lamp_mm']:g} mm" if r["design_lamp_mm"] else "a point"))
-                d.text((x1 - 250, y0 + 8 + 14 * i), label, fill=c)
+            d.rectangle([x0, y0, x1, y1], outline=(170, 170, 170))
+            for t in range(round((hi - lo) / 0.1) + 1):  # a grid line every 0.1
+                v = lo + 0.1 * t
+                yv = xy(0, v)[1]
+                d.line([(x0, yv), (x1, yv)], fill=(235, 235, 235))
+                d.text((x0 - 34, yv - 6), f"{v:.2f}", fill="black")
+            d.text((x0 + 6, y0 + 4), f"{case[0]} / {case[1]}: {key}", fill="black")
+            for r in rows:
+                if (r["target"], r["shape"]) != case:
+                    continue
+                pts = [xy(j["diameter_mm"], j[key]) for j in r["judge"]]
+                c = colour[r["design_lamp_mm"]]
+                d.line(pts, fill=c, width=2)
+                for px, py in pts:
+                    d.ellipse([px - 3, py - 3, px + 3, py + 3], fill=c)
+            for j in rows[0]["judge"]:
+                d.text((xy(j["diameter_mm"], lo)[0] - 6, y1 + 4), f"{j['diameter_mm']:g}",
+                       fill="black")
+            d.text((x0 + pw // 2 - 70, y1 + 18), "judge's lamp diameter, mm", fill="black")
     img.save(path)
 
 
@@ -128,7 +141,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--verify-rays", type=int, default=256)
     ap.add_argument("--work", default=str(ROOT / "benchmarks" / "out" / "lamp"))
     ap.add_argument("--results", default=str(ROOT / "benchmarks" / "results-lamp"))
+    ap.add_argument("--chart-only", action="store_true",
+                    help="redraw chart.png from --results/results.json and stop")
     a = ap.parse_args(argv)
+    if a.chart_only:
+        out = Path(a.results)
+        chart(json.loads((out / "results.json").read_text()), out / "chart.png")
+        return 0
     cases = []
     for spec in a.cases.split(","):
         name, _, shape = spec.partition(":")
