@@ -85,3 +85,13 @@ def test_a_perfect_jelly_bounds_the_lamp_by_the_pictures_detail():
     # the lines keep correlation 0.9 until the lamp's blur is about their own width (1.2 mm)
     assert 0.6 < lamp_blur_mm(a, 300.0, 60.0, 1.35) < 2.4
     assert perfect_jelly_lamp_mm(thin, (50.0, 50.0), 300.0, 90.0, 1.35) < a
+
+
+def test_the_largest_lamp_tried_is_said_to_be_a_bound():
+    sizes = [{"diameter_mm": d, "correlation": 0.95} for d in (0.0, 3.0, 5.0, 10.0, 20.0)]
+    g = lamp_guidance(300.0, 52.0, 1.35, 0.0, {"largest_lamp_mm": 20.0, "smallest_lamp_mm": 0.0,
+                                              "lamp_sizes": sizes})
+    assert "Any lamp up to 20 mm or more across keeps correlation 0.9" in " ".join(g["lines"])
+    g = lamp_guidance(300.0, 52.0, 1.35, 10.0, {"largest_lamp_mm": 20.0,
+                                               "smallest_lamp_mm": 7.1, "lamp_sizes": sizes})
+    assert "7.1 to 20 mm or more across" in " ".join(g["lines"])

@@ -260,6 +260,9 @@ def lamp_guidance(light_height_mm: float, jelly_height_mm: float, ior: float,
         largest = perfect_jelly_lamp_mm(target, extent_mm, H, z, n, keep)
         lamp_source = "perfect-jelly estimate"
     budget = largest if largest else None
+    tried = [r["diameter_mm"] for r in (tolerance or {}).get("lamp_sizes", [])]
+    upto = "" if not budget else (f"{budget:g} mm or more" if tried and budget >= max(tried)
+                                  else f"{budget:g} mm")  # the largest tried keeps it: a bound
     # the blur to keep: the design's own lamp's (it is sharpened for it), else the largest
     # good lamp's at this height
     ref = D if D > 0 else budget
@@ -286,14 +289,16 @@ def lamp_guidance(light_height_mm: float, jelly_height_mm: float, ior: float,
                      "beyond that even a perfect jelly's picture would fall below "
                      f"correlation {keep:g} with yours.")
     elif budget and smallest:
-        lines.append(f"Use a lamp whose glowing part is {smallest:g} to {budget:g} mm across: "
+        lines.append(f"Use a lamp whose glowing part is {smallest:g} to {upto} across: "
                      f"the jelly is sharpened for a {D:g} mm lamp, and a much smaller one "
                      f"shows its edges too hard; in that range the picture keeps correlation "
                      f"{keep:g} with yours.")
     elif budget:
-        lines.append(f"Use a lamp whose glowing part is at most {budget:g} mm across (a bare "
-                     "LED or a phone torch is 2-5 mm; a frosted bulb is 50 mm or more); up "
-                     f"to that the picture keeps correlation {keep:g} with yours.")
+        lines.append((f"Any lamp up to {upto} across keeps" if upto != f"{budget:g} mm" else
+                      f"Use a lamp whose glowing part is at most {budget:g} mm across (a bare "
+                      "LED or a phone torch is 2-5 mm; a frosted bulb is 50 mm or more); up "
+                      "to that the picture keeps")
+                     + f" correlation {keep:g} with yours.")
     elif largest is None and tolerance is not None:
         lines.append(f"Even a point lamp keeps correlation below {keep:g}: use the smallest "
                      "lamp you have (a bare LED or a phone torch).")
