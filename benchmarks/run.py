@@ -125,6 +125,7 @@ def run_one(a: argparse.Namespace) -> None:
         "wall_s": {"design_total": result["seconds"]["total"], "design_call": round(t_design, 3),
                    "outer": round(outer, 3), **{k: v for k, v in result["seconds"].items()
                                                 if k != "total"}},
+        "cpu_s": result.get("cpu_seconds", {}),
         "seconds_per_iteration": result["seconds_per_iteration"],
         "peak_rss_mb": round(rss_design, 1),
         "peak_rss_mb_incl_bench_verify": round(_rss_mb(resource.RUSAGE_SELF), 1),
@@ -355,6 +356,29 @@ def fmt_table(rows: dict, targets: list[str], presets: list[str], paper_ref: dic
     return "\n".join(lines)
 
 
+STAGE_COLUMNS = ("start", "init", "optimize", "export", "verify", "verify_printed", "dessert",
+                 "tolerance")
+
+
+def fmt_stage_table(rows: dict, targets: list[str], presets: list[str]) -> str:
+    """Each design's stages (design.STAGES): wall s / process CPU s (all threads)."""
+    hdr = ("| target | preset | " + " | ".join(STAGE_COLUMNS) + " | design total | "
+           "outer (whole process) | peak RSS MB |")
+    lines = [hdr, "|" + "---|" * (len(STAGE_COLUMNS) + 5)]
+    for t in targets:
+        for p in presets:
+            r = rows.get((t, p))
+            if r is None or "error" in r:
+                continue
+            w, c = r["wall_s"], r.get("cpu_s", {})
+            cells = [f"{w[k]:.2f} / {c[k]:.2f}" if k in w and k in c else
+                     (f"{w[k]:.2f}" if k in w else "-") for k in STAGE_COLUMNS]
+            lines.append(f"| {t} | {p} | " + " | ".join(cells) +
+                         f" | {w['design_total']:.1f} | {w['outer']:.1f} | "
+                         f"{r['peak_rss_mb']:.0f} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--targets", default=",".join(TARGETS))
@@ -493,6 +517,14 @@ def main(argv: list[str] | None = None) -> int:
         "",
         table,
         "",
+        "## Stage times",
+        "",
+        "wall s / process CPU s (user + system, all threads) of each stage "
+        "(`result.json` seconds and cpu_seconds); on a shared machine the wall times grow "
+        "with the load, the CPU times much less. Peak RSS as above.",
+        "",
+        fmt_stage_table(rows, targets, presets),
+        "",
         "## Checks",
         "",
         *[f"- **{'PASS' if c['pass'] else 'FAIL'}** {c['check']}: {c['margin']}" for c in checks],
@@ -508,7 +540,8 @@ def main(argv: list[str] | None = None) -> int:
         "machine": info, "args": vars(a), "notes": notes, "checks": checks,
         "paper_full_extrapolated_s": paper_ref,
         "rows": [r for r in rows.values()]}, indent=2))
-    print(f"\n{table}\n\nwrote {res_dir}/results.md, results.json, "
+    print(f"\n{table}\n\n{fmt_stage_table(rows, targets, presets)}\n\n"
+          f"wrote {res_dir}/results.md, results.json, "
           f"{', '.join(p.name for p in pngs)} in {total / 60:.1f} min")
     # A FAIL of a target is a finding, not a broken run: exit 1 only when a design crashed.
     return 1 if any("error" in r for r in rows.values()) else 0

@@ -15,7 +15,6 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import annotated_types as at
-from fastapi.exceptions import RequestValidationError
 from pydantic import ValidationError
 
 from worker.engine.params import DesignParams
@@ -198,6 +197,8 @@ def error(field: str, msg: str, value: Any = None) -> dict[str, Any]:
 def build_params(fields: dict[str, str]) -> DesignParams:
     """Text fields (empty ones ignored) on top of their preset; raises RequestValidationError
     with one entry per wrong field, in FastAPI's 422 shape."""
+    from fastapi.exceptions import RequestValidationError  # not at import: the CLI uses SPECS
+
     from worker.engine.shapes import resolve_size
 
     errors: list[dict[str, Any]] = []
