@@ -14,16 +14,19 @@ import time
 
 from .plan import MIN_LEVEL_RENDER, Plan
 
-# seconds per unit, idle 2-core machine (benchmarks/run.py's stage table)
-START_S = 0.6  # Mitsuba's initialisation, target.png
-OT_S_PER_CELL = 1.0 / 128**2  # the optimal-transport solve (128^2 grid: about 1 s)
-OPT_S_PER_RAY = 9.0e-9  # one ray of one optimisation iteration, at the last level
-OPT_S_PER_ITERATION = 2.0e-3  # an iteration's fixed part (kernel launch, Adam, Python)
-GRID_MODEL_S = 1.6  # the printed grid's build (printed.printed_grid), when it is used
-EXPORT_S_PER_VERTEX = 4.5e-6  # jelly, mold, master, pour box and their files
-VERIFY_S_PER_RAY = 5.0e-8  # a Mitsuba light path through the jelly (about 2 bounces)
-BVH_S_PER_TRIANGLE = 1.3e-6  # Embree's high-quality build
-DESSERT_S_PER_SAMPLE = 1.0e-7  # one camera sample of the path tracer (depth 8)
+# seconds per unit on an idle 2-core machine, taken as half the process CPU seconds that
+# each stage of a standard design (the ring on the hemisphere) measured
+# (benchmarks/results-speed/README.md); what matters is their proportions, Clock rescales
+START_S = 0.4  # Mitsuba's initialisation, target.png
+OT_S_PER_CELL = 0.9e-4  # the optimal-transport solve, per cell of its grid (at most 128^2)
+OPT_S_PER_RAY = 1.0e-7  # one ray of one optimisation iteration (forward and backward)
+OPT_S_PER_ITERATION = 5.0e-3  # an iteration's fixed part (kernel launch, Adam, Python)
+GRID_MODEL_S = 1.4  # the printed grid's build (printed.printed_grid), when it is used
+EXPORT_S_PER_VERTEX = 7.9e-6  # jelly, mold, master, pour box and their files, per mesh vertex
+VERIFY_S_PER_RAY = 1.5e-7  # a Mitsuba light path through the jelly
+VERIFY_S_PER_RENDER = 0.25  # a Mitsuba render's fixed part
+BVH_S_PER_TRIANGLE = 1.3e-6  # Embree's high-quality build (single-threaded here)
+DESSERT_S_PER_SAMPLE = 6.0e-7  # one camera sample of the dessert's path tracer (depth 8)
 MITSUBA_FACTOR = 40.0  # the paper preset's differentiable Mitsuba renderer, per ray
 
 
@@ -44,16 +47,19 @@ def stage_estimates(p: Plan) -> dict[str, float]:
     mesh_vertices = prm.mesh_res**2
     est["export"] = EXPORT_S_PER_VERTEX * mesh_vertices
     jelly_tris = 2.2 * mesh_vertices
-    est["verify"] = BVH_S_PER_TRIANGLE * jelly_tris + VERIFY_S_PER_RAY * prm.verify_spp * px
+    def render(rays_per_pixel: float, pixels: float = px) -> float:
+        return VERIFY_S_PER_RENDER + VERIFY_S_PER_RAY * rays_per_pixel * pixels
+
+    est["verify"] = BVH_S_PER_TRIANGLE * jelly_tris + render(prm.verify_spp)
     if prm.verify_printed:
         est["verify_printed"] = 2 * (BVH_S_PER_TRIANGLE * 2 * grid_cells(p.shape)
-                                     + VERIFY_S_PER_RAY * prm.verify_spp * px)
+                                     + render(prm.verify_spp))
     if prm.dessert_px:
         w = prm.dessert_px
-        spp = 16 if w >= 480 else 4
-        est["dessert"] = (BVH_S_PER_TRIANGLE * jelly_tris + VERIFY_S_PER_RAY * 512**2 * 8
+        spp = 16 if w >= 480 else 4  # as design._dessert asks
+        est["dessert"] = (BVH_S_PER_TRIANGLE * jelly_tris + render(8, 512**2)
                           + DESSERT_S_PER_SAMPLE * w * (w * 3 // 4) * spp)
-    est["tolerance"] = 5 * VERIFY_S_PER_RAY * max(4, prm.verify_spp // 4) * px
+    est["tolerance"] = 5 * render(max(4, prm.verify_spp // 4))
     return est
 
 

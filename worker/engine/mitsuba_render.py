@@ -374,23 +374,26 @@ def _top_grid(shape: Shape, mesh_res: int) -> tuple[np.ndarray, np.ndarray, np.n
 
 
 def _walls(top: np.ndarray, ny: int, nx: int, eps: float) -> tuple[np.ndarray, np.ndarray]:
-    """Vertical walls from the top grid's rectangular boundary down to z = 0 (outward)."""
+    """Vertical walls from the top grid's rectangular boundary down to z = 0 (outward): a
+    quad (two triangles) per boundary segment that stands above ``eps``."""
     vid = np.arange(ny * nx).reshape(ny, nx)
     loop = np.concatenate([vid[0, :], vid[1:, -1], vid[-1, -2::-1], vid[-2:0:-1, 0]])
-    verts, faces = [], []
-    for a, b in zip(loop, np.roll(loop, -1)):
-        pa, pb = top[a], top[b]
-        if max(pa[2], pb[2]) <= eps:
-            continue
-        base = len(verts)
-        verts += [pa, pb, (pb[0], pb[1], 0.0), (pa[0], pa[1], 0.0)]
-        q = [(base, base + 1, base + 2), (base, base + 2, base + 3)]
-        n = np.cross(pb - pa, np.array([pa[0], pa[1], 0.0]) - pa)
-        mid = 0.5 * (pa + pb)
-        if n[0] * mid[0] + n[1] * mid[1] < 0:
-            q = [(t[0], t[2], t[1]) for t in q]
-        faces += q
-    return np.asarray(verts, float).reshape(-1, 3), np.asarray(faces, np.int64).reshape(-1, 3)
+    pa, pb = top[loop], top[np.roll(loop, -1)]
+    up = np.maximum(pa[:, 2], pb[:, 2]) > eps
+    pa, pb = pa[up], pb[up]
+    pa0, pb0 = pa.copy(), pb.copy()
+    pa0[:, 2] = pb0[:, 2] = 0.0
+    verts = np.stack([pa, pb, pb0, pa0], axis=1).reshape(-1, 3)
+    n = np.cross(pb - pa, pa0 - pa)
+    mid = 0.5 * (pa + pb)
+    flip = n[:, 0] * mid[:, 0] + n[:, 1] * mid[:, 1] < 0
+    base = 4 * np.arange(len(pa))
+    f1 = np.stack([base, base + 1, base + 2], 1)
+    f2 = np.stack([base, base + 2, base + 3], 1)
+    f1[flip] = f1[flip][:, [0, 2, 1]]
+    f2[flip] = f2[flip][:, [0, 2, 1]]
+    faces = np.stack([f1, f2], axis=1).reshape(-1, 3).astype(np.int64)
+    return verts.astype(float).reshape(-1, 3), faces
 
 
 class MitsubaRenderer:
