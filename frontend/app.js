@@ -1,4 +1,6 @@
 // The Edible Caustics page: no build step, talks to /api, three.js vendored under vendor/.
+import { renderMarkdown } from "./markdown.js";
+
 const $ = (id) => document.getElementById(id);
 const POLL_MS = 1000;
 const STORE = "edible-caustics:jobs";   // [{id, token, created}] of this browser's jobs
@@ -32,6 +34,7 @@ let currentJob = null;
 let lastPreviewKey = null;
 let lossPoints = [];
 let viewerShownFor = null;
+let shown = new Map();  // file name -> the URL shown for it, for the current job
 
 // ---- errors in plain words -----------------------------------------------------------
 function describeError(body, status) {
@@ -198,6 +201,7 @@ function fmtSeconds(s) {
 
 function watch(id) {
   currentJob = id; lastPreviewKey = null; lossPoints = []; viewerShownFor = null;
+  shown = new Map(); $("recipe").textContent = "…";
   location.hash = `job=${id}`;
   $("job").hidden = false; $("result").hidden = true;
   $("job-id").textContent = id.slice(0, 8);
@@ -236,13 +240,15 @@ function render(info) {
   if (info.status === "queued") {
     text = info.position > 0 ? `Waiting in the queue (${info.position} ahead)` : "Waiting for a worker…";
   } else if (info.status === "running") {
-    text = `${info.stage || "starting"} · ${pct.toFixed(0)}%`;
-    if (info.iterations) text += ` · iteration ${info.iteration}/${info.iterations}`;
-    if (info.loss != null) text += ` · loss ${info.loss.toPrecision(3)}`;
+    text = `${STAGE_WORDS[info.stage] || info.stage || "starting"} · ${pct.toFixed(0)}%`;
+    if (info.stage === "optimize" && info.iterations) text += ` · iteration ${info.iteration}/${info.iterations}`;
+    if (info.stage === "optimize" && info.loss != null) text += ` · loss ${info.loss.toPrecision(3)}`;
     if (info.eta_s != null) text += ` · about ${fmtSeconds(info.eta_s)} left`;
     if (info.cancel_requested) text += " · cancelling…";
   } else if (info.status === "succeeded") {
     text = `Done${info.elapsed_s ? ` in ${fmtSeconds(info.elapsed_s)}` : ""}.`;
+    const variant = info.figures && info.figures.engine && info.figures.engine.variant;
+    if (variant) text += ` Mitsuba variant ${variant}.`;
   } else if (info.status === "cancelled") {
     text = "Cancelled.";
   } else {
@@ -269,8 +275,16 @@ function render(info) {
     lossPoints.push([info.iteration, info.loss]);
     drawLoss();
   }
-  if (info.status === "succeeded") showResult(info);
+  showResult(info);
 }
+
+// What the status's stage means, in words.
+const STAGE_WORDS = {
+  start: "starting", init: "optimal-transport start", optimize: "optimising",
+  export: "exporting the jelly, mold and print files", verify: "checking the caustic of jelly.stl",
+  verify_printed: "checking the printed top", dessert: "rendering the dessert",
+  tolerance: "checking the tolerance", done: "done",
+};
 
 function drawLoss() {
   const c = $("loss-canvas"), g = c.getContext("2d");
@@ -299,67 +313,150 @@ function showImage(imgId, url, figure) {
   if (figure) figure.hidden = false;
 }
 
+// The files final so far: every file once the job has succeeded, else the status's list
+// (the export's files while the checks run, and still when a later check fails).
+function finalFiles(info) {
+  const files = (info.links && info.links.files) || {};
+  const names = info.status === "succeeded" ? Object.keys(files) : (info.final_files || []);
+  const out = {};
+  for (const n of names) if (files[n]) out[n] = withToken(files[n], info.id);
+  return out;
+}
+
+// Shows what is final as it arrives: the downloads, the 3D view and the recipe once the
+// export has ended, the pictures and figures as each check ends, result.json at the end.
 async function showResult(info) {
   const id = info.id;
-  const files = info.links.files || {};
-  const link = (name) => files[name] ? withToken(files[name], id) : null;
+  const final = finalFiles(info);
+  if (!final["mold.stl"]) return;
+  const fresh = (name) => final[name] && shown.get(name) !== final[name];
+  const mark = (name) => shown.set(name, final[name]);
   $("result").hidden = false;
-  if (files["mold.stl"]) $("dl-mold").href = link("mold.stl");
-  if (files["jelly.stl"]) $("dl-jelly").href = link("jelly.stl");
-  if (files["loss.png"]) {  // the engine's full curve replaces the one drawn from polling
+  const busy = info.status === "running" || info.status === "queued";
+  $("result-state").hidden = info.status === "succeeded";
+  $("result-state").textContent = busy
+    ? "The mold and its print files are ready to download; the checks of the design are still running."
+    : info.status === "failed" ? "A check failed after these files were made; the files listed here are complete and good to use."
+    : "";
+  $("dl-mold").href = final["mold.stl"];
+  $("dl-jelly").hidden = !final["jelly.stl"];
+  if (final["jelly.stl"]) $("dl-jelly").href = final["jelly.stl"];
+  if (fresh("loss.png")) {  // the engine's full curve replaces the one drawn from polling
+    mark("loss.png");
     const c = $("loss-canvas"), img = new Image();
     img.onload = () => { const g = c.getContext("2d"); g.fillStyle = "#fff"; g.fillRect(0, 0, c.width, c.height);
       const s = Math.min(c.width / img.width, c.height / img.height);
       g.drawImage(img, (c.width - img.width * s) / 2, (c.height - img.height * s) / 2, img.width * s, img.height * s); };
-    img.src = link("loss.png");
+    img.src = final["loss.png"];
   }
-  if (files["recipe.md"]) {
-    try { $("recipe").textContent = await (await fetch(link("recipe.md"))).text(); } catch (e) { /* keep */ }
+  if (fresh("recipe.md")) {
+    mark("recipe.md");
+    try { renderMarkdown(await (await fetch(final["recipe.md"])).text(), $("recipe")); } catch (e) { shown.delete("recipe.md"); }
+  }
+  if (fresh("mold.stl") && viewerShownFor !== id) {
+    mark("mold.stl");
+    viewerShownFor = id;
+    showModels(final);
   }
   let result = null;
-  if (files["result.json"]) {
-    try { result = await (await fetch(link("result.json"))).json(); } catch (e) { /* older job */ }
+  if (final["result.json"]) {
+    try { result = await (await fetch(final["result.json"])).json(); } catch (e) { /* older job */ }
   }
   if (id !== currentJob) return;
-  showExtras(id, files, result || {}, link);
-  if (files["mold.stl"] && viewerShownFor !== id) {
-    viewerShownFor = id;
-    showMold(link("mold.stl"));
+  showExtras(final, result || info.figures || {}, result ? result.files || {} : {});
+}
+
+// What the 3D view can show: what the route prints (the master and the pour box the
+// silicone mold is cast in) first, and the direct-print mold.
+const MODELS = [["master", "Master (print, then cast silicone)"], ["pour_box", "Pour box"],
+                ["mold", "Direct-print mold"]];
+
+function showModels(final) {
+  const bar = $("viewer-switch");
+  bar.replaceChildren();
+  const have = MODELS.filter(([key]) => final[`${key}.stl`]);
+  for (const [key, label] of have) {
+    const b = document.createElement("button");
+    b.type = "button"; b.className = "secondary"; b.textContent = label; b.dataset.model = key;
+    b.addEventListener("click", () => pickModel(key, final[`${key}.stl`]));
+    bar.appendChild(b);
+  }
+  bar.hidden = have.length < 2;
+  if (have.length) pickModel(have[0][0], final[`${have[0][0]}.stl`]);
+}
+
+function pickModel(key, url) {
+  for (const b of $("viewer-switch").querySelectorAll("button")) {
+    b.setAttribute("aria-pressed", String(b.dataset.model === key));
+  }
+  $("viewer").dataset.model = key;
+  const label = (MODELS.find(([k]) => k === key) || [key, key])[1];
+  $("viewer").setAttribute("aria-label", `3D view: ${label}`);
+  showMold(url);
+}
+
+// The lamp to use and how to hang it (result.json's lamp_guidance), and how the picture holds
+// under lamps of other sizes (its tolerance's lamp_sizes).
+function showLamp(figures) {
+  const g = figures.lamp_guidance;
+  const box = $("lamp");
+  box.hidden = !(g && g.lines && g.lines.length);
+  if (box.hidden) return;
+  const ul = $("lamp-lines");
+  ul.replaceChildren();
+  for (const line of g.lines) {
+    const li = document.createElement("li"); li.textContent = line; ul.appendChild(li);
+  }
+  const sizes = figures.tolerance && figures.tolerance.lamp_sizes;
+  $("lamp-sizes").hidden = !(sizes && sizes.length);
+  if (sizes && sizes.length) {
+    $("lamp-sizes").textContent = "Lamp size and the picture (correlation with yours): " + sizes.map((r) =>
+      `${r.diameter_mm ? `${r.diameter_mm} mm` : "a point"} ${Number(r.correlation).toFixed(2)}`).join(" · ") + ".";
   }
 }
 
-// What result.json adds when the engine writes it: the dessert, the printed caustics, the
-// printer and its finish, the tolerance summary and the print files.
-function showExtras(id, files, result, link) {
-  $("dessert").hidden = !files["dessert.png"];
-  if (files["dessert.png"]) $("dessert-img").src = link("dessert.png");
-  const pr = result.print;
+// The figures as they arrive (from the status while the checks run, result.json at the end):
+// the dessert, the printed caustics, the printer and its finish, the tolerance summary, the
+// Mitsuba variant that ran, and the print files.
+function showExtras(final, figures, named) {
+  const setImg = (imgId, name) => {
+    if (final[name] && shown.get(name) !== final[name]) { shown.set(name, final[name]); $(imgId).src = final[name]; }
+  };
+  $("dessert").hidden = !final["dessert.png"];
+  setImg("dessert-img", "dessert.png");
+  const pr = figures.print;
   $("print-info").hidden = !pr;
   if (pr) {
     const finish = pr.finish ? `, finish: ${pr.finish.kind} (levels ${pr.finish.sigma_mm} mm)` : "";
     $("print-info").textContent = `Printer ${pr.printer}: ${pr.layer_mm} mm layers along ${pr.layer_axis}` +
       ` from ${pr.layer_origin_mm} mm${finish}.`;
   }
-  const printed = result.printed;
-  const haveRaw = files["caustic_raw.png"] || files["caustic_finished.png"];
-  $("printed").hidden = !(printed || haveRaw);
+  const printed = figures.printed;
+  const haveRaw = final["caustic_raw.png"] || final["caustic_finished.png"];
+  $("printed").hidden = !(final["caustic.png"] || haveRaw);
   if (!$("printed").hidden) {
-    if (files["caustic.png"]) $("designed-img").src = link("caustic.png");
-    $("designed-cap").textContent = `As designed${fmtCorr(result.fidelity)}`;
-    if (files["caustic_raw.png"]) $("raw-img").src = link("caustic_raw.png");
+    setImg("designed-img", "caustic.png");
+    $("designed-cap").textContent = `As designed${fmtCorr(figures.fidelity)}`;
+    $("raw-fig").hidden = $("finished-fig").hidden = !(printed || haveRaw);
+    setImg("raw-img", "caustic_raw.png");
     $("raw-cap").textContent = `As printed (raw)${fmtCorr(printed && printed.raw)}`;
-    if (files["caustic_finished.png"]) $("finished-img").src = link("caustic_finished.png");
+    setImg("finished-img", "caustic_finished.png");
     $("finished-cap").textContent = `As printed and finished${fmtCorr(printed && printed.finished)}`;
   }
-  const tol = result.tolerance;
+  showLamp(figures);
+  const tol = figures.tolerance;
   $("tolerance").hidden = !(tol && tol.summary);
   if (tol && tol.summary) $("tolerance").textContent = `Tolerance: ${tol.summary}`;
-  const named = result.files || {};  // key -> file name
+  const variant = figures.engine && figures.engine.variant;
+  $("engine-info").hidden = !variant;
+  if (variant) $("engine-info").textContent = `Rendered with Mitsuba 3, variant ${variant}` +
+    (variant.startsWith("cuda") ? " (GPU)." : " (CPU).");
+  const DEFAULT_NAMES = { master: "master.stl", pour_box: "pour_box.stl", printer_config: "prusaslicer.ini" };
   for (const key of ["master", "pour_box", "printer_config"]) {
     const a = $(`dl-${key}`);
-    const name = named[key];
-    a.hidden = !(name && files[name]);
-    if (!a.hidden) { a.href = link(name); a.textContent = `Download ${name}`; }
+    const name = named[key] || DEFAULT_NAMES[key];
+    a.hidden = !final[name];
+    if (!a.hidden) { a.href = final[name]; a.textContent = `Download ${name}`; }
   }
 }
 
@@ -381,41 +478,59 @@ $("delete").addEventListener("click", async () => {
   refreshRecent();
 });
 
-// ---- the 3D view of the mold ---------------------------------------------------------
-async function showMold(url) {
-  const box = $("viewer");
-  box.textContent = "Loading the 3D view…";
+// ---- the 3D view of the models ------------------------------------------------------
+let viewer = null;  // {THREE, renderer, scene, camera, controls, mesh}
+let viewerLoad = 0;
+
+async function makeViewer(box) {
   let THREE, STLLoader, OrbitControls;
   try {
     THREE = await import("three");
     ({ STLLoader } = await import("three/addons/STLLoader.js"));
     ({ OrbitControls } = await import("three/addons/OrbitControls.js"));
-  } catch (e) { box.textContent = "The 3D viewer could not be loaded."; return; }
+  } catch (e) { box.textContent = "The 3D viewer could not be loaded."; return null; }
   let renderer;
   try {
     renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
-  } catch (e) { box.textContent = "This browser has no WebGL: download the STL to view it."; return; }
+  } catch (e) { box.textContent = "This browser has no WebGL: download the STL to view it."; return null; }
   const w = box.clientWidth || 600, h = box.clientHeight || 380;
   renderer.setSize(w, h);
-  box.textContent = ""; box.appendChild(renderer.domElement);
   const scene = new THREE.Scene();
   scene.background = new THREE.Color(0xf4efe9);
   const camera = new THREE.PerspectiveCamera(40, w / h, 0.1, 5000);
+  camera.up.set(0, 0, 1);
   scene.add(new THREE.HemisphereLight(0xffffff, 0x806040, 1.2));
   const sun = new THREE.DirectionalLight(0xffffff, 1.5); sun.position.set(1, -1, 2); scene.add(sun);
-  const geometry = await new Promise((ok, fail) => new STLLoader().load(url, ok, undefined, fail))
-    .catch(() => null);
-  if (!geometry) { box.textContent = "The mold could not be loaded."; return; }
-  geometry.computeVertexNormals(); geometry.computeBoundingBox(); geometry.center();
-  const mesh = new THREE.Mesh(geometry, new THREE.MeshStandardMaterial({ color: 0xd9c7b0, roughness: 0.6 }));
-  scene.add(mesh);
-  const size = geometry.boundingBox.getSize(new THREE.Vector3()).length();
-  camera.up.set(0, 0, 1);
-  camera.position.set(size * 0.9, -size * 1.1, size * 0.9);
   const controls = new OrbitControls(camera, renderer.domElement);
   controls.enableDamping = true;
-  box.dataset.loaded = "1";
+  const v = { THREE, STLLoader, renderer, scene, camera, controls, mesh: null };
   (function loop() { controls.update(); renderer.render(scene, camera); requestAnimationFrame(loop); })();
+  return v;
+}
+
+async function showMold(url) {
+  const box = $("viewer");
+  const load = ++viewerLoad;
+  box.dataset.loaded = "";
+  if (!viewer) {
+    box.textContent = "Loading the 3D view…";
+    viewer = await makeViewer(box);
+    if (!viewer) return;
+  }
+  const { THREE, STLLoader, renderer, scene, camera } = viewer;
+  const geometry = await new Promise((ok, fail) => new STLLoader().load(url, ok, undefined, fail))
+    .catch(() => null);
+  if (load !== viewerLoad) return;  // another model was picked meanwhile
+  if (!geometry) { box.textContent = "The model could not be loaded."; viewer = null; return; }
+  geometry.computeVertexNormals(); geometry.computeBoundingBox(); geometry.center();
+  if (viewer.mesh) { scene.remove(viewer.mesh); viewer.mesh.geometry.dispose(); }
+  viewer.mesh = new THREE.Mesh(geometry, new THREE.MeshStandardMaterial({ color: 0xd9c7b0, roughness: 0.6 }));
+  scene.add(viewer.mesh);
+  const size = geometry.boundingBox.getSize(new THREE.Vector3()).length();
+  camera.position.set(size * 0.9, -size * 1.1, size * 0.9);
+  viewer.controls.target.set(0, 0, 0);
+  if (renderer.domElement.parentNode !== box) { box.textContent = ""; box.appendChild(renderer.domElement); }
+  box.dataset.loaded = "1";
 }
 
 // ---- this browser's jobs -----------------------------------------------------------------

@@ -287,11 +287,22 @@ def run_design(job_ref: str) -> dict[str, Any]:
         return watcher is not None and (watcher.requested.is_set() or watcher.flagged())
 
     def on_progress(p: Any) -> None:
+        from worker.engine.files import FILES
+
+        final = [FILES[k] for k in p.files]
+        if len(final) > len(meta.get("final_files") or ()):
+            # files just became final: store them before the status offers them
+            try:
+                uploader.sync()
+            except Exception as exc:  # noqa: BLE001 - offered once the uploader has them
+                log.warning("job %s: final files not stored yet: %s", job_id, exc)
+                final = list(meta.get("final_files") or [])
         meta.update(
             stage=p.stage, iteration=p.iteration, iterations=p.iterations,
             loss=None if p.loss is None else float(p.loss), elapsed_s=float(p.elapsed_s),
             eta_s=None if p.eta_s is None else float(p.eta_s),
             percent=round(100.0 * float(p.fraction), 1),
+            final_files=final, figures=p.figures,
         )
         save_meta()
         uploader.poke()
@@ -337,16 +348,23 @@ def run_design(job_ref: str) -> dict[str, Any]:
         # Not retried: RQ's Retry is meant for a work horse that died, not for an error.
         if job is not None:
             job.retries_left = 0
-        if isinstance(exc, ValueError):
-            message = _one_line(exc)
+        if isinstance(exc, ValueError) or type(exc).__name__ == "CheckFailed":
+            message = _one_line(exc)  # CheckFailed: names the files that are still good
         elif type(exc).__name__ == "JobTimeoutException":
             message = "The design took longer than the time limit; use a smaller preset"
         else:
             message = f"Internal error in the design worker ({type(exc).__name__}); see its log"
         log.exception("job %s failed: %s", job_id, message)
         uploader.stop()
+        kept = list(meta.get("final_files") or [])
+        if kept:  # the files that were final before the failure stay good: store them
+            try:
+                uploader.sync()
+            except Exception as exc:  # noqa: BLE001 - then none of them is kept
+                log.warning("job %s: final files not stored: %s", job_id, exc)
+                kept = []
         discard(True)
-        finish("failed", message)
+        finish("failed", message, final_files=kept)
         raise
     finally:
         if watcher is not None:

@@ -161,12 +161,14 @@ def describe(redis: Redis, queue: Queue, storage: JobStorage, job_id: str,
 
     info["status"] = state
     for key in ("stage", "iteration", "iterations", "loss", "elapsed_s", "eta_s", "attempt",
-                "notice", "ran_on"):
+                "notice", "ran_on", "final_files", "figures"):
         if meta.get(key) is not None:
             info[key] = meta[key]
-    if ended and status_file.get("ran_on"):  # type: ignore[union-attr]
-        info["ran_on"] = status_file["ran_on"]  # type: ignore[index]
+    for key in ("ran_on", "final_files"):
+        if ended and status_file.get(key) is not None:  # type: ignore[union-attr]
+            info[key] = status_file[key]  # type: ignore[index]
     if state == "succeeded":
+        info["final_files"] = existing_files(storage, job_id)
         info["percent"] = 100.0
         info["eta_s"] = 0.0
     else:

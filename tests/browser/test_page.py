@@ -65,28 +65,68 @@ def test_upload_watch_and_download(server, browser, tmp_path, settings):
         "the error message")
     assert "ior" in err and "2.5" in err
 
+    # the printed verification on (the draft preset leaves it off) gives the checks after the
+    # export several seconds: the mold is offered while they run
     browser.eval("document.querySelector('[name=ior]').value = '';"
+                 "document.querySelector('[name=verify_printed]').value = 'true';"
+                 "document.querySelector('[name=lamp_diameter_mm]').value = '5';"
                  "document.getElementById('submit').click()")
     browser.wait(lambda: browser.eval("!document.getElementById('job').hidden"), 10,
                  "the job panel")
     browser.wait(lambda: browser.eval(
         "(i => !i.hidden && i.naturalWidth > 0)(document.getElementById('preview-img'))"),
         120, "the caustic preview")
-    href = browser.wait(lambda: browser.eval(
-        "(a => !document.getElementById('result').hidden && a.getAttribute('href'))"
-        "(document.getElementById('dl-mold'))"), 240, "the mold download link")
+    early = browser.wait(lambda: browser.eval(
+        "(a => !document.getElementById('result').hidden && a.offsetParent !== null"
+        " && a.getClientRects().length > 0 && a.getAttribute('href')"
+        " && document.getElementById('job').dataset.status === 'running'"
+        " && [a.getAttribute('href'), document.getElementById('job-status').textContent,"
+        "     document.getElementById('result-state').textContent])"
+        "(document.getElementById('dl-mold'))"), 240, "the mold link while the checks run")
+    href, status_text, state_text = early
     assert "/files/mold.stl?token=ect_" in href  # links carry the job's token
+    assert "Done" not in status_text and "still running" in state_text
     job_id = href.split("/")[3]
+    token = href.split("token=")[1]
+    # the service agrees: not yet succeeded, the mold final and served
+    info = browser.eval(f"fetch('/api/jobs/{job_id}?token={token}').then(r => r.json())")
+    assert info["status"] == "running", info
+    assert {"mold.stl", "jelly.stl", "recipe.md"} <= set(info["final_files"]), info
+    assert "result.json" not in info["final_files"]
+    assert browser.eval(f"fetch('{href}').then(r => r.status)") == 200
     stored = browser.eval("JSON.parse(localStorage.getItem('edible-caustics:jobs'))")
     assert stored[0]["id"] == job_id and stored[0]["token"].startswith("ect_")
     browser.wait(lambda: "Done" in browser.eval(
-        "document.getElementById('job-status').textContent"), 10, "the done status")
+        "document.getElementById('job-status').textContent"), 180, "the done status")
+    assert "llvm_ad_rgb" in browser.eval("document.getElementById('engine-info').textContent")
+    assert browser.eval("document.getElementById('result-state').hidden")
     # the 3D view loads the STL (or says plainly that this browser has no WebGL)
     browser.wait(lambda: browser.eval(
         "(v => v.dataset.loaded === '1' || v.textContent.includes('WebGL'))"
         "(document.getElementById('viewer'))"), 60, "the 3D view")
     browser.wait(lambda: browser.eval(
         "document.getElementById('recipe').textContent.length > 20"), 10, "the recipe")
+    # the recipe is formatted text: headings and list items, no Markdown marks left
+    assert browser.eval("document.querySelectorAll('#recipe h3, #recipe h4').length") >= 4
+    assert browser.eval("document.querySelectorAll('#recipe ol li').length") >= 8
+    recipe_text = browser.eval("document.getElementById('recipe').innerText")
+    assert "Ingredients" in recipe_text and "The lamp" in recipe_text
+    assert "## " not in recipe_text and "\n- " not in recipe_text
+    # the lamp guidance, for the 5 mm lamp the design was made for
+    browser.wait(lambda: browser.eval("!document.getElementById('lamp').hidden"), 10,
+                 "the lamp guidance")
+    lamp = browser.eval("document.getElementById('lamp').innerText")
+    assert "5 mm across" in lamp and "300 mm above the plate" in lamp
+    assert "the other way" in lamp and "Lamp size" in lamp
+    # the 3D view shows what the route prints first, the master, and switches to the others
+    if browser.eval("document.getElementById('viewer').dataset.loaded === '1'"):
+        assert browser.eval("document.getElementById('viewer').dataset.model") == "master"
+        assert browser.eval("[...document.querySelectorAll('#viewer-switch button')]"
+                            ".map(b => b.dataset.model)") == ["master", "pour_box", "mold"]
+        browser.eval("document.querySelector('#viewer-switch [data-model=pour_box]').click()")
+        browser.wait(lambda: browser.eval(
+            "(v => v.dataset.model === 'pour_box' && v.dataset.loaded === '1')"
+            "(document.getElementById('viewer'))"), 30, "the pour box in the 3D view")
     status = browser.eval(f"fetch('{href}').then(r => r.status)")
     assert status == 200
     assert browser.eval("getComputedStyle(document.getElementById('cancel')).display") == "none"

@@ -1,7 +1,8 @@
 """The design parameters: one typed model, presets are instances of it.
 
-Units: millimetres for every length, the point light sits at (0, 0, light_height_mm)
-above the screen z = 0 (the jelly's base). Heights of the heightmap are millimetres of
+Units: millimetres for every length, the lamp is centred at (0, 0, light_height_mm)
+above the screen z = 0 (the jelly's base): a point, or a horizontal disk of
+``lamp_diameter_mm``. Heights of the heightmap are millimetres of
 vertical displacement of the jelly's top surface (it stays a heightfield: no undercut).
 """
 
@@ -11,8 +12,9 @@ from typing import ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from .sizes import SHAPES, resolve_size  # noqa: F401 (SHAPES: re-exported)
+
 ShapeKind = Literal["hemisphere", "cube", "half_cylinder", "rectangular_prism"]
-SHAPES: tuple[str, ...] = ("hemisphere", "cube", "half_cylinder", "rectangular_prism")
 RendererKind = Literal["fast", "mitsuba"]
 InitKind = Literal["flat", "ot"]
 PresetName = Literal["draft", "standard", "fine", "paper"]
@@ -33,6 +35,13 @@ class DesignParams(BaseModel):
         "accepted when it fits the shape. None takes the shape's default for about 300 ml.",
     )
     light_height_mm: float = Field(300.0, ge=30.0, le=5000.0)
+    lamp_diameter_mm: float = Field(
+        0.0, ge=0.0, le=200.0, description="Diameter in mm of the lamp's emitter: a "
+        "horizontal disk centred at (0, 0, light_height_mm) emitting equally in every "
+        "direction; 0 is a point. The verification, the tolerance report and the fast "
+        "renderer's optimiser render it (the paper preset optimises for a point). A lamp of "
+        "diameter D blurs the picture by about D z / ((H - z) n).",
+    )
     ior: float = Field(1.35, ge=1.05, le=2.5, description="Refractive index of the jelly.")
     extent_mm: tuple[float, float] | None = Field(
         default=None,
@@ -119,8 +128,6 @@ class DesignParams(BaseModel):
 
     @model_validator(mode="after")
     def _check(self) -> DesignParams:
-        from .shapes import resolve_size
-
         resolve_size(self.shape, self.size_mm)  # raises ValueError saying what does not fit
         self._check_budget()
         if self.heightmap_res >> self.upsampling_steps < 4:

@@ -172,17 +172,170 @@ def recipe(volume_ml: float, ior: float | None = None) -> dict:
     }
 
 
+def lamp_blur_mm(lamp_diameter_mm: float, light_height_mm: float, jelly_height_mm: float,
+                 ior: float) -> float:
+    """How far a lamp of diameter D at height H blurs the picture on the plate through a
+    jelly z tall of index n: about D z / ((H - z) n) mm (the lamp's disk seen through the
+    jelly's top, imaged z below it). The same factor times a lamp's sideways error is how
+    far the picture moves (the other way)."""
+    H, z, n = float(light_height_mm), float(jelly_height_mm), float(ior)
+    if not (H > z > 0 and n > 0):
+        raise ValueError("the lamp must hang above the jelly's top (light height > jelly "
+                         "height > 0) and the ior be positive")
+    return float(lamp_diameter_mm) * z / ((H - z) * n)
+
+
+GUIDE_LAMPS_MM = (10.0, 20.0, 30.0)  # the larger lamps the guidance gives hanging heights for
+
+
+def perfect_jelly_lamp_mm(target: np.ndarray, extent_mm: tuple[float, float],
+                          light_height_mm: float, jelly_height_mm: float, ior: float,
+                          keep: float = 0.9, max_mm: float = 50.0) -> float:
+    """The largest lamp (mm, to 0.1) under which even a perfect jelly's picture keeps
+    correlation ``keep`` with ``target``: the target blurred by a disk of the lamp's blur
+    (``lamp_blur_mm``) on the plate. ``target`` is (H, W) over ``extent_mm``; ``max_mm``
+    when even that lamp keeps it. An upper bound for a design made for a point: its own
+    picture is not perfect (the tolerance report measures the real one)."""
+    t = np.asarray(target, np.float64)
+    h, w = t.shape
+    px = 0.5 * (float(extent_mm[0]) / w + float(extent_mm[1]) / h)
+    shape = (2 * h, 2 * w)  # zero-padded: the plate is dark beyond the extent
+    ft = np.fft.rfft2(t, s=shape)
+    yy, xx = np.mgrid[0:shape[0], 0:shape[1]]
+    yy, xx = np.minimum(yy, shape[0] - yy), np.minimum(xx, shape[1] - xx)  # wrapped offsets
+    rho = np.hypot(xx, yy)
+
+    def corr(d_mm: float) -> float:
+        r = 0.5 * lamp_blur_mm(d_mm, light_height_mm, jelly_height_mm, ior) / px
+        if r < 0.5:
+            return 1.0
+        disk = (rho <= r).astype(np.float64)
+        b = np.fft.irfft2(ft * np.fft.rfft2(disk / disk.sum()), s=shape)[:h, :w]
+        a, c = t - t.mean(), b - b.mean()
+        den = math.sqrt(float((a * a).sum() * (c * c).sum()))
+        return float((a * c).sum() / den) if den > 0 else 1.0
+
+    if corr(max_mm) >= keep:
+        return max_mm
+    lo, hi = 0.0, max_mm
+    while hi - lo > 0.05:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if corr(mid) >= keep else (lo, mid)
+    return round(lo, 1)
+
+
+def lamp_guidance(light_height_mm: float, jelly_height_mm: float, ior: float,
+                  lamp_diameter_mm: float = 0.0, tolerance: dict | None = None,
+                  target: np.ndarray | None = None,
+                  extent_mm: tuple[float, float] | None = None) -> dict:
+    """Which lamp to use and how to hang it, in figures and in plain words (``lines``).
+
+    ``tolerance`` (``verify.tolerance``'s block) gives the measured figures: the range of
+    lamps that keep the picture (``smallest_lamp_mm``, ``largest_lamp_mm``), how far it moved
+    with the lamp 5 mm off the axis and how it scaled with the lamp 10 % higher or lower;
+    without it (or where it lacks a figure) the figures come from ``lamp_blur_mm``'s
+    formula. Without a measured range, ``target`` (over ``extent_mm``) gives an estimate of the
+    largest lamp (``perfect_jelly_lamp_mm``). A larger lamp D' blurs as little as the design's
+    own lamp D (or, for a point design, the largest good one) when it hangs higher in
+    proportion, at z + (H - z) D' / D (the formula's blur is kept)."""
+    H, z, n, D = float(light_height_mm), float(jelly_height_mm), float(ior), \
+        float(lamp_diameter_mm)
+    per_mm = lamp_blur_mm(1.0, H, z, n)  # picture shift per mm of sideways lamp error
+    cases = {c["case"]: c for c in (tolerance or {}).get("cases", [])}
+    off = cases.get("lamp 5 mm off axis")
+    shift_per_mm, shift_source = per_mm, "formula"
+    if off and "shift_mm" in off:
+        shift_per_mm, shift_source = float(np.hypot(*off["shift_mm"])) / 5.0, "measured"
+    hi, lo = cases.get("lamp 10% higher"), cases.get("lamp 10% lower")
+    if hi and lo and "scale" in hi and "scale" in lo:
+        scale_per_cm = abs(hi["scale"] - lo["scale"]) / (0.2 * H) * 10.0 * 100.0  # % per cm
+        scale_source = "measured"
+    else:
+        scale_per_cm = z / ((H - z) ** 2 * n) * 10.0 * 100.0
+        scale_source = "formula"
+    largest = (tolerance or {}).get("largest_lamp_mm")
+    keep = (tolerance or {}).get("keeps_correlation", 0.9)
+    lamp_source = "measured" if tolerance is not None else None
+    if tolerance is None and target is not None and extent_mm is not None:
+        largest = perfect_jelly_lamp_mm(target, extent_mm, H, z, n, keep)
+        lamp_source = "perfect-jelly estimate"
+    budget = largest if largest else None
+    tried = [r["diameter_mm"] for r in (tolerance or {}).get("lamp_sizes", [])]
+    upto = "" if not budget else (f"{budget:g} mm or more" if tried and budget >= max(tried)
+                                  else f"{budget:g} mm")  # the largest tried keeps it: a bound
+    # the blur to keep: the design's own lamp's (it is sharpened for it), else the largest
+    # good lamp's at this height
+    ref = D if D > 0 else budget
+    higher = []
+    if ref:
+        for d in GUIDE_LAMPS_MM:
+            if d > max(ref, budget or 0.0):
+                higher.append({"diameter_mm": d,
+                               "light_height_mm": round(z + (H - z) * d / ref, -1)})
+    lamp_words = (f"a lamp {D:g} mm across" if D > 0 else "a point lamp (the smaller the "
+                  "glowing part, the sharper the picture)")
+    lines = [f"This jelly was designed for {lamp_words}, hung with its glowing part "
+             f"{H:g} mm above the plate ({H - z:.0f} mm above the jelly's top)."]
+    if D > 0:
+        lines.append(f"That lamp blurs the picture by about {lamp_blur_mm(D, H, z, n):.1f} mm.")
+    smallest = (tolerance or {}).get("smallest_lamp_mm")
+    if lamp_source == "perfect-jelly estimate" and D > 0:
+        lines.append(f"Use a lamp about {D:g} mm across, the size the jelly was designed for: "
+                     "it is sharpened for that lamp's blur, so a much smaller one shows its "
+                     "edges too hard and a larger one blurs it.")
+    elif lamp_source == "perfect-jelly estimate" and budget:
+        lines.append(f"Use a lamp whose glowing part is at most {budget:g} mm across (a bare "
+                     "LED or a phone torch is 2-5 mm; a frosted bulb is 50 mm or more): "
+                     "beyond that even a perfect jelly's picture would fall below "
+                     f"correlation {keep:g} with yours.")
+    elif budget and smallest:
+        lines.append(f"Use a lamp whose glowing part is {smallest:g} to {upto} across: "
+                     f"the jelly is sharpened for a {D:g} mm lamp, and a much smaller one "
+                     f"shows its edges too hard; in that range the picture keeps correlation "
+                     f"{keep:g} with yours.")
+    elif budget:
+        lines.append((f"Any lamp up to {upto} across keeps" if upto != f"{budget:g} mm" else
+                      f"Use a lamp whose glowing part is at most {budget:g} mm across (a bare "
+                      "LED or a phone torch is 2-5 mm; a frosted bulb is 50 mm or more); up "
+                      "to that the picture keeps")
+                     + f" correlation {keep:g} with yours.")
+    elif largest is None and tolerance is not None:
+        lines.append(f"Even a point lamp keeps correlation below {keep:g}: use the smallest "
+                     "lamp you have (a bare LED or a phone torch).")
+    lines.append(f"Centre the lamp over the jelly: each mm it is off to one side moves the "
+                 f"picture about {shift_per_mm:.2f} mm the other way.")
+    lines.append(f"Hang it at the height given: each cm higher or lower makes the picture "
+                 f"about {scale_per_cm:.1f} % smaller or larger.")
+    if higher:
+        lines.append("A larger lamp must hang higher to blur no more: "
+                     + ", ".join(f"{h['diameter_mm']:g} mm across at {h['light_height_mm']:g} "
+                                 "mm" for h in higher)
+                     + ". The jelly is shaped for its own height, so hung higher the picture "
+                     "also grows smaller and softer: for such a lamp, design the jelly again "
+                     "with that light height and lamp diameter.")
+    return {"lamp_diameter_mm": D, "light_height_mm": H, "jelly_height_mm": round(z, 1),
+            "blur_mm": round(lamp_blur_mm(D, H, z, n), 2),
+            "blur_mm_per_mm_of_lamp": round(per_mm, 4),
+            "largest_lamp_mm": largest, "smallest_lamp_mm": smallest,
+            "lamp_source": lamp_source,
+            "shift_mm_per_mm_off_axis": round(shift_per_mm, 3), "shift_source": shift_source,
+            "scale_percent_per_cm_of_height": round(scale_per_cm, 2),
+            "scale_source": scale_source,
+            "larger_lamps": higher, "lines": lines}
+
+
 def _fmt(x: float) -> str:
     return f"{x:g}"
 
 
-def recipe_markdown(r: dict, silicone: dict | None = None, split_master: bool = False
-                    ) -> str:
+def recipe_markdown(r: dict, silicone: dict | None = None, split_master: bool = False,
+                    lamp: dict | None = None) -> str:
     """Short, clear steps to make the mold and the jelly and see its caustic, as Markdown.
 
     ``r``: :func:`recipe`; ``silicone``: the route's ``silicone`` block
     (``route.silicone_amounts``), when the print files were written; ``split_master``: the
-    master prints in two halves (the route's ``master`` block has ``parts``).
+    master prints in two halves (the route's ``master`` block has ``parts``); ``lamp``:
+    :func:`lamp_guidance`, for a section on the lamp.
     """
     check = (f"{_fmt(r['brix'])} % Brix" + (f" (refractive index {r['ior']:.4f})"
                                             if "ior" in r else ""))
@@ -258,8 +411,10 @@ def recipe_markdown(r: dict, silicone: dict | None = None, split_master: bool = 
         "mold, turn both over and lift the mold off).",
         "8. Serve on a plate with the flat base down, in a dark room, under a single small "
         "bright lamp (a bare LED or a phone torch) about 30 cm above the jelly, at the "
-        "height the design names; the caustic picture appears on the plate.",
+        "height the design names; the caustic picture appears on the plate."
+        + (" See The lamp below." if lamp else ""),
         "",
+        *(["## The lamp", "", *[f"- {line}" for line in lamp["lines"]], ""] if lamp else []),
         "## Care of the mold",
         "",
         "- Wash the silicone mold in warm soapy water (or the dishwasher's top rack); no "

@@ -6,8 +6,10 @@ Three pictures of one design, each a Mitsuba light-tracing render (``mitsuba_ren
 * as printed raw and as printed and finished: that mesh's top measured on a fixed 0.1 mm
   grid, laid in the printer profile's layers and levelled by its finish (``printed``);
 
-and how much the picture suffers when the kitchen is not the design's: the lamp 10 % higher
-or lower, 5 mm off the axis, a refractive index off by 0.01 (``tolerance``).
+all under the design's lamp (a point, or a disk of ``lamp_diameter_mm``); and how much the
+picture suffers, after the best whole-picture shift and scale, when the kitchen is not the
+design's: the lamp 10 % higher or lower, 5 mm off the axis, a refractive index off by 0.01,
+a lamp of another size (``tolerance``).
 """
 
 from __future__ import annotations
@@ -35,15 +37,17 @@ class PrintedRenders:
 
 
 def verify_printed(vertices: np.ndarray, faces: np.ndarray, p: Plan, rays_per_pixel: int,
-                   seed: int, designed: np.ndarray | None = None) -> PrintedRenders:
+                   seed: int, designed: np.ndarray | None = None,
+                   scene: Any = None) -> PrintedRenders:
     """Render the exported jelly's top as printed raw and as printed and finished.
 
     ``designed`` (the as-designed render) stands in for both when the printer is ``ideal``
-    (its layers and finish change nothing)."""
+    (its layers and finish change nothing); ``scene`` a Mitsuba scene of the mesh, if built
+    already (``measured_top``)."""
     import time
 
     from .mitsuba_render import render_mesh_caustic
-    from .printed import GRID_MM, printed_top, top_surface
+    from .printed import GRID_MM, top_surface
     from .printers import changes_top
 
     t0 = time.perf_counter()
@@ -52,17 +56,55 @@ def verify_printed(vertices: np.ndarray, faces: np.ndarray, p: Plan, rays_per_pi
     if not changes_top(block) and designed is not None:
         raw = fin = designed
     else:
-        top = printed_top(vertices, faces, p.shape, block, GRID_MM)
+        top = measured_top(vertices, faces, p, scene)
         out = []
         for z in (top.raw, top.finished):
             v, f = top_surface(top, z)
             out.append(np.asarray(render_mesh_caustic(
                 v, f, prm.light_height_mm, prm.ior, p.extent_mm, p.image_hw, rays_per_pixel,
-                seed=seed).image, np.float64))
+                seed=seed, lamp_diameter_mm=prm.lamp_diameter_mm).image, np.float64))
         raw, fin = out
     figures = {"grid_mm": GRID_MM, "raw": _figures(raw, p.target),
                "finished": _figures(fin, p.target)}
     return PrintedRenders(raw, fin, figures, time.perf_counter() - t0)
+
+
+def measured_top(vertices: np.ndarray, faces: np.ndarray, p: Plan,
+                 scene: Any = None) -> Any:
+    """The exported jelly's top on the fixed grid, printed raw and finished
+    (``printed.PrintedTop``). For standing layers through the grid model
+    (``printed.printed_grid``, which the optimiser has built already) from the exported
+    vertices' own heights, the rim's points (where a curved top stands vertical and a
+    micrometre moves the height by tenths of a millimetre) cast onto the mesh as
+    ``printed_top`` casts them; else (upright layers, or a mesh not of the plan's
+    ``mesh_res``) every point by casting (``printed.printed_top``). The two agree to 2e-3
+    mm (tests/engine/test_printing.py). ``scene``: a Mitsuba scene of the mesh to cast on
+    (the verification's)."""
+    from .printed import (
+        GRID_MM,
+        MeshHeights,
+        PrintedTop,
+        onto_top,
+        printed_grid,
+        printed_top,
+        top_vertex_heights,
+    )
+
+    block = p.print_block
+    zv = None
+    if block["layer_axis"] != "z" or float(block["layer_mm"]) <= 0:
+        zv = top_vertex_heights(vertices, p.shape, p.params.mesh_res)
+    if zv is None:
+        top = printed_top(vertices, faces, p.shape, block, GRID_MM)
+    else:
+        g = printed_grid(p.shape, p.params.mesh_res, block, GRID_MM)
+        raw, fin = g.heights(zv, finish=False), g.heights(zv)
+        rim = g.rim.reshape(g.x.shape)
+        if rim.any():
+            z = MeshHeights(vertices, faces, scene)(*onto_top(p.shape, g.x[rim], g.y[rim]))
+            raw[rim] = fin[rim] = z
+        top = PrintedTop(g.x, g.y, None, raw, fin, g.tris, g.spacing_mm)
+    return top
 
 
 TOLERANCE_CASES: tuple[tuple[str, str, float], ...] = (
@@ -72,29 +114,106 @@ TOLERANCE_CASES: tuple[tuple[str, str, float], ...] = (
     ("ior +0.01", "ior_delta", 0.01),
     ("ior -0.01", "ior_delta", -0.01),
 )
+LAMP_SIZES_MM: tuple[float, ...] = (0.0, 3.0, 5.0, 10.0, 20.0)
+KEEPS_CORRELATION = 0.9  # the lamps the tolerance report names keep this correlation
+
+
+def lamp_range_mm(rows: list[dict[str, Any]], keep: float = KEEPS_CORRELATION
+                  ) -> tuple[float | None, float | None]:
+    """(smallest, largest) lamp diameter (mm) whose picture keeps correlation ``keep``:
+    from the best row down and up to where the correlation falls below ``keep`` (linear
+    between the rows); the end row's diameter where it never falls (a bound); (None, None)
+    when no row keeps it. A design for a point keeps it from 0 mm; one for a larger lamp
+    may need a lamp of about its size (it is sharpened for that lamp's blur)."""
+    rows = sorted(rows, key=lambda r: r["diameter_mm"])
+    if not rows:
+        return None, None
+    best = max(range(len(rows)), key=lambda i: rows[i]["correlation"])
+    if rows[best]["correlation"] < keep:
+        return None, None
+
+    def crossing(a: dict[str, Any], b: dict[str, Any]) -> float:
+        t = (a["correlation"] - keep) / max(1e-12, a["correlation"] - b["correlation"])
+        return round(a["diameter_mm"] + t * (b["diameter_mm"] - a["diameter_mm"]), 1)
+
+    hi = float(rows[-1]["diameter_mm"])
+    for i in range(best, len(rows) - 1):
+        if rows[i + 1]["correlation"] < keep:
+            hi = crossing(rows[i], rows[i + 1])
+            break
+    lo = float(rows[0]["diameter_mm"])
+    for i in range(best, 0, -1):
+        if rows[i - 1]["correlation"] < keep:
+            lo = crossing(rows[i], rows[i - 1])
+            break
+    return lo, hi
+
+
+def largest_lamp_mm(rows: list[dict[str, Any]], keep: float = KEEPS_CORRELATION
+                    ) -> float | None:
+    """The largest lamp diameter (mm) whose picture keeps correlation ``keep``
+    (``lamp_range_mm``'s upper end)."""
+    return lamp_range_mm(rows, keep)[1]
 
 
 def tolerance(scene: Any, p: Plan, nominal: np.ndarray, rays_per_pixel: int,
               seed: int) -> dict[str, Any]:
     """How the exported jelly's picture holds up when the lamp or the jelly differ from the
-    design: for each case its fidelity against the target and its correlation with the
-    picture as designed (``nominal``), and a one-line summary. ``scene`` is the exported
-    jelly's ``mitsuba_render.MeshScene`` (built once for all the cases)."""
+    design, as a diner sees it: every figure is after the best whole-picture shift and scale
+    (``align``), reported beside it (shift in mm, scale).
+
+    ``cases``: the lamp (of the design's size) moved or the index changed; ``lamp_sizes``:
+    the design's lamp replaced by one of each of ``LAMP_SIZES_MM`` (the design's own size is
+    its verification render); ``largest_lamp_mm`` and ``smallest_lamp_mm``: the range of
+    lamps that keep correlation ``KEEPS_CORRELATION`` at the design's height
+    (``lamp_range_mm``); ``vs_designed``: a case's plain correlation with the picture as
+    designed. ``scene`` is the exported jelly's ``mitsuba_render.MeshScene`` (built once for
+    all the renders), ``nominal`` its picture as designed."""
+    from .align import aligned_figures
+
     prm = p.params
-    nominal_fig = _figures(nominal, p.target)
+    lamp = prm.lamp_diameter_mm
+
+    def render(light: float, offset: tuple[float, float], ior: float, diameter: float
+               ) -> np.ndarray:
+        return np.asarray(scene.render(light, p.extent_mm, p.image_hw, rays_per_pixel,
+                                       seed=seed, light_offset_mm=offset, ior=ior,
+                                       lamp_diameter_mm=diameter).image, np.float64)
+
+    nominal_fig = aligned_figures(nominal, p.target, p.extent_mm)
     cases = []
     for name, kind, value in TOLERANCE_CASES:
         light = prm.light_height_mm * (value if kind == "light_scale" else 1.0)
         ior = prm.ior + (value if kind == "ior_delta" else 0.0)
         offset = (value if kind == "light_offset_mm" else 0.0, 0.0)
-        img = np.asarray(scene.render(light, p.extent_mm, p.image_hw, rays_per_pixel,
-                                      seed=seed, light_offset_mm=offset, ior=ior).image,
-                         np.float64)
-        cases.append({"case": name, **_figures(img, p.target),
+        img = render(light, offset, ior, lamp)
+        cases.append({"case": name, **aligned_figures(img, p.target, p.extent_mm),
                       "vs_designed": round(pearson(img, nominal), 4)})
+    sizes = []
+    for d in LAMP_SIZES_MM:  # the design's own lamp: its verification render (more rays)
+        fig = nominal_fig if d == lamp else aligned_figures(
+            render(prm.light_height_mm, (0.0, 0.0), prm.ior, d), p.target, p.extent_mm)
+        sizes.append({"diameter_mm": d, **fig})
+    smallest, largest = lamp_range_mm(sizes)
     worst = min(cases, key=lambda c: c["correlation"])
-    summary = (f"As designed the picture correlates {nominal_fig['correlation']:.2f} with the "
-               "target; " + "; ".join(f"{c['case']}: {c['correlation']:.2f}" for c in cases)
-               + f". Most sensitive to {worst['case']}.")
-    return {"summary": summary, "designed": nominal_fig, "cases": cases,
-            "rays_per_pixel": rays_per_pixel}
+    lamp_words = f"a {lamp:g} mm lamp" if lamp > 0 else "a point lamp"
+    if largest is None:
+        keep = f"no lamp keeps correlation {KEEPS_CORRELATION:g}"
+    else:
+        top = (f"{largest:g} mm and more" if largest >= LAMP_SIZES_MM[-1]
+               else f"{largest:g} mm")
+        span = f"up to {top}" if smallest == 0 else f"from {smallest:g} mm to {top}"
+        keep = f"lamps {span} keep correlation {KEEPS_CORRELATION:g}"
+    summary = (
+        f"Under {lamp_words} the picture correlates {nominal_fig['correlation']:.2f} with "
+        "the target. After the best whole-picture shift and scale: "
+        + "; ".join(f"{c['case']}: {c['correlation']:.2f} (moved "
+                    f"{float(np.hypot(*c['shift_mm'])):.1f} mm, scaled {c['scale']:.3f})"
+                    for c in cases)
+        + f". Most sensitive to {worst['case']}. Lamp size: "
+        + ", ".join(f"{r['diameter_mm']:g} mm: {r['correlation']:.2f}" for r in sizes)
+        + f"; {keep} at {prm.light_height_mm:g} mm.")
+    return {"summary": summary, "lamp_diameter_mm": lamp, "designed": nominal_fig,
+            "cases": cases, "lamp_sizes": sizes, "largest_lamp_mm": largest,
+            "smallest_lamp_mm": smallest,
+            "keeps_correlation": KEEPS_CORRELATION, "rays_per_pixel": rays_per_pixel}
