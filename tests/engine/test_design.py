@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from worker.engine import auto
 from worker.engine.design import Cancelled, Progress, design, make_renderer, plan
 from worker.engine.optimize import State, laplacian_energy, level_resolutions, optimize
 from worker.engine.params import DesignParams
@@ -88,6 +89,15 @@ def test_design_writes_every_file_and_figure(finished):
     assert saved["iterations"] == 30 and saved["ior"] == 1.35
     for key in ("ssim", "correlation", "fraction_in_extent"):
         assert np.isfinite(saved["fidelity"][key])
+    # the ring is line art: its stray light is the render's own, and the crease is recorded
+    from worker.engine.metrics import stray_light
+
+    caustic = np.load(out / "caustic.npy").astype(np.float64)
+    target = plan(ring_target(), tiny(shape="hemisphere")).target
+    assert saved["fidelity"]["stray_light"] == pytest.approx(stray_light(caustic, target),
+                                                             abs=1e-4)
+    assert 0.0 <= saved["fidelity"]["stray_light"] < 1.0
+    assert saved["crease"] == auto.CREASE
     # the recipe makes the jelly's volume (with a margin) at the design's refractive index
     assert saved["recipe"]["ior"] == saved["ior"]
     assert saved["recipe"]["make_ml"] >= saved["jelly"]["volume_ml"]

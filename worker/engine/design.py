@@ -20,10 +20,10 @@ from typing import Any, TypeVar
 import numpy as np
 
 from . import images
-from .auto import resolved_smoothing
+from .auto import line_art_share, resolved_crease, resolved_smoothing
 from .eta import Clock, optimise_part, stage_estimates
 from .files import FILES, atomic_write
-from .metrics import fidelity, pearson
+from .metrics import fidelity, pearson, stray_light
 from .optimize import Cancelled, State, Step, level_resolutions, optimize
 from .params import DesignParams
 from .plan import MIN_LEVEL_RENDER, PRINTER_BED_MM, Plan, _image_hw, plan
@@ -360,6 +360,8 @@ def _verify(run: _Run, exported: Exported) -> Verified:
         "correlation_blur1px": round(fid_blur["correlation"], 4),
         "fraction_in_extent": round(render.flux_in_extent / incident, 4) if incident else 0,
         "fraction_on_plate": round(render.flux_on_plate / incident, 4) if incident else 0,
+        "stray_light": round(stray_light(caustic, p.target), 4)
+        if line_art_share(p.target) >= 0.5 else None,
         "rendered_from": FILES["jelly"],
     }
     return Verified(caustic, render, scene)
@@ -436,6 +438,7 @@ def _result(run: _Run, start: Start, opt: Optimised, exported: Exported, verifie
         "rays": {"optimizer_spp": prm.spp, "verify_rays_per_pixel": prm.verify_spp,
                  "verify_rays": int(verified.render.rays)},
         "lambda": resolved_smoothing(prm.smoothing, p.target, p.shape.kind),
+        "crease": resolved_crease(prm.crease),
         "iterations": state.iteration,
         "resumed_from_iteration": start.resumed_from,
         "seconds_per_iteration": round(run.seconds.get("optimize", 0.0) / max(
