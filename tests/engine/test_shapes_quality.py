@@ -138,6 +138,9 @@ def test_smoothing_is_auto_by_default_and_can_be_overridden():
 def test_crease_is_auto_by_default_and_the_poster_keeps_its_squared_term():
     assert DesignParams.from_preset("standard").crease is None
     assert auto.resolved_crease(None) == auto.CREASE > 0
+    assert auto.resolved_crease(None, "hemisphere") == auto.CREASE
+    assert auto.resolved_crease(None, "cube") == 0.0  # the cube keeps the squared term
+    assert auto.resolved_crease(3e-5, "cube") == 3e-5
     assert DesignParams.from_preset("paper").crease == 0.0
     assert auto.resolved_crease(0.0) == 0.0
 

@@ -40,6 +40,7 @@ LINE_ART_SMOOTHING = 3.0e7
 # its spread).
 LINE_ART_SMOOTHING_BY_SHAPE = {"hemisphere": 1.0e8}
 CREASE = 2.0e-5
+CREASE_BY_SHAPE = {"cube": 0.0}
 LINE_ART_DARK_WEIGHT = 3.0  # text: cube SSIM 0.64 -> 0.66, prism 0.53 -> 0.55 against 1.0
 
 
@@ -83,10 +84,14 @@ def resolved_dark_weight(dark_weight: float | None, target: np.ndarray) -> float
     return LINE_ART_DARK_WEIGHT * line_art_share(target)
 
 
-def resolved_crease(crease: float | None) -> float:
-    """The Laplacian (metres) where the smoothing term turns linear: the given one, or
-    ``CREASE`` for None (0: the poster's squared Laplacian). One value serves line art and
-    photographs alike: on the camera photograph it changes nothing (r 0.924 squared, 0.928 at
-    2e-5, 0.929 at 5e-5), on line art the smaller the sharper down to 2e-5 (ring SSIM 0.79 at
-    5e-5, 0.83 at 2e-5, 0.83 at 1e-5; benchmarks/results-haze)."""
-    return float(crease) if crease is not None else CREASE
+def resolved_crease(crease: float | None, shape_kind: str | None = None) -> float:
+    """The Laplacian (metres) where the smoothing term turns linear: the given one, or for
+    None the shape's ``CREASE_BY_SHAPE`` (default ``CREASE``; 0: the poster's squared
+    Laplacian). On the hemisphere and the prism one value serves line art and photographs:
+    the camera photograph is unchanged (r 0.924 squared, 0.928 at 2e-5), line art the
+    sharper the smaller down to 2e-5 (ring SSIM 0.79 at 5e-5, 0.83 at 2e-5 and 1e-5). The
+    cube keeps the squared term: its star outline reads 0.65 squared, 0.59 creased
+    (benchmarks/results-haze)."""
+    if crease is not None:
+        return float(crease)
+    return CREASE_BY_SHAPE.get(shape_kind or "", CREASE)

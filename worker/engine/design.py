@@ -438,7 +438,7 @@ def _result(run: _Run, start: Start, opt: Optimised, exported: Exported, verifie
         "rays": {"optimizer_spp": prm.spp, "verify_rays_per_pixel": prm.verify_spp,
                  "verify_rays": int(verified.render.rays)},
         "lambda": resolved_smoothing(prm.smoothing, p.target, p.shape.kind),
-        "crease": resolved_crease(prm.crease),
+        "crease": resolved_crease(prm.crease, p.shape.kind),
         "iterations": state.iteration,
         "resumed_from_iteration": start.resumed_from,
         "seconds_per_iteration": round(run.seconds.get("optimize", 0.0) / max(

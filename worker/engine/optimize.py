@@ -149,7 +149,7 @@ def optimize(
     levels = level_resolutions(shape, params)
     lam = resolved_smoothing(params.smoothing, target, shape.kind)
     dark = resolved_dark_weight(params.dark_weight, target)
-    crease = resolved_crease(params.crease)
+    crease = resolved_crease(params.crease, shape.kind)
 
     h_np = np.asarray(state.heightmap, np.float64)
     it = state.iteration

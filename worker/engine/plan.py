@@ -81,7 +81,7 @@ def plan(target: np.ndarray, params: DesignParams) -> Plan:
     # version's lambda) is not resumed as this request's
     digest.update(repr((resolved_smoothing(params.smoothing, tgt, shape.kind),
                         resolved_dark_weight(params.dark_weight, tgt),
-                        resolved_crease(params.crease))).encode())
+                        resolved_crease(params.crease, shape.kind))).encode())
     print_block = get_printer(params.printer).print_block(shape)
     return Plan(params, shape, (ex, ey), image_hw, tgt, digest.hexdigest()[:16], print_block)
 
