@@ -331,11 +331,12 @@ async function showResult(info) {
   const mark = (name) => shown.set(name, final[name]);
   $("result").hidden = false;
   const busy = info.status === "running" || info.status === "queued";
-  $("result-state").hidden = info.status === "succeeded";
   $("result-state").textContent = busy
     ? "The mold and its print files are ready to download; the checks of the design are still running."
     : info.status === "failed" ? "A check failed after these files were made; the files listed here are complete and good to use."
+    : info.status === "cancelled" ? "Cancelled during the checks; the files listed here were complete before it."
     : "";
+  $("result-state").hidden = !$("result-state").textContent;
   $("dl-mold").href = final["mold.stl"];
   $("dl-jelly").hidden = !final["jelly.stl"];
   if (final["jelly.stl"]) $("dl-jelly").href = final["jelly.stl"];

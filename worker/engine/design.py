@@ -89,8 +89,9 @@ def design(
     Resumes from ``out_dir/checkpoint.npz`` when it belongs to the same request. Raises
     ValueError for requests that cannot be made (with a message for the user) and
     Cancelled when ``should_cancel()`` turns true (between iterations, and before each stage
-    after the optimisation). Returns the dict written to result.json, which is written only
-    when every stage has succeeded.
+    after the optimisation), and CheckFailed when a check fails once jelly.stl and mold.stl
+    are written (the files made so far are complete and good). Returns the dict written to
+    result.json, which is written only when every stage has succeeded.
     """
     run = _Run(plan(target, params), Path(out_dir), on_progress, should_cancel)
     prm = run.p.params
