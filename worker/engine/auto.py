@@ -41,7 +41,10 @@ LINE_ART_SMOOTHING = 3.0e7
 LINE_ART_SMOOTHING_BY_SHAPE = {"hemisphere": 1.0e8}
 CREASE = 2.0e-5
 CREASE_BY_SHAPE = {"cube": 0.0}
-LINE_ART_DARK_WEIGHT = 3.0  # text: cube SSIM 0.64 -> 0.66, prism 0.53 -> 0.55 against 1.0
+# Standard, unseen line art, with the hemisphere's lit-disk start and the crease, SSIM at 3 / 8:
+# hemisphere ring 0.82 / 0.85, star 0.78 / 0.82 (15: 0.81), text 0.68 / 0.71, prism text 0.66 /
+# 0.68, cube text 0.60 / 0.62 (benchmarks/results-haze).
+LINE_ART_DARK_WEIGHT = 8.0
 
 
 def line_art_share(target: np.ndarray) -> float:
