@@ -109,7 +109,10 @@ def test_cancel_running_job(client, start_worker):
     wait_for(lambda: _status(client, job_id).get("stage") == "optimize", 120,
              what="the optimisation to start")
     r = client.post(f"/api/jobs/{job_id}/cancel", headers=TOKENS[job_id])
-    assert r.status_code == 200 and r.json()["cancel_requested"] is True
+    # taken: still stopping, or stopped already (a draft iteration checks the flag, so the
+    # design can end before this very answer is made)
+    assert r.status_code == 200
+    assert r.json()["cancel_requested"] is True or r.json()["status"] == "cancelled", r.json()
     info = wait_for(lambda: _ended(client, job_id), 60, what="the cancel to take effect")
     assert info["status"] == "cancelled" and info["error"] is None
 

@@ -329,7 +329,10 @@ def test_cancel_reaper_and_scratch_guard_over_s3(s3, s3_settings, s3_client, s3_
     wait_for(lambda: storage.exists(job_id, "checkpoint.npz"), 240, 0.3,
              what="the design's first checkpoint in the bucket")
     r = client.post(f"/api/jobs/{job_id}/cancel", headers=auth)
-    assert r.status_code == 200 and r.json()["cancel_requested"] is True
+    # taken: still stopping, or stopped already (a draft iteration checks the flag, so the
+    # design can end before this very answer is made)
+    assert r.status_code == 200
+    assert r.json()["cancel_requested"] is True or r.json()["status"] == "cancelled", r.json()
     info = wait_for(lambda: _ended(client, job_id, auth), 60, 0.3, what="the cancel")
     assert info["status"] == "cancelled" and info["error"] is None
     wait_for(lambda: not storage.exists(job_id, "checkpoint.npz"), 20, 0.3,
