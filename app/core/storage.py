@@ -20,7 +20,6 @@ import gzip
 import json
 import os
 import shutil
-import tempfile
 import threading
 import zlib
 from collections.abc import Iterator
@@ -28,6 +27,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 from urllib.parse import quote
+
+from worker.engine.files import atomic_write
 
 GZ = ".gz"
 # Stored gzipped: everything but the formats that are compressed already (PNG) and the small
@@ -121,11 +122,7 @@ class JobStorage:
         raw = self.get(job_id, name)
         if raw is None:
             return False
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", dir=dest.parent)
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(raw)
-        os.replace(tmp, dest)
+        atomic_write(dest, raw)
         return True
 
     def open(self, job_id: str, name: str) -> Stored | None:
@@ -210,15 +207,7 @@ class LocalStorage(JobStorage):
         d.mkdir(parents=True, exist_ok=True)
         gz = compressed(name)
         raw = gzip.compress(data, GZIP_LEVEL, mtime=0) if gz else data
-        target = d / (name + GZ if gz else name)
-        fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=d)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                fh.write(raw)
-            os.replace(tmp, target)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        atomic_write(d / (name + GZ if gz else name), raw)
         (d / (name if gz else name + GZ)).unlink(missing_ok=True)  # the other form, if any
         return len(raw)
 
