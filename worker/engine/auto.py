@@ -41,9 +41,9 @@ LINE_ART_SMOOTHING = 3.0e7
 LINE_ART_SMOOTHING_BY_SHAPE = {"hemisphere": 1.0e8}
 CREASE = 2.0e-5
 CREASE_BY_SHAPE = {"cube": 0.0}
-# Standard, unseen line art, with the hemisphere's lit-disk start and the crease, SSIM at 3 / 8:
-# hemisphere ring 0.82 / 0.85, star 0.78 / 0.82 (15: 0.81), text 0.68 / 0.71, prism text 0.66 /
-# 0.68, cube text 0.60 / 0.62 (benchmarks/results-haze).
+# The squared-root term's weight for line art: with the hemisphere's lit-disk start and the
+# crease, 8 draws every shape's line art sharper than 3, and 15 no sharper than 8
+# (benchmarks/results-haze).
 LINE_ART_DARK_WEIGHT = 8.0
 
 
@@ -90,10 +90,8 @@ def resolved_dark_weight(dark_weight: float | None, target: np.ndarray) -> float
 def resolved_crease(crease: float | None, shape_kind: str | None = None) -> float:
     """The Laplacian (metres) where the smoothing term turns linear: the given one, or for
     None the shape's ``CREASE_BY_SHAPE`` (default ``CREASE``; 0: the poster's squared
-    Laplacian). On the hemisphere and the prism one value serves line art and photographs:
-    the camera photograph is unchanged (r 0.924 squared, 0.928 at 2e-5), line art the
-    sharper the smaller down to 2e-5 (ring SSIM 0.79 at 5e-5, 0.83 at 2e-5 and 1e-5). The
-    cube keeps the squared term: its star outline reads 0.65 squared, 0.59 creased
+    Laplacian). One value serves line art and photographs (a photograph's design barely
+    changes); the cube keeps the squared term, under which its line art is sharper
     (benchmarks/results-haze)."""
     if crease is not None:
         return float(crease)

@@ -9,8 +9,9 @@
    regions receive that floor's share of light (about ``floor / (1 + floor)`` of the mean).
    Where the shape leaves a margin between the extent and its walls (``_canvas_density``),
    the map's canvas includes the margin, at the flat top's density.
-3. Map: an initial diffeomorphism of the footprint onto the extent (a scaling; for the disk
-   of the hemisphere the elliptical disk-to-square map), then a few passes of the
+3. Map: an initial diffeomorphism of the footprint onto the canvas (a scaling; the
+   hemisphere's disk onto its lit disk, or by the elliptical disk-to-square map onto a
+   canvas that does not hold the lit disk), then a few passes of the
    Dacorogna-Moser flow: push the source through the current map (splat), solve one Neumann
    Poisson problem ``-L phi = tau - sigma'`` on the image grid by DCT, move the points along
    ``v_t = grad(phi) / ((1 - t) sigma' + t tau)`` for t in [0, 1] (RK2). Each pass is exact
@@ -130,16 +131,14 @@ def _canvas_density(shape: Shape, extent_mm: tuple[float, float], t: np.ndarray,
     """The density the light should have on the plate, and the canvas's half extents (mm).
 
     The canvas is the extent, padded (at the image's pixel pitch) to the shape's lit
-    rectangle where that is larger (``Shape.lit_half_extents``; not on the hemisphere,
-    whose start maps its disk onto the extent). Over the extent the density is the target
-    plus ``floor`` of its mean, scaled to a mean of 1; over the margin it is 1. So the
-    flat top's light over the extent forms the picture and the margin's light stays in
-    the margin: no light crosses the extent's edge, which the start's relief realises
-    poorly, and the optimiser is left room to send a dark background's light there.
-    (Sending that light to the margin in the start already, as a margin density above 1,
-    made the start's relief scatter it instead: text on the cube, OT start alone,
-    correlation 0.74 / 0.44 / -0.15 at fill 0.9 / 0.8 / 0.7, and the full design's SSIM
-    fell from 0.50 to 0.18 with 15 % of the rejected light sent there.)"""
+    rectangle where that is larger (``Shape.lit_half_extents``; for the hemisphere the lit
+    disk's bounding square, with ``EMPTY`` beyond the lit disk, where no light can go).
+    Over the extent the density is the target plus ``floor`` of its mean, scaled to a mean
+    of 1; over the margin it is 1. So the top's light over the margin stays in the margin
+    and the rest forms the picture: on the hemisphere the steep flanks, which steer light
+    poorly, send theirs past the picture instead of onto its dark background
+    (benchmarks/results-haze). A margin density above 1, sending a dark background's light
+    there from the start, made the start's relief scatter it instead (text on the cube)."""
     ex, ey = extent_mm
     H, W = t.shape
     top = t.max()
