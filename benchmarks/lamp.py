@@ -148,17 +148,9 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(a.results)
         chart(json.loads((out / "results.json").read_text()), out / "chart.png")
         return 0
-    cases = []
-    for spec in a.cases.split(","):
-        name, _, shape = spec.partition(":")
-        if name not in PICTURES or not shape:
-            ap.error(f"bad case {spec!r}: use target:shape with a target of "
-                     f"{', '.join(PICTURES)}")
-        cases.append((name, shape))
-    if any(not PICTURES[n].is_file() for n, _ in cases):
-        from benchmarks import unseen_pictures
+    from benchmarks.unseen_pictures import cases_from
 
-        unseen_pictures.main([])
+    cases = cases_from(ap, a.cases, PICTURES)
     rows = []
     for name, shape in cases:
         for lamp in a.design_lamps:

@@ -51,17 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--results", default=str(ROOT / "benchmarks" / "results-printed-judge"))
     a = ap.parse_args(argv)
     wanted = {t: goal for t, _, goal in CASES}
-    cases = []
-    for spec in a.cases.split(","):
-        name, _, shape = spec.partition(":")
-        if name not in PICTURES or not shape:
-            ap.error(f"bad case {spec!r}: use target:shape with a target of "
-                     f"{', '.join(PICTURES)}")
-        cases.append((name, shape))
-    if any(not PICTURES[n].is_file() for n, _ in cases):
-        from benchmarks import unseen_pictures
+    from benchmarks.unseen_pictures import cases_from
 
-        unseen_pictures.main([])
+    cases = cases_from(ap, a.cases, PICTURES)
     from benchmarks.matrix import run_cell
 
     ns = argparse.Namespace(preset=a.preset, verify_rays=a.verify_rays, printed=True,

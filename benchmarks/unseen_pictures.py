@@ -51,6 +51,22 @@ def pictures() -> dict[str, Image.Image]:
     return out
 
 
+def cases_from(ap: argparse.ArgumentParser, spec: str, pictures: dict[str, Path]
+               ) -> list[tuple[str, str]]:
+    """``picture:shape`` pairs, comma-separated, as (name, shape); a name not in ``pictures``
+    is the parser's error. Makes the unseen pictures when one of those named is missing."""
+    cases = []
+    for item in spec.split(","):
+        name, _, shape = item.partition(":")
+        if name not in pictures or not shape:
+            ap.error(f"bad case {item!r}: use target:shape with a target of "
+                     f"{', '.join(pictures)}")
+        cases.append((name, shape))
+    if any(not pictures[n].is_file() for n, _ in cases):
+        main([])
+    return cases
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "out" / "unseen"))

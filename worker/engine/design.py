@@ -540,11 +540,9 @@ def _level_views(p: Plan, final: Any, levels: list[tuple[int, int]]) -> Any:
 
     The last level renders with ``final`` (the full-size image; the mesh's facets when the
     design is mesh-aware). Coarser levels render the smooth heightmap at the level's own
-    resolution (at least MIN_LEVEL_RENDER px) at the preset's rays per pixel. (They used to
-    trace as many rays as the full-size image, for less noise; with a sixteenth of them at
-    64 px the coarse levels cost 0.6 s instead of 4 s each and the standard designs came
-    out as well: text on the cube, judge SSIM 0.659 -> 0.668, the camera photograph on the
-    hemisphere, correlation 0.824 -> 0.822, the ring printed and finished 0.929 -> 0.937.)"""
+    resolution (at least MIN_LEVEL_RENDER px) at the preset's rays per pixel: a coarse
+    heightmap shapes only a coarse picture, and a sixteenth of the full image's rays draws
+    it as well (commit 9d7c84e has the figures)."""
     if p.params.renderer != "fast":
         return None
     prm = p.params
@@ -586,12 +584,9 @@ def _final_renderer(p: Plan) -> Any:
     """The last level's renderer. Print-aware (fast renderer, a printer that changes the
     top), it renders in turn the top as printed and finished and the top as exported: the
     finish is done by hand and levels more or less than the profile says, so the design is
-    made for both ends of it, no finish and the profile's. (Standard, against rendering only
-    the finished top: the exported mesh's picture of a photograph on the prism r 0.90 ->
-    0.95, on the half-cylinder 0.90 -> 0.97, of text on the cube SSIM 0.65 -> 0.62 and r
-    0.91 -> 0.96; the printed and finished star on the cube r 0.956 -> 0.932, text on the
-    cube 0.959 -> 0.938, the ring on the hemisphere 0.939 -> 0.934.) For standing layers the
-    printed view is the verification's own 0.1 mm grid (``_grid_model``)."""
+    made for both ends of it, no finish and the profile's (commit a9316e7 has the trade). For
+    standing layers the printed view is the verification's own 0.1 mm grid
+    (``_grid_model``)."""
     prm = p.params
     final = make_renderer(p, facets=prm.mesh_aware and not _finish_smooths_facets(p),
                           printed=prm.print_aware)
