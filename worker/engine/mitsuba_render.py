@@ -108,20 +108,34 @@ class _Tracer:
 
     def __init__(self, mi: Any, scene: Any, bsdf: Any, light_z: float,
                  extent_mm: tuple[float, float], image_hw: tuple[int, int],
-                 base_eps: float, max_depth: int):
+                 base_eps: float, max_depth: int, light_xy: tuple[float, float] = (0.0, 0.0),
+                 lamp_radius: float = 0.0):
+        import drjit as dr
+
         self.mi, self.scene, self.bsdf = mi, scene, bsdf
-        self.light_z = float(light_z)
-        self.ex, self.ey = float(extent_mm[0]), float(extent_mm[1])
-        self.lx = self.ly = 0.0  # the lamp's centre (x, y); it shines from (lx, ly, light_z)
-        self.lamp_radius = 0.0  # a horizontal disk of this radius (mm) about it; 0: a point
+        # Every number that changes from render to render (the lamp, the extent, the mesh's
+        # size, the seed) enters the kernels as an opaque value, not a literal: each distinct
+        # literal would compile the light-tracing kernel anew (0.2-0.4 s each, a new
+        # picture's design compiled 17 of them for its tolerance renders alone).
+        self._opaque = lambda v: dr.opaque(mi.Float, float(v))
+        self.light_z = self._opaque(light_z)
+        self.ex, self.ey = self._opaque(extent_mm[0]), self._opaque(extent_mm[1])
+        # the lamp's centre (x, y); it shines from (lx, ly, light_z)
+        self.lx, self.ly = self._opaque(light_xy[0]), self._opaque(light_xy[1])
+        self.is_disk = float(lamp_radius) > 0.0  # a horizontal disk about it, or a point
+        self.lamp_radius = self._opaque(lamp_radius)
         self.H, self.W = int(image_hw[0]), int(image_hw[1])
-        self.base_eps = float(base_eps)
+        self.base_eps = self._opaque(base_eps)
         self.max_depth = int(max_depth)
 
+    def _key(self, seed: int, dim: int) -> Any:
+        """The TEA key of a seed's random dimension, opaque (see ``__init__``)."""
+        import drjit as dr
+
+        return dr.opaque(self.mi.UInt32, (seed * 1_000_003 + dim * 7919 + 12345) & 0xFFFFFFFF)
+
     def _rand(self, idx: Any, seed: int, dim: int) -> Any:
-        mi = self.mi
-        key = (seed * 1_000_003 + dim * 7919 + 12345) & 0xFFFFFFFF
-        return mi.sample_tea_float32(idx, mi.UInt32(key), 6)
+        return self.mi.sample_tea_float32(idx, self._key(seed, dim), 6)
 
     def _splat_box(self, img: Any, x: Any, y: Any, w: Any, active: Any) -> None:
         import drjit as dr
@@ -163,7 +177,7 @@ class _Tracer:
         omega = 2.0 * math.pi * (1.0 - cos_max)
         k = _side(n_rays)
         w_ray = omega / (k * k)
-        w = mi.Float(w_ray)
+        w = self._opaque(w_ray)
         ctx = mi.BSDFContext(mi.TransportMode.Importance)
         incident = plate = 0.0
         for start in range(0, k * k, MAX_BATCH):
@@ -212,7 +226,7 @@ class _Tracer:
             si = self.scene.ray_intersect(ray)
             active = si.is_valid()
             incident += _count(active) * w_ray
-            landed = self._loop(img, si, idx, active, seed, mi.Float(w_ray))
+            landed = self._loop(img, si, idx, active, seed, self._opaque(w_ray))
             plate += float(dr.sum(landed)[0])
         return incident, plate
 
@@ -223,13 +237,14 @@ class _Tracer:
         import drjit as dr
 
         mi = self.mi
-        u = (mi.Float(idx // k) + self._rand(idx, seed, 0)) / k
-        v = (mi.Float(idx % k) + self._rand(idx, seed, 1)) / k
-        cos_t = 1.0 - u * (1.0 - cos_max)
+        kk = dr.opaque(mi.UInt32, k)
+        u = (mi.Float(idx // kk) + self._rand(idx, seed, 0)) / mi.Float(kk)
+        v = (mi.Float(idx % kk) + self._rand(idx, seed, 1)) / mi.Float(kk)
+        cos_t = 1.0 - u * (1.0 - self._opaque(cos_max))
         sin_t = dr.safe_sqrt(1.0 - cos_t * cos_t)
         s, c = dr.sincos(2.0 * math.pi * v)
         d = mi.Vector3f(sin_t * c, sin_t * s, -cos_t)
-        if self.lamp_radius <= 0.0:
+        if not self.is_disk:
             return mi.Ray3f(mi.Point3f(self.lx, self.ly, self.light_z), d)
         rho = self.lamp_radius * dr.sqrt(self._rand(idx, seed, 100))
         sa, ca = dr.sincos(2.0 * math.pi * self._rand(idx, seed, 101))
@@ -242,7 +257,7 @@ class _Tracer:
         ctx = mi.BSDFContext(mi.TransportMode.Importance)
         landed = dr.zeros(mi.Float, dr.width(idx))
         depth = mi.UInt32(0)
-        key0 = mi.UInt32((seed * 1_000_003 + 2 * 7919 + 12345) & 0xFFFFFFFF)
+        key0 = self._key(seed, 2)
         ray = dr.zeros(mi.Ray3f, dr.width(idx))
         bsdf, scene, eps, max_depth = self.bsdf, self.scene, self.base_eps, self.max_depth
 
@@ -325,13 +340,12 @@ class MeshScene:
         off = np.array([float(light_offset_mm[0]), float(light_offset_mm[1]), 0.0])
         H, W = int(image_hw[0]), int(image_hw[1])
         base_eps = 1e-4 * float(np.max(self.hi - self.lo)) + 1e-5
-        tracer = _Tracer(mi, self.scene, self.bsdf, light_height_mm, extent_mm, (H, W),
-                         base_eps, max_depth)
-        tracer.lx, tracer.ly = float(off[0]), float(off[1])
         radius = 0.5 * float(lamp_diameter_mm)
         if not (math.isfinite(radius) and radius >= 0.0):
             raise ValueError(f"lamp diameter must be >= 0 mm, got {lamp_diameter_mm!r}")
-        tracer.lamp_radius = radius
+        tracer = _Tracer(mi, self.scene, self.bsdf, light_height_mm, extent_mm, (H, W),
+                         base_eps, max_depth, light_xy=(float(off[0]), float(off[1])),
+                         lamp_radius=radius)
         # the cone from the lamp's centre that covers the box seen from any point of its disk
         grow = np.array([radius, radius, 0.0])
         cos_max = _cone_cos(self.lo - off - grow, self.hi - off + grow, float(light_height_mm))
