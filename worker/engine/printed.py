@@ -17,11 +17,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from .backend import init_mitsuba
+from .cache import cached_arrays
 from .mesh import mesh_top
 from .printers import finish_taps, finished_heights, layered_heights
 from .shapes import Shape
 
 GRID_MM = 0.1
+_GRID_MODULES = ("printed", "mesh", "shapes", "printers", "sizes")
 
 
 @dataclass
@@ -281,10 +283,18 @@ def _build_printed_grid(shape: Shape, mesh_res: int, print_block: dict,
     qx, qy = (layer_points(x, y, axis, L, float(print_block["layer_origin_mm"])) if L > 0
               else (x, y))
     rim = on_rim(shape, x, y).ravel()
-    # one cast for the layer points and the rim points (held at themselves)
-    px, py = onto_top(shape, np.concatenate([np.ravel(qx), x.ravel()[rim]]),
-                      np.concatenate([np.ravel(qy), y.ravel()[rim]]))
-    corners, weights = locate(*mesh_top(shape, mesh_res), px, py)
+
+    def cast() -> dict[str, np.ndarray]:  # one for the layer points and the rim points
+        px, py = onto_top(shape, np.concatenate([np.ravel(qx), x.ravel()[rim]]),
+                          np.concatenate([np.ravel(qy), y.ravel()[rim]]))
+        c, w = locate(*mesh_top(shape, mesh_res), px, py)
+        return {"corners": c.astype(np.int32), "weights": w}
+
+    # the cast is most of the build and the same for every design of this shape, mesh and
+    # profile: kept on disk (``cache``), as a work horse is a new process for every job
+    found = cached_arrays("printed-grid", (shape, int(mesh_res), json.dumps(
+        print_block, sort_keys=True), float(grid_mm)), _GRID_MODULES, cast)
+    corners, weights = found["corners"].astype(np.int64), found["weights"]
     n = x.size
     rc, rw = corners[:n].copy(), weights[:n].copy()
     rc[rim], rw[rim] = corners[n:], weights[n:]
