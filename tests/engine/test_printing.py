@@ -403,3 +403,29 @@ def test_last_level_renders_the_finished_print_and_the_exported_top_in_turn(prin
     # exported top's, and the calls take the two views in turn
     assert np.corrcoef(finished.ravel(), exported.ravel())[0, 1] < 0.999
     assert np.corrcoef(a.ravel(), c.ravel())[0, 1] > np.corrcoef(a.ravel(), b.ravel())[0, 1]
+
+
+@pytest.mark.parametrize("kind,size", [("hemisphere", (40.0,)), ("cube", (30.0,)),
+                                       ("half_cylinder", (40.0, 30.0, 15.0))])
+def test_printed_surfaces_are_wound_outward_and_one_scene_renders_both(kind, size) -> None:
+    """The printed tops (``top_surface``) are wound outward, as ``verify_printed`` declares
+    them, and its one scene, moved from the raw top to the finished one, renders what a scene
+    built afresh for the finished top renders."""
+    from worker.engine.mesh import build_jelly_mesh
+    from worker.engine.mitsuba_render import MeshScene, _signed_volume, render_mesh_caustic
+    from worker.engine.printed import printed_top, top_surface
+
+    shape = Shape.make(kind, size)
+    block = get_printer("fdm-0.2").print_block(shape)
+    jelly = build_jelly_mesh(shape, _bumps(shape, amp=1.5), 96)
+    top = printed_top(np.asarray(jelly.vertices), np.asarray(jelly.faces), shape, block)
+    raw, fin = top_surface(top, top.raw), top_surface(top, top.finished)
+    assert _signed_volume(*raw) > 0 and _signed_volume(*fin) > 0
+    extent, hw = (0.6 * shape.width_mm, 0.6 * shape.depth_mm), (48, 48)
+    scene = MeshScene(*raw, 1.35, outward=True)
+    first = scene.render(200.0, extent, hw, 8, seed=5).image
+    scene.move_vertices(fin[0])
+    moved = scene.render(200.0, extent, hw, 8, seed=5).image
+    fresh = render_mesh_caustic(*fin, 200.0, 1.35, extent, hw, 8, seed=5).image
+    assert np.allclose(moved, fresh, rtol=1e-4, atol=1e-6 * fresh.max())
+    assert not np.allclose(first, fresh, rtol=1e-3)  # the finish did change the picture

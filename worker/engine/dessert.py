@@ -282,7 +282,9 @@ def render_dessert_hdr(vertices: np.ndarray, faces: np.ndarray, light_height_mm:
     from .mitsuba_render import MeshScene, _make_mesh, _signed_volume
 
     mi = init_mitsuba()
-    if _signed_volume(v, f) < 0:  # the dielectric needs outward normals
+    if scene is not None and len(scene.faces) == len(f):
+        f = scene.faces  # the scene's winding: outward
+    elif _signed_volume(v, f) < 0:  # the dielectric needs outward normals
         f = f[:, ::-1]
     light_z = float(light_height_mm)
     r_jelly = float(np.max(np.hypot(v[:, 0], v[:, 1])))

@@ -305,18 +305,35 @@ class MeshScene:
     fixed cost (0.35 s of 0.7 s for a 530 k-triangle jelly at 16 rays per pixel), so the
     design's own verification and its tolerance cases share one."""
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, ior: float):
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, ior: float,
+                 outward: bool = False):
+        """``outward``: the faces are known to be wound outward (a surface whose normals
+        point up and out); else the winding is read from the signed volume (0.2-0.4 s for a
+        printed top's 1.7 M triangles) and flipped where the mesh is wound inward."""
         mi = init_mitsuba()
         v = np.asarray(vertices, np.float64).reshape(-1, 3)
         f = np.asarray(faces, np.int64).reshape(-1, 3)
-        if _signed_volume(v, f) < 0:  # inward-wound mesh: the dielectric needs outward normals
+        if not outward and _signed_volume(v, f) < 0:  # the dielectric needs outward normals
             f = f[:, ::-1]
         self.mi = mi
         self.ior = float(ior)
+        self.faces = f  # as wound in the scene: outward
         self.bsdf = mi.load_dict({"type": "dielectric", "int_ior": self.ior, "ext_ior": 1.0})
         self._bsdf_params = mi.traverse(self.bsdf)
         self.scene = mi.load_dict({"type": "scene",
                                    "jelly": _make_mesh(mi, "jelly", v, f, self.bsdf)})
+        self.lo, self.hi = v.min(axis=0), v.max(axis=0)
+
+    def move_vertices(self, vertices: np.ndarray) -> None:
+        """The same triangles at new vertex positions (n, 3) mm (the BVH is rebuilt; the
+        scene, its mesh and the winding are kept: the new positions must keep it outward).
+        The printed verification renders its raw and its finished top so, a quarter faster
+        than building a second scene."""
+        v = np.asarray(vertices, np.float64).reshape(-1, 3)
+        params = self.mi.traverse(self.scene)
+        params["jelly.vertex_positions"] = self.mi.Float(np.ascontiguousarray(v, np.float32)
+                                                         .ravel())
+        params.update()
         self.lo, self.hi = v.min(axis=0), v.max(axis=0)
 
     def render(self, light_height_mm: float, extent_mm: tuple[float, float],

@@ -46,7 +46,7 @@ def verify_printed(vertices: np.ndarray, faces: np.ndarray, p: Plan, rays_per_pi
     already (``measured_top``)."""
     import time
 
-    from .mitsuba_render import render_mesh_caustic
+    from .mitsuba_render import MeshScene
     from .printed import GRID_MM, top_surface
     from .printers import changes_top
 
@@ -58,11 +58,16 @@ def verify_printed(vertices: np.ndarray, faces: np.ndarray, p: Plan, rays_per_pi
     else:
         top = measured_top(vertices, faces, p, scene)
         out = []
+        printed_scene = None
         for z in (top.raw, top.finished):
-            v, f = top_surface(top, z)
-            out.append(np.asarray(render_mesh_caustic(
-                v, f, prm.light_height_mm, prm.ior, p.extent_mm, p.image_hw, rays_per_pixel,
-                seed=seed, lamp_diameter_mm=prm.lamp_diameter_mm).image, np.float64))
+            v, f = top_surface(top, z)  # normals up and out; the same triangles both times
+            if printed_scene is None:
+                printed_scene = MeshScene(v, f, prm.ior, outward=True)
+            else:
+                printed_scene.move_vertices(v)
+            out.append(np.asarray(printed_scene.render(
+                prm.light_height_mm, p.extent_mm, p.image_hw, rays_per_pixel, seed=seed,
+                lamp_diameter_mm=prm.lamp_diameter_mm).image, np.float64))
         raw, fin = out
     figures = {"grid_mm": GRID_MM, "raw": _figures(raw, p.target),
                "finished": _figures(fin, p.target)}
