@@ -146,3 +146,20 @@ def test_alignment_recovers_a_known_shift_and_scale():
     still = align(ndimage.gaussian_filter(target, 1.0), target, ext)
     assert still.shift_mm == pytest.approx((0.0, 0.0), abs=0.1)
     assert still.scale == pytest.approx(1.0, abs=0.005)
+
+
+@pytest.mark.parametrize("hw", [(128, 160), (33, 20), (2, 5)])
+def test_alignment_warp_is_bilinear_resampling_zero_outside(hw):
+    """The alignment's separable warp is scipy's order-1, constant-mode resampling."""
+    from worker.engine.align import _warp
+
+    rng = np.random.default_rng(3)
+    img = rng.random(hw)
+    H_, W_ = hw
+    r, c = np.mgrid[0:H_, 0:W_].astype(float)
+    cy, cx = (H_ - 1) / 2, (W_ - 1) / 2
+    for (dx, dy), s in (((0.0, 0.0), 1.0), ((3.3, -2.7), 1.1), ((-10.5, 4.2), 0.8),
+                        ((0.5, 0.5), 1.25)):
+        ref = ndimage.map_coordinates(img, [cy + s * (r - cy) + dy, cx + s * (c - cx) + dx],
+                                      order=1, mode="constant", cval=0.0)
+        assert np.abs(_warp(img, (dx, dy), s) - ref).max() < 1e-12

@@ -18,7 +18,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage, optimize
+from scipy import fft as sp_fft
+from scipy import optimize
 
 from .metrics import fidelity, pearson
 
@@ -34,13 +35,32 @@ class Alignment:
 
 
 def _warp(image: np.ndarray, shift_px: tuple[float, float], scale: float) -> np.ndarray:
-    """image(s q + shift) on the target's pixel grid; shift_px is (columns, rows)."""
+    """image(s q + shift) on the target's pixel grid; shift_px is (columns, rows). Bilinear,
+    0 where the source point lies outside the image (``ndimage.map_coordinates`` with
+    order 1 and mode "constant", which it equals: tests/engine/test_lamp.py). The warp is
+    separable (rows and columns each move by an affine map of their own index), so the
+    weights are computed per row and per column: ten times faster than map_coordinates,
+    and the alignment evaluates it about sixty times a picture."""
     H, W = image.shape
-    cy, cx = (H - 1) / 2.0, (W - 1) / 2.0
-    r, c = np.mgrid[0:H, 0:W].astype(np.float64)
-    src_r = cy + scale * (r - cy) + shift_px[1]
-    src_c = cx + scale * (c - cx) + shift_px[0]
-    return ndimage.map_coordinates(image, [src_r, src_c], order=1, mode="constant", cval=0.0)
+    rows = _axis_taps(H, scale, float(shift_px[1]))
+    cols = _axis_taps(W, scale, float(shift_px[0]))
+    (r0, r1, wr0, wr1), (c0, c1, wc0, wc1) = rows, cols
+    top = image[r0][:, c0] * wc0 + image[r0][:, c1] * wc1
+    bottom = image[r1][:, c0] * wc0 + image[r1][:, c1] * wc1
+    return top * wr0[:, None] + bottom * wr1[:, None]
+
+
+def _axis_taps(n: int, scale: float, shift: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Along one axis of n pixels: for each output pixel the two source pixels and their
+    weights, both weights 0 where the source point falls outside [0, n - 1]."""
+    centre = (n - 1) / 2.0
+    src = centre + scale * (np.arange(n, dtype=np.float64) - centre) + shift
+    inside = (src >= 0.0) & (src <= n - 1)
+    i0 = np.clip(np.floor(src), 0, max(n - 2, 0)).astype(np.int64)
+    t = np.clip(src - i0, 0.0, 1.0)
+    i1 = np.minimum(i0 + 1, n - 1)
+    return i0, i1, np.where(inside, 1.0 - t, 0.0), np.where(inside, t, 0.0)
 
 
 def align(image: np.ndarray, target: np.ndarray, extent_mm: tuple[float, float]) -> Alignment:
@@ -59,14 +79,17 @@ def align(image: np.ndarray, target: np.ndarray, extent_mm: tuple[float, float])
     a, b = img - img.mean(), tgt - tgt.mean()
     if not (np.any(a) and np.any(b)):
         return Alignment((0.0, 0.0), 1.0, img)
-    # circular cross-correlation, zero-padded: xc[dr, dc] = sum a[q + d] b[q]
-    fa = np.fft.rfft2(a, s=(2 * H, 2 * W))
-    fb = np.fft.rfft2(b, s=(2 * H, 2 * W))
-    xc = np.fft.irfft2(fa * np.conj(fb), s=(2 * H, 2 * W))
+    # circular cross-correlation, zero-padded: xc[dr, dc] = sum a[q + d] b[q]; padded to
+    # n + lim (a fast FFT size), enough that no shift within the limit wraps round
     lim_r, lim_c = int(MAX_SHIFT_FRACTION * H), int(MAX_SHIFT_FRACTION * W)
+    size = (sp_fft.next_fast_len(H + lim_r + 1, real=True),
+            sp_fft.next_fast_len(W + lim_c + 1, real=True))
+    fa = sp_fft.rfft2(a, s=size)
+    fb = sp_fft.rfft2(b, s=size)
+    xc = sp_fft.irfft2(fa * np.conj(fb), s=size)
     dr = np.r_[0:lim_r + 1, -lim_r:0]
     dc = np.r_[0:lim_c + 1, -lim_c:0]
-    sub = xc[np.ix_(dr % (2 * H), dc % (2 * W))]
+    sub = xc[np.ix_(dr % size[0], dc % size[1])]
     i, j = np.unravel_index(int(np.argmax(sub)), sub.shape)
     # refined on the pictures halved (block means; four times cheaper, shifts in half pixels)
     k = 2 if min(H, W) >= 64 else 1
