@@ -13,6 +13,7 @@ import math
 import platform
 import time
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
@@ -99,9 +100,11 @@ def design(
     if start.optimised is not None:  # resumed after its optimisation had ended
         opt = start.optimised
     else:
-        if prm.init == "ot":
-            start = run.stage("init", _ot_start, start)
-        opt = run.stage("optimize", _optimise, start)
+        with ThreadPoolExecutor(1, thread_name_prefix="final-renderer") as pool:
+            final = pool.submit(_final_renderer, run.p)  # built while the start, the
+            if prm.init == "ot":                          # coarse levels run
+                start = run.stage("init", _ot_start, start)
+            opt = run.stage("optimize", _optimise, start, final)
     exported = run.stage("export", _export, opt)
     verified = run.stage("verify", _verify, exported)
     printed = (run.stage("verify_printed", _verify_printed, exported, verified)
@@ -250,10 +253,12 @@ class Optimised:
     sees: str  # what its last level rendered, in words
 
 
-def _optimise(run: _Run, start: Start) -> Optimised:
-    """The optimisation; heightmap.png/.npy, loss.csv and loss.png are final after it."""
+def _optimise(run: _Run, start: Start, final: Future) -> Optimised:
+    """The optimisation; heightmap.png/.npy, loss.csv and loss.png are final after it.
+    ``final`` is the last level's renderer (``_final_renderer``), being built in a thread:
+    its set-up (1-2 s of numpy, one core) overlaps the optimal-transport start and the
+    coarse levels, which need only the coarse views."""
     p, prm, out = run.p, run.p.params, run.out
-    renderer = _final_renderer(p)
     preview_path = run.path("preview")
 
     first = start.resumed_from or 0
@@ -266,10 +271,12 @@ def _optimise(run: _Run, start: Start) -> Optimised:
         run.iteration, run.loss = s.iteration, s.loss
         run.report(optimise_part(p, s.iteration, first), shown)
 
-    state = optimize(renderer, p.target, p.shape, prm, start.state, on_step=on_step,
-                     should_cancel=run.should_cancel,
+    views = _level_views(p, final.result, start.levels)
+    state = optimize(final.result() if views is None else None, p.target, p.shape, prm,
+                     start.state, on_step=on_step, should_cancel=run.should_cancel,
                      on_checkpoint=lambda st: _save_checkpoint(out, p.fingerprint, st),
-                     detail=start.detail, views=_level_views(p, renderer, start.levels))
+                     detail=start.detail, views=views)
+    renderer = final.result()
     run.iteration = prm.iterations
     run.loss = state.losses[-1][1] if state.losses else None
     primary = renderer.renderers[0] if isinstance(renderer, _InTurn) else renderer
@@ -535,11 +542,11 @@ def _finish_smooths_facets(p: Plan) -> bool:
     return p.print_block["finish"]["sigma_mm"] >= 0.5 * facet_mm
 
 
-def _level_views(p: Plan, final: Any, levels: list[tuple[int, int]]) -> Any:
+def _level_views(p: Plan, final: Callable[[], Any], levels: list[tuple[int, int]]) -> Any:
     """Per-level (renderer, target) for the fast renderer; None for the Mitsuba renderer.
 
-    The last level renders with ``final`` (the full-size image; the mesh's facets when the
-    design is mesh-aware). Coarser levels render the smooth heightmap at the level's own
+    The last level renders with ``final()`` (the full-size image; the mesh's facets when the
+    design is mesh-aware), asked for when that level begins. Coarser levels render the smooth heightmap at the level's own
     resolution (at least MIN_LEVEL_RENDER px) at the preset's rays per pixel: a coarse
     heightmap shapes only a coarse picture, and a sixteenth of the full image's rays draws
     it as well (commit 9d7c84e has the figures)."""
@@ -552,7 +559,7 @@ def _level_views(p: Plan, final: Any, levels: list[tuple[int, int]]) -> Any:
     def view(level: int) -> tuple[Any, np.ndarray]:
         if level == last:
             cache.clear()
-            return final, p.target
+            return final(), p.target
         if level not in cache:
             cache.clear()  # levels only go up: free the coarser level's rays
             long_side = min(prm.render_res, max(MIN_LEVEL_RENDER, max(levels[level])))

@@ -108,7 +108,7 @@ def height_bounds(shape: Shape, grid_hw: tuple[int, int], max_disp: float,
 
 
 def optimize(
-    renderer: CausticRenderer,
+    renderer: CausticRenderer | None,
     target: np.ndarray,
     shape: Shape,
     params: DesignParams,
@@ -131,7 +131,8 @@ def optimize(
 
     ``views(level)`` may give each level its own (renderer, target): a coarse heightmap can
     only shape a coarse caustic, so a coarse level is better served by a coarser image with
-    as many rays (less noise per pixel) than by the full-size one.
+    as many rays (less noise per pixel) than by the full-size one. ``renderer`` (every
+    level's, and ``target`` its image size) is needed only without ``views``.
     """
     from .backend import init_mitsuba
 
@@ -171,8 +172,10 @@ def optimize(
         if views is not None:
             level_renderer, level_target = views(level)
             t_unit, npix = unit(level_target)
-        else:
+        elif renderer is not None:
             level_renderer = renderer
+        else:
+            raise ValueError("optimize needs a renderer or per-level views")
         lr0 = params.learning_rate * params.level_lr_scale ** level
         opt = mi.ad.Adam(lr=lr0)
         opt["h"] = mi.TensorXf(h_np.astype(np.float32))
