@@ -43,7 +43,8 @@ COPY app ./app
 COPY worker ./worker
 COPY frontend ./frontend
 RUN pip install --no-deps . && rm -rf build \
- && mkdir -p /data/storage && chown -R caustics /data
+ && mkdir -p /data/storage /home/caustics/.drjit /home/caustics/.cache/edible-caustics \
+ && chown -R caustics /data /home/caustics/.drjit /home/caustics/.cache
 
 USER caustics
 VOLUME ["/data"]

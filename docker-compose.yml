@@ -102,6 +102,12 @@ services:
         condition: service_healthy
       bucket:
         condition: service_completed_successfully
+    # The compiled Dr.Jit kernels (~/.drjit) and the engine's geometric tables
+    # (~/.cache/edible-caustics, engine/cache.py) outlive the container: a worker's first
+    # design otherwise compiles for about half a minute more.
+    volumes:
+      - worker-drjit:/home/caustics/.drjit
+      - worker-cache:/home/caustics/.cache
     # A warm shutdown waits for the running design; give it time before SIGKILL (the job
     # is then re-queued and resumes, on any worker, from its checkpoint in the bucket).
     stop_grace_period: 2m
@@ -111,3 +117,5 @@ volumes:
   redis-data:
   s3-data:
   api-data:
+  worker-drjit:
+  worker-cache:
