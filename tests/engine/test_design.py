@@ -63,6 +63,33 @@ def test_optimising_from_flat_lowers_the_loss_and_matches_the_target():
     assert r > 0.8, r
 
 
+@pytest.mark.parametrize("facets", [False, True])
+def test_frozen_iterations_are_the_traced_ones(monkeypatch, facets):
+    """The optimiser replays each renderer's recorded kernels (``optimize.FREEZE``) after its
+    first iteration: the same sample sets, losses and heights as tracing every iteration
+    (float rounding aside), on the smooth surface and on the exported mesh's facets, and
+    for a disk lamp, whose points come from each sample set's key."""
+    import worker.engine.optimize as optimize_module
+
+    params = tiny(init="flat", iterations=12, spp=8, shape="hemisphere", smoothing=3e7,
+                  lamp_diameter_mm=6.0, upsampling_steps=1)
+    runs = []
+    for freeze in (False, True):
+        monkeypatch.setattr(optimize_module, "FREEZE", freeze)
+        p = plan(ring_target(), params)
+        renderer = make_renderer(p, facets=facets)
+        losses: list[float] = []
+        st = optimize(renderer, p.target, p.shape, params,
+                      State(np.zeros(level_resolutions(p.shape, params)[0])),
+                      on_step=lambda s, out=losses: out.append(s.loss))
+        runs.append((np.array(losses), st.heightmap))
+    (l0, h0), (l1, h1) = runs
+    assert len(l0) == len(l1) == 12
+    np.testing.assert_allclose(l1, l0, rtol=2e-4)
+    assert np.abs(h1 - h0).max() < 1e-3 * max(1e-9, np.abs(h0).max())
+    assert np.abs(h0).max() > 0.05  # the iterations did move the top
+
+
 def test_smoothing_term_lowers_laplacian_energy():
     target = ring_target()
     _, _, rough, _ = run_optimizer(tiny(init="flat", smoothing=0.0), target)

@@ -51,8 +51,10 @@ def test_result_records_the_lamp_and_judges_the_picture_under_it(lamp_design):
     point = scene.render(*args, seed=prm.seed + 1).image
     # the design's verification is that render under the 10 mm lamp (the same rays) ...
     assert result["fidelity"]["correlation"] == pytest.approx(pearson(under, p.target), abs=2e-3)
+    caustic = np.load(out / "caustic.npy")
+    assert pearson(caustic, under) > 0.999
     # ... and not the point lamp's
-    assert abs(pearson(point, p.target) - pearson(under, p.target)) > 5e-3
+    assert pearson(caustic, point) < pearson(caustic, under) - 0.01
 
 
 def test_tolerance_is_after_the_best_shift_and_scale_with_lamp_sizes(lamp_design):

@@ -578,10 +578,14 @@ class _InTurn:
         self.renderers = renderers
         self._k = 0
 
-    def render(self, h: Any) -> Any:
+    def pick(self) -> Any:
+        """The renderer of this call (each call the next in turn)."""
         r = self.renderers[self._k % len(self.renderers)]
         self._k += 1
-        return r.render(h)
+        return r
+
+    def render(self, h: Any) -> Any:
+        return self.pick().render(h)
 
     def incident_flux(self) -> float:
         return self.renderers[0].incident_flux()

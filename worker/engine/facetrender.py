@@ -139,13 +139,13 @@ class FacetRenderer(FastRenderer):
         """The lit facets' vertices for heights ``h``: the mesh's own."""
         return self._mesh_vertices(h)
 
-    def render(self, h, sample_set: int | None = None):
-        """(H, W) flux (W) landing in each extent pixel for heights ``h`` ((ny, nx) mm)."""
+    def render(self, h, sample_set: int | None = None, key=None):
+        """(H, W) flux (W) landing in each extent pixel for heights ``h`` ((ny, nx) mm)
+        (``sample_set`` and ``key``: ``FastRenderer.render``'s)."""
         mi, dr = self.mi, self.dr
-        h, k = self._inputs(h, sample_set)
+        h, key = self._inputs(h, sample_set, key)
         _, _, _, (corners, j, kk, tri) = self._strata
         if self._jitter:
-            key = self._set_key(k)
             r_sample = mi.sample_tea_float32(dr.arange(mi.UInt32, dr.width(j)), key, 4)
             r_tri = mi.sample_tea_float32(tri, key + 1, 4)
         else:
@@ -157,7 +157,7 @@ class FacetRenderer(FastRenderer):
         e1 = dr.gather(mi.Vector3f, V, t1) - p0
         e2 = dr.gather(mi.Vector3f, V, t2) - p0
         P = p0 + b1 * e1 + b2 * e2
-        return self._transport(P, 0.5 * dr.cross(e1, e2), 1.0 / kk)
+        return self._transport(P, 0.5 * dr.cross(e1, e2), 1.0 / kk, key)
 
 
 @functools.cache
@@ -306,16 +306,16 @@ class PrintedGridRenderer(FacetRenderer):
             dr.scatter(z, meet((corners, weights)), rim)
         return mi.Vector3f(self._gx, self._gy, z)
 
-    def render(self, h, sample_set: int | None = None):
-        """(H, W) flux (W) landing in each extent pixel for heights ``h`` ((ny, nx) mm)."""
+    def render(self, h, sample_set: int | None = None, key=None):
+        """(H, W) flux (W) landing in each extent pixel for heights ``h`` ((ny, nx) mm)
+        (``sample_set`` and ``key``: ``FastRenderer.render``'s)."""
         mi, dr = self.mi, self.dr
-        h, k = self._inputs(h, sample_set)
+        h, key = self._inputs(h, sample_set, key)
         (qa, qb, qc, qd), valid_abc, valid_acd = self._dev_quads
         n_cells, per = len(self._quads), self.per_cell
         idx = dr.arange(mi.UInt32, n_cells * per)
         cell = idx // per
         if self._jitter:
-            key = self._set_key(k)
             u = mi.sample_tea_float32(idx, key, 4)
             t = mi.sample_tea_float32(idx, key + 1, 4)
         else:
@@ -331,4 +331,4 @@ class PrintedGridRenderer(FacetRenderer):
         N = dr.select(in_abc, 0.5 * dr.cross(b - a, c - a), 0.5 * dr.cross(c - a, d - a))
         weight = 2.0 * dr.select(in_abc, dr.gather(mi.Float, valid_abc, cell),
                                  dr.gather(mi.Float, valid_acd, cell)) / per
-        return self._transport(P, N, weight)
+        return self._transport(P, N, weight, key)

@@ -160,6 +160,33 @@ def apply_taps(dr, arr, taps):
     return arr
 
 
+def _has_device(v, depth: int = 0) -> bool:
+    """Whether ``v`` is a Dr.Jit array or a dict, list or tuple holding one."""
+    import drjit as dr
+
+    if dr.is_array_v(v):
+        return True
+    if depth < 5 and isinstance(v, dict):
+        return any(_has_device(x, depth + 1) for x in v.values())
+    if depth < 5 and isinstance(v, (list, tuple)):
+        return any(_has_device(x, depth + 1) for x in v)
+    return False
+
+
+def _device_tree(v, depth: int = 0):
+    """``v`` with every leaf that is not a Dr.Jit array replaced by None (dicts and tuples
+    as dicts and lists)."""
+    import drjit as dr
+
+    if dr.is_array_v(v):
+        return v
+    if depth < 5 and isinstance(v, dict):
+        return {k: _device_tree(x, depth + 1) for k, x in v.items()}
+    if depth < 5 and isinstance(v, (list, tuple)):
+        return [_device_tree(x, depth + 1) for x in v]
+    return None
+
+
 class FastRenderer:
     """Differentiable caustic of the displaced top on the plate z = 0.
 
@@ -195,7 +222,6 @@ class FastRenderer:
         self._seed = int(seed)
         self._calls = 0
         self.lamp_diameter_mm = 0.0  # > 0: each sample sees its own point of a disk lamp
-        self._lamp_calls = 0
         self.n_samples, self._incident = self._incident_estimate()
 
     def _incident_estimate(self) -> tuple[int, float]:
@@ -248,16 +274,15 @@ class FastRenderer:
         dr.eval(*cells)
         return cells, int(keep.sum()), dx, dy
 
-    def _device_samples(self, k: int):
-        """Sample set ``k`` made on the device: one sample jittered in each cell from
-        (seed, k) (at the cell's centre without jitter), its undisplaced geometry
-        (``_top_terms``) and its weight (the cell's area; 0 outside the footprint)."""
+    def _device_samples(self, key):
+        """The sample set of TEA ``key`` made on the device: one sample jittered in each cell
+        (at the cell's centre without jitter), its undisplaced geometry (``_top_terms``) and
+        its weight (the cell's area; 0 outside the footprint)."""
         mi, dr = self.mi, self.dr
         (ii, jj), n, dx, dy = self._cells
         hx, hy = self.shape.half_extents
         if self._jitter:
             idx = dr.arange(mi.UInt32, n)
-            key = self._set_key(k)
             u = mi.sample_tea_float32(idx, key, 4)
             v = mi.sample_tea_float32(idx, key + 1, 4)
         else:
@@ -268,15 +293,29 @@ class FastRenderer:
         weight = dr.select(bd >= 0.0, dx * dy, 0.0)  # inside the footprint
         return x, y, z0, zx, zy, fade, fade_x, fade_y, weight
 
-    def _inputs(self, h, sample_set: int | None) -> tuple:
-        """``h`` as a tensor levelled by the finish, and this call's sample set (the next
-        one, unless ``sample_set`` names it)."""
+    def _inputs(self, h, sample_set: int | None, key=None) -> tuple:
+        """``h`` as a tensor levelled by the finish, and this call's sample set's TEA key:
+        ``key`` when given (``next_key``'s), else that of ``sample_set``, else of the next
+        set."""
         if not isinstance(h, self.mi.TensorXf):
             h = self.mi.TensorXf(np.asarray(h, dtype=np.float32))
-        if sample_set is None:
-            sample_set = self._calls
-            self._calls += 1
-        return self._finish_blur(h), int(sample_set)
+        if key is None:
+            key = self.next_key() if sample_set is None else self._set_key(int(sample_set))
+        return self._finish_blur(h), key
+
+    def next_key(self):
+        """The TEA key of the next fresh sample set (each call advances it): what ``render``
+        without a sample set uses, for a caller that passes ``key`` itself (a frozen step,
+        ``optimize``)."""
+        self._calls += 1
+        return self._set_key(self._calls - 1)
+
+    def device_state(self) -> dict:
+        """The renderer's device arrays (its caches included), as a tree of dicts and lists:
+        the inputs a frozen function (``drjit.freeze``) that renders with it must be given,
+        since it may not read device arrays it was not passed. Render once first, so that
+        the caches for the heightmap's size exist."""
+        return {k: _device_tree(v) for k, v in vars(self).items() if _has_device(v)}
 
     def _set_key(self, k: int):
         """The TEA key of sample set ``k``, opaque: a literal would make every call a new
@@ -318,7 +357,7 @@ class FastRenderer:
         arr = apply_taps(dr, h.array, self._cache[key])
         return mi.TensorXf(arr, shape=(ny, nx))
 
-    def render(self, h, sample_set: int | None = None):
+    def render(self, h, sample_set: int | None = None, key=None):
         """(H, W) flux (W) landing in each extent pixel for heights ``h`` ((ny, nx) mm).
 
         Every call jitters a fresh sample set on the device (set k = the call's number), so an
@@ -326,11 +365,12 @@ class FastRenderer:
         cycled: the surface grew relief that lit those rays' pixels and showed as speckle
         under every other ray (text on the half-cylinder, judge SSIM 0.50 with four sets,
         0.57 with sixteen, fresh sets: see the commit). ``sample_set`` picks a set
-        explicitly, for deterministic renders.
+        explicitly, for deterministic renders; ``key`` (``next_key``) gives the set's key
+        itself.
         """
         mi, dr = self.mi, self.dr
-        h, k = self._inputs(h, sample_set)
-        x, y, z0, zx, zy, fade, fade_x, fade_y, weight = self._device_samples(k)
+        h, key = self._inputs(h, sample_set, key)
+        x, y, z0, zx, zy, fade, fade_x, fade_y, weight = self._device_samples(key)
         ny, nx = h.shape
         hxm, hym = self.shape.half_extents
         # the heightmap's Catmull-Rom cell of each sample and the position in it
@@ -363,7 +403,7 @@ class FastRenderer:
         Fx = zx + fade_x * hv + fade * hdx
         Fy = zy + fade_y * hv + fade * hdy
         P = V(x, y, z0 + Fv)
-        return self._transport(P, V(-Fx, -Fy, 1.0), weight)
+        return self._transport(P, V(-Fx, -Fy, 1.0), weight, key)
 
     def _printed(self, P, N):
         """The surface samples (P, N) as printed in layers and levelled by the finish of
@@ -418,19 +458,18 @@ class FastRenderer:
         a = 1.0 + csum
         return P, (V(a * N.x, N.y, N.z) if axis == "x" else V(N.x, a * N.y, N.z))
 
-    def _lamp_points(self, n: int):
+    def _lamp_points(self, n: int, key):
         """Where each of ``n`` samples' light comes from: the lamp's centre (0, 0, H), or,
         for a disk lamp (``lamp_diameter_mm`` > 0), a point drawn uniformly over the
-        horizontal disk, afresh every call: the expected image is the disk lamp's."""
+        horizontal disk, from the sample set's ``key`` (so afresh with every set): the
+        expected image is the disk lamp's."""
         mi, dr = self.mi, self.dr
         H = self.light_height_mm
         radius = 0.5 * float(self.lamp_diameter_mm)
         if radius <= 0.0:
             return mi.Vector3f(0.0, 0.0, H)
-        self._lamp_calls += 1
-        key = dr.opaque(mi.UInt32, (self._seed * 2_654_435 + 104_729 * self._lamp_calls
-                                    + 77) & 0xFFFFFFFF)
-        a, b = mi.sample_tea_32(dr.arange(mi.UInt32, n), key, 4)  # two words, one hash
+        lamp_key = key * 2_654_435_761 + 104_729  # another stream than the samples'
+        a, b = mi.sample_tea_32(dr.arange(mi.UInt32, n), lamp_key, 4)  # two words, one hash
 
         def unit(w):  # 23 random mantissa bits: a float in [0, 1)
             return dr.reinterpret_array(mi.Float, (w >> 9) | 0x3F800000) - 1.0
@@ -439,13 +478,14 @@ class FastRenderer:
         sa, ca = dr.sincos(2.0 * math.pi * unit(b))
         return mi.Vector3f(rho * ca, rho * sa, H)
 
-    def _transport(self, P, N, weight):
+    def _transport(self, P, N, weight, key):
         """The caustic image of surface samples at ``P`` with area vectors ``N`` (pointing up
-        and out, area per unit of ``weight``): refraction, Fresnel, the walls, the splat.
+        and out, area per unit of ``weight``), of the sample set ``key``: refraction,
+        Fresnel, the walls, the splat.
         With a ``print_block`` the samples are first printed and finished (``_printed``)."""
         mi, dr = self.mi, self.dr
         P, N = self._printed(P, N)
-        D = P - self._lamp_points(dr.width(P.x))
+        D = P - self._lamp_points(dr.width(P.x), key)
         dist2 = dr.squared_norm(D)
         dist = dr.sqrt(dist2)
         cosN = -dr.dot(D, N)

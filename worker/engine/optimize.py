@@ -31,6 +31,7 @@ from .params import DesignParams
 from .shapes import Shape, resample_heightmap
 
 ROOT_EPS = 0.01  # of the unit mean: keeps the root's gradient finite at black
+FREEZE = True  # iterations after a renderer's first replay its kernels (``_frozen_step``)
 
 
 class Cancelled(Exception):
@@ -180,8 +181,8 @@ def optimize(
         opt = mi.ad.Adam(lr=lr0)
         opt["h"] = mi.TensorXf(h_np.astype(np.float32))
         span = level_iterations(level, params)
+        frozen: dict[int, tuple[Any, Any]] = {}  # per renderer of this level
         decay = level == len(levels) - 1 and params.final_lr_decay < 1.0
-        # 5-point Laplacian filter in metres (poster's unit), on the grid as it is.
         while it < params.iterations and level_of(it, params) == level:
             if decay:
                 opt.set_learning_rate(lr0 * final_lr_factor((it - span.start) / len(span),
@@ -192,29 +193,25 @@ def optimize(
                     on_checkpoint(state)
                 raise Cancelled("the design was cancelled")
             h = opt["h"]
-            img = level_renderer.render(h)
-            mean = dr.maximum(dr.mean(img, axis=None), 1e-30)
-            diff = img / mean - t_unit
-            image_loss = dr.sum(diff * diff, axis=None) / npix
-            if dark > 0:  # the same on square roots: a dim background costs as a bright one
-                droot = dr.sqrt(img / mean + ROOT_EPS) - dr.sqrt(t_unit + ROOT_EPS)
-                image_loss = image_loss + dark * dr.sum(droot * droot, axis=None) / npix
-            if lam > 0:
-                hm = h * 1e-3
-                lap = (hm[2:, 1:-1] + hm[:-2, 1:-1] + hm[1:-1, 2:] + hm[1:-1, :-2]
-                       - 4.0 * hm[1:-1, 1:-1])
-                smooth_loss = lam * dr.sum(smoothing_penalty(lap, crease),
-                                           axis=None) / npix_final
-                loss = image_loss + smooth_loss
+            r = level_renderer.pick() if hasattr(level_renderer, "pick") else level_renderer
+            if id(r) in frozen:  # the same step, its kernels replayed (``_frozen_step``)
+                step, state = frozen[id(r)]
+                grad, img, image_loss, smooth_loss = step(
+                    dr.detach(h), r.next_key(), t_unit, state, lam, dark, crease, npix,
+                    npix_final)
+                dr.set_grad(h, grad)
             else:
-                smooth_loss = None
-                loss = image_loss
-            dr.backward(loss)
+                img = r.render(h)
+                image_loss, smooth_loss = _loss_terms(dr, h, img, t_unit, lam, dark, crease,
+                                                      npix, npix_final)
+                dr.backward(image_loss + smooth_loss)
+                if FREEZE and hasattr(r, "device_state"):  # its caches exist now
+                    frozen[id(r)] = (_frozen_step(dr, r), r.device_state())
             opt.step()
             opt["h"] = dr.clip(opt["h"], lo_t, hi_t)
             it += 1
             li = float(image_loss.array[0])
-            ls = float(smooth_loss.array[0]) if smooth_loss is not None else 0.0
+            ls = float(smooth_loss.array[0])
             if not math.isfinite(li + ls):
                 raise RuntimeError("the optimisation diverged (loss is not finite)")
             losses.append((it, li + ls, li))
@@ -232,6 +229,42 @@ def optimize(
     if h_np.shape != final_grid:
         h_np = resample_heightmap(h_np, *final_grid)
     return State(h_np, it, losses, time.perf_counter() - t_start)
+
+
+def _loss_terms(dr: Any, h: Any, img: Any, t_unit: Any, lam: float, dark: float,
+                crease: float, npix: float, npix_final: float) -> tuple[Any, Any]:
+    """Eq. (1)'s two terms for heights ``h`` (mm) and their caustic ``img``: the image term
+    (with the square roots' term when ``dark``) and the smoothing term (0 when ``lam`` is)."""
+    mean = dr.maximum(dr.mean(img, axis=None), 1e-30)
+    diff = img / mean - t_unit
+    image_loss = dr.sum(diff * diff, axis=None) / npix
+    if dark > 0:  # the same on square roots: a dim background costs as a bright one
+        droot = dr.sqrt(img / mean + ROOT_EPS) - dr.sqrt(t_unit + ROOT_EPS)
+        image_loss = image_loss + dark * dr.sum(droot * droot, axis=None) / npix
+    if lam <= 0:
+        return image_loss, image_loss * 0.0
+    hm = h * 1e-3  # 5-point Laplacian filter in metres (the poster's unit), on the grid
+    lap = hm[2:, 1:-1] + hm[:-2, 1:-1] + hm[1:-1, 2:] + hm[1:-1, :-2] - 4.0 * hm[1:-1, 1:-1]
+    return image_loss, lam * dr.sum(smoothing_penalty(lap, crease), axis=None) / npix_final
+
+
+def _frozen_step(dr: Any, renderer: Any) -> Any:
+    """One iteration's render, loss and gradient with ``renderer`` as a frozen function
+    (``drjit.freeze``): traced and compiled on its first call, its kernels replayed on the
+    next ones (for the same heightmap size), with the heights, the sample set's key, the
+    target and ``renderer.device_state()`` as its inputs. Tracing the renderer in Python
+    was a third of a coarse level's iteration and a sixth of the last level's."""
+
+    def step(h: Any, key: Any, t_unit: Any, state: Any, lam: float, dark: float,
+             crease: float, npix: float, npix_final: float) -> tuple[Any, Any, Any, Any]:
+        dr.enable_grad(h)
+        img = renderer.render(h, key=key)
+        image_loss, smooth_loss = _loss_terms(dr, h, img, t_unit, lam, dark, crease, npix,
+                                              npix_final)
+        dr.backward(image_loss + smooth_loss)
+        return dr.grad(h), dr.detach(img), dr.detach(image_loss), dr.detach(smooth_loss)
+
+    return dr.freeze(step)
 
 
 def final_lr_factor(frac: float, floor: float) -> float:
