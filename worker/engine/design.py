@@ -100,11 +100,7 @@ def design(
     if start.optimised is not None:  # resumed after its optimisation had ended
         opt = start.optimised
     else:
-        with ThreadPoolExecutor(1, thread_name_prefix="final-renderer") as pool:
-            final = pool.submit(_final_renderer, run.p)  # built while the start, the
-            if prm.init == "ot":                          # coarse levels run
-                start = run.stage("init", _ot_start, start)
-            opt = run.stage("optimize", _optimise, start, final)
+        start, opt = _init_and_optimise(run, start)
     exported = run.stage("export", _export, opt)
     verified = run.stage("verify", _verify, exported)
     printed = (run.stage("verify_printed", _verify_printed, exported, verified)
@@ -112,6 +108,17 @@ def design(
     dessert = run.stage("dessert", _dessert, exported, verified) if prm.dessert_px else None
     tol = run.stage("tolerance", _tolerance, verified)
     return run.finish(_result(run, start, opt, exported, verified, printed, dessert, tol))
+
+
+def _init_and_optimise(run: _Run, start: Start) -> tuple[Start, Optimised]:
+    """The stages init (the OT start, unless the request starts flat) and optimize, with the
+    last level's renderer built in a thread meanwhile; it is freed on return, before the
+    checks (its device arrays are a third of the design's peak memory)."""
+    with ThreadPoolExecutor(1, thread_name_prefix="final-renderer") as pool:
+        final = pool.submit(_final_renderer, run.p)
+        if run.p.params.init == "ot":
+            start = run.stage("init", _ot_start, start)
+        return start, run.stage("optimize", _optimise, start, final)
 
 
 class _Run:

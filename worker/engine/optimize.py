@@ -31,7 +31,10 @@ from .params import DesignParams
 from .shapes import Shape, resample_heightmap
 
 ROOT_EPS = 0.01  # of the unit mean: keeps the root's gradient finite at black
-FREEZE = True  # iterations after a renderer's first replay its kernels (``_frozen_step``)
+# A coarse level's iterations after its renderer's first replay its kernels
+# (``_frozen_step``). The last level's are traced: frozen they were 10-15 % faster, but their
+# recordings kept 0.2-0.35 GB alive into the checks (peak 1.07 -> 1.3 GB).
+FREEZE = True
 
 
 class Cancelled(Exception):
@@ -205,8 +208,8 @@ def optimize(
                 image_loss, smooth_loss = _loss_terms(dr, h, img, t_unit, lam, dark, crease,
                                                       npix, npix_final)
                 dr.backward(image_loss + smooth_loss)
-                if FREEZE and hasattr(r, "device_state"):  # its caches exist now
-                    frozen[id(r)] = (_frozen_step(dr, r), r.device_state())
+                if FREEZE and level < len(levels) - 1 and hasattr(r, "device_state"):
+                    frozen[id(r)] = (_frozen_step(dr, r), r.device_state())  # caches built
             opt.step()
             opt["h"] = dr.clip(opt["h"], lo_t, hi_t)
             it += 1
@@ -224,7 +227,9 @@ def optimize(
                 on_checkpoint(State(_host(opt["h"]), it, losses,
                                     time.perf_counter() - t_start))
         h_np = _host(opt["h"])  # copied to the host once a level, not every iteration
-        del opt
+        for step, _ in frozen.values():
+            step.clear()
+        del opt, frozen
     final_grid = levels[-1]
     if h_np.shape != final_grid:
         h_np = resample_heightmap(h_np, *final_grid)
@@ -252,8 +257,8 @@ def _frozen_step(dr: Any, renderer: Any) -> Any:
     """One iteration's render, loss and gradient with ``renderer`` as a frozen function
     (``drjit.freeze``): traced and compiled on its first call, its kernels replayed on the
     next ones (for the same heightmap size), with the heights, the sample set's key, the
-    target and ``renderer.device_state()`` as its inputs. Tracing the renderer in Python
-    was a third of a coarse level's iteration and a sixth of the last level's."""
+    target and ``renderer.device_state()`` as its inputs: tracing the renderer in Python
+    was half of a coarse level's iteration."""
 
     def step(h: Any, key: Any, t_unit: Any, state: Any, lam: float, dark: float,
              crease: float, npix: float, npix_final: float) -> tuple[Any, Any, Any, Any]:
