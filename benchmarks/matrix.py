@@ -15,7 +15,8 @@ also has the figures unblurred, under "unblurred") and, for line art, by its str
 pixel of the target, unblurred). It prints one row per cell and a table, and writes
 ``matrix.md``, ``matrix.json`` and a picture per cell (``SHAPE-TARGET.png``: the target, the
 exported jelly's caustic and the printed and finished one, each also at 5x gain, which
-shows the haze) to ``--work``.
+shows the haze) to ``--work``, and the judge's images as arrays to the cell's design folder
+(``SHAPE-TARGET/judge.npz``: target, exported, finished).
 """
 
 from __future__ import annotations
@@ -87,6 +88,8 @@ def run_cell(shape: str, name: str, path: Path, a: argparse.Namespace) -> dict:
                               if line_art else None}
         shown.append(pv.finished)
     sheet(p.target, shown, Path(a.work) / f"{shape}-{name}.png")
+    np.savez_compressed(out / "judge.npz", target=p.target, exported=image,
+                        **({"finished": pv.finished} if a.printed else {}))
     return {"shape": shape, "target": name, "ssim": round(judge["ssim"], 4),
             "correlation": round(judge["correlation"], 4),
             "unblurred": {k: round(v, 4) for k, v in sharp.items()}, "stray_light": stray,

@@ -284,3 +284,22 @@ def test_resume_after_the_optimisation_goes_straight_to_the_export(tmp_path):
     assert "optimize" not in {e.stage for e in events}
     assert np.array_equal(np.load(tmp_path / "heightmap.npy"), h)
     assert result["optimizer_vs_mesh"]["correlation"] > 0.5
+
+
+def test_haze_term_pulls_the_background_light_toward_the_strokes():
+    # the same design with and without the haze term, judged by stray light (the share far
+    # from every stroke) on rays the optimiser never saw
+    from worker.engine.fastrender import FastRenderer
+    from worker.engine.metrics import stray_light
+
+    target = np.clip((ring_target() - 0.05) / 0.95, 0.0, 1.0)
+    stray = {}
+    for w in (0.0, 10.0):
+        params = tiny(init="flat", iterations=60, spp=16, smoothing=3e7, dark_weight=0.0,
+                      haze_weight=w)
+        p, _, st, _ = run_optimizer(params, target)
+        judge = FastRenderer(p.shape, params.light_height_mm, params.ior, p.extent_mm,
+                             p.image_hw, 32, seed=99)
+        img = judge.render(st.heightmap.astype(np.float32), sample_set=0).numpy()
+        stray[w] = stray_light(img, p.target)
+    assert stray[10.0] < 0.5 * stray[0.0], stray

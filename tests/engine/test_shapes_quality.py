@@ -175,3 +175,28 @@ def test_stray_light_counts_the_light_far_from_every_stroke():
     assert 0.0 < stray_light(blurred, t) < stray_light(haze + blurred, t)
     with pytest.raises(ValueError, match="differ"):
         stray_light(t[:-1], t)
+
+
+def test_haze_potential_is_the_distance_past_the_margin_from_the_nearest_stroke():
+    from worker.engine.optimize import haze_potential
+
+    t = np.zeros((9, 20))
+    t[:, 3] = 1.0  # one lit column; a dim grey below half the white counts as background
+    t[:, 15] = 0.4
+    pot = haze_potential(t, margin_px=1.0)
+    np.testing.assert_array_equal(pot[:, 3], 0.0)  # on the stroke
+    np.testing.assert_array_equal(pot[:, 4], 0.0)  # within the margin
+    np.testing.assert_allclose(pot[4, 5:], np.arange(1, 16))  # one more per pixel away
+    np.testing.assert_allclose(pot[4, :3], [2.0, 1.0, 0.0])
+    np.testing.assert_allclose(haze_potential(t, 1.0, px_scale=4.0), 4.0 * pot)
+
+
+def test_haze_weight_is_auto_for_line_art_off_for_photographs_and_can_be_overridden():
+    t = text_like()
+    assert auto.resolved_haze_weight(None, t, "cube") == auto.LINE_ART_HAZE_WEIGHT > 0
+    assert (auto.resolved_haze_weight(None, t, "hemisphere")
+            == auto.LINE_ART_HAZE_WEIGHT_BY_SHAPE["hemisphere"] > 0)
+    photo = np.random.default_rng(0).uniform(0.0, 1.0, (32, 32))
+    assert auto.resolved_haze_weight(None, photo, "cube") == 0.0
+    assert auto.resolved_haze_weight(2.5, photo, "cube") == 2.5
+    assert auto.resolved_haze_weight(0.0, t, "cube") == 0.0

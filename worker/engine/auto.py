@@ -14,6 +14,10 @@ C1 = (0.01 L)^2 and L the target's unit-mean white (about 7 for text), so a haze
 of the strokes scores 0.1 over most of the picture. ``resolved_dark_weight`` adds, for line
 art, the squared error of square roots, on which that haze costs about what a bright error
 costs.
+``resolved_haze_weight`` adds the background's light times its distance from the nearest
+stroke: a per-pixel error, squared or on roots, only spreads a haze evenly over the black
+(each ray's gradient comes from its own pixel's neighbours), while this pulls every ray of
+it toward the strokes.
 """
 
 from __future__ import annotations
@@ -45,6 +49,12 @@ CREASE_BY_SHAPE = {"cube": 0.0}
 # crease, 8 draws every shape's line art sharper than 3, and 15 no sharper than 8
 # (benchmarks/results-haze).
 LINE_ART_DARK_WEIGHT = 8.0
+# The haze term's weight for line art (optimize.haze_potential; benchmarks/results-haze).
+# The box shapes take it strongly; the hemisphere less: pulled harder, its flanks bend light
+# outward into paths that meet the top again from inside (which the fast renderer does not
+# follow), and those scatter a haze of their own.
+LINE_ART_HAZE_WEIGHT = 3.0
+LINE_ART_HAZE_WEIGHT_BY_SHAPE = {"hemisphere": 0.3}
 
 
 def line_art_share(target: np.ndarray) -> float:
@@ -85,6 +95,17 @@ def resolved_dark_weight(dark_weight: float | None, target: np.ndarray) -> float
     if dark_weight is not None:
         return float(dark_weight)
     return LINE_ART_DARK_WEIGHT * line_art_share(target)
+
+
+def resolved_haze_weight(haze_weight: float | None, target: np.ndarray,
+                         shape_kind: str | None = None) -> float:
+    """The weight of the haze term: the given one, or for None the shape's line-art weight
+    (``LINE_ART_HAZE_WEIGHT_BY_SHAPE``, default ``LINE_ART_HAZE_WEIGHT``) times
+    ``line_art_share(target)`` (0 for a photograph)."""
+    if haze_weight is not None:
+        return float(haze_weight)
+    w = LINE_ART_HAZE_WEIGHT_BY_SHAPE.get(shape_kind or "", LINE_ART_HAZE_WEIGHT)
+    return w * line_art_share(target)
 
 
 def resolved_crease(crease: float | None, shape_kind: str | None = None) -> float:

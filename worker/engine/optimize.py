@@ -12,6 +12,11 @@ a mean squared error of unit-mean images: independent of the light's power.
 The fast presets replace ``(L h)^2`` by ``smoothing_penalty``'s Charbonnier term, the same
 for small Laplacians and linear beyond ``params.crease`` (``paper`` keeps the poster's).
 
+Line art adds two image terms (weights from ``auto``; 0 for a photograph): the squared
+error of square roots (``dark_weight``), and the light on the target's black background
+times its distance from the nearest stroke (``haze_weight``, ``haze_potential``), whose
+gradient pulls each ray of a haze toward the strokes.
+
 Heights are held in millimetres; Adam's step is invariant to the gradient's scale, so a
 learning rate of 0.03 mm is the poster's 3e-5 (in metres).
 """
@@ -26,11 +31,12 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from .auto import resolved_crease, resolved_dark_weight, resolved_smoothing
+from .auto import resolved_crease, resolved_dark_weight, resolved_haze_weight, resolved_smoothing
 from .params import DesignParams
 from .shapes import Shape, resample_heightmap
 
 ROOT_EPS = 0.01  # of the unit mean: keeps the root's gradient finite at black
+HAZE_MARGIN_PX = 1.0  # the haze term spares light this close to a stroke (its blurred edge)
 
 
 class Cancelled(Exception):
@@ -149,6 +155,8 @@ def optimize(
     levels = level_resolutions(shape, params)
     lam = resolved_smoothing(params.smoothing, target, shape.kind)
     dark = resolved_dark_weight(params.dark_weight, target)
+    haze = resolved_haze_weight(params.haze_weight, target, shape.kind)
+    final_long = max(np.shape(target))
     crease = resolved_crease(params.crease, shape.kind)
 
     h_np = np.asarray(state.heightmap, np.float64)
@@ -172,7 +180,11 @@ def optimize(
             level_renderer, level_target = views(level)
             t_unit, npix = unit(level_target)
         else:
-            level_renderer = renderer
+            level_renderer, level_target = renderer, target
+        if haze > 0:
+            pot = mi.TensorXf(haze_potential(level_target, HAZE_MARGIN_PX,
+                                             final_long / max(np.shape(level_target)))
+                              .astype(np.float32))
         lr0 = params.learning_rate * params.level_lr_scale ** level
         opt = mi.ad.Adam(lr=lr0)
         opt["h"] = mi.TensorXf(h_np.astype(np.float32))
@@ -196,6 +208,8 @@ def optimize(
             if dark > 0:  # the same on square roots: a dim background costs as a bright one
                 droot = dr.sqrt(img / mean + ROOT_EPS) - dr.sqrt(t_unit + ROOT_EPS)
                 image_loss = image_loss + dark * dr.sum(droot * droot, axis=None) / npix
+            if haze > 0:  # every background ray is pulled toward the nearest stroke
+                image_loss = image_loss + haze * dr.sum(img / mean * pot, axis=None) / npix
             if lam > 0:
                 hm = h * 1e-3
                 lap = (hm[2:, 1:-1] + hm[:-2, 1:-1] + hm[1:-1, 2:] + hm[1:-1, :-2]
@@ -255,6 +269,20 @@ def smoothing_penalty(lap: Any, crease: float) -> Any:
     if crease <= 0:
         return lap * lap
     return 2.0 * crease * crease * ((1.0 + (lap / crease) ** 2) ** 0.5 - 1.0)
+
+
+def haze_potential(target: np.ndarray, margin_px: float = 1.0,
+                   px_scale: float = 1.0) -> np.ndarray:
+    """(H, W) float: how far each pixel lies from the target's lit pixels (brighter than half
+    its white), less ``margin_px``, never negative, in pixels times ``px_scale`` (a coarse
+    level's pixels in the final image's). Light on it costs in proportion to the distance,
+    so the gradient pulls every ray of a black background toward the nearest stroke, however
+    far and however dim the haze (a per-pixel error only spreads a haze evenly)."""
+    from scipy import ndimage
+
+    t = np.asarray(target, np.float64)
+    dist = ndimage.distance_transform_edt(t <= 0.5 * float(t.max()))
+    return np.maximum(dist - margin_px, 0.0) * px_scale
 
 
 def laplacian_energy(h: np.ndarray) -> float:

@@ -82,6 +82,13 @@ class DesignParams(BaseModel):
         "from the target (auto.resolved_dark_weight: on for line art and text, off for a "
         "photograph); 0 switches it off.",
     )
+    haze_weight: float | None = Field(
+        None, ge=0.0, le=1000.0, description="Weight of a third image term, the light on "
+        "the target's black background times its distance (px) from the nearest lit pixel: "
+        "it pulls a haze toward the strokes however far and dim it is. None chooses it from "
+        "the target and the shape (auto.resolved_haze_weight: on for line art and text, off "
+        "for a photograph); 0 switches it off.",
+    )
     crease: float | None = Field(
         None, ge=0.0, le=1.0, description="Where the smoothing term turns from squared to "
         "linear: a Charbonnier penalty 2 c^2 (sqrt(1 + (L / c)^2) - 1) of each 5-point "
