@@ -10,7 +10,8 @@ Each cell runs ``design()`` (in this process, one after the other), then the jud
 separate Mitsuba render of the exported ``jelly.stl`` at ``--verify-rays`` rays per pixel
 (another seed than the engine's own verification), blurred by 1 px (a real lamp is not a
 point), scored against the target by SSIM and correlation (both at unit mean; matrix.json
-also has the figures unblurred, under "unblurred") and, for line art, by its stray light
+also has the figures unblurred, under "unblurred", and under "ceiling" what the target
+itself scores blurred so: a perfect caustic's figure) and, for line art, by its stray light
 (``metrics.stray_light``: the share of the picture's light more than 3 px from every lit
 pixel of the target, unblurred). It prints one row per cell and a table, and writes
 ``matrix.md``, ``matrix.json`` and a picture per cell (``SHAPE-TARGET.png``: the target, the
@@ -67,6 +68,7 @@ def run_cell(shape: str, name: str, path: Path, a: argparse.Namespace) -> dict:
                             seed=params.seed + 1000)
     image = np.asarray(r.image, np.float64)
     judge = fidelity(image, p.target, blur_px=1.0)
+    ceiling = fidelity(p.target, p.target, blur_px=1.0)  # a perfect caustic under the blur
     sharp = fidelity(image, p.target)
     line_art = line_art_share(p.target) >= 0.5
     stray = round(stray_light(image, p.target), 4) if line_art else None
@@ -93,6 +95,7 @@ def run_cell(shape: str, name: str, path: Path, a: argparse.Namespace) -> dict:
     return {"shape": shape, "target": name, "ssim": round(judge["ssim"], 4),
             "correlation": round(judge["correlation"], 4),
             "unblurred": {k: round(v, 4) for k, v in sharp.items()}, "stray_light": stray,
+            "ceiling": {k: round(v, 4) for k, v in ceiling.items()},
             "left_right": balance,
             "printed": printed,
             "printer": params.printer, "wall_s": round(wall, 1),
@@ -198,7 +201,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{s:18s} {n:10s} SSIM {row['ssim']:.3f}  corr {row['correlation']:.3f}  "
               f"printed+finished SSIM {fin.get('ssim', float('nan')):.3f}  corr "
               f"{fin.get('correlation', float('nan')):.3f}  stray light "
-              f"{'-' if stray is None else f'{100 * stray:.1f} %'}  wall {row['wall_s']:.1f} s",
+              f"{'-' if stray is None else f'{100 * stray:.1f} %'}  wall {row['wall_s']:.1f} s  "
+              f"(ceiling SSIM {row['ceiling']['ssim']:.3f})",
               flush=True)
     md = table(rows, shapes, [n for n in pics if any(c[1] == n for c in cells)])
     print(md)
