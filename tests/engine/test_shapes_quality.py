@@ -200,3 +200,30 @@ def test_haze_weight_is_auto_for_line_art_off_for_photographs_and_can_be_overrid
     assert auto.resolved_haze_weight(None, photo, "cube") == 0.0
     assert auto.resolved_haze_weight(2.5, photo, "cube") == 2.5
     assert auto.resolved_haze_weight(0.0, t, "cube") == 0.0
+
+
+def test_margin_density_sends_a_photographs_margin_light_into_the_picture_on_the_cube():
+    assert auto.margin_density(text_like(), "cube") == 1.0  # line art keeps its margin
+    assert auto.margin_density(photo_like(), "cube") == auto.PHOTO_MARGIN_DENSITY_BY_SHAPE[
+        "cube"] < 1.0
+    assert auto.margin_density(photo_like(), "hemisphere") == 1.0
+    sh = Shape.make("cube")
+    t = photo_like()
+    tau, _ = _canvas_density(sh, sh.default_extent(1.0), t, 0.0, margin=0.3)
+    pr = (tau.shape[0] - t.shape[0]) // 2
+    pc = (tau.shape[1] - t.shape[1]) // 2
+    inner = tau[pr:pr + t.shape[0], pc:pc + t.shape[1]]
+    np.testing.assert_allclose(tau.sum() - inner.sum(), 0.3 * (tau.size - t.size))
+
+
+def test_a_photographs_start_on_the_cube_brings_more_light_into_the_picture():
+    from worker.engine.ot import ot_transport_map
+
+    sh = Shape.make("cube")
+    ext = sh.default_extent(1.0)
+    share = {}
+    for m in (1.0, 0.3):
+        X, Y = ot_transport_map(sh, 300.0, ext, photo_like(), (32, 32), margin=m)
+        inside = (np.abs(X) <= ext[0] / 2) & (np.abs(Y) <= ext[1] / 2)
+        share[m] = inside.mean()
+    assert share[0.3] > share[1.0] + 0.1, share

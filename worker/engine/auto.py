@@ -55,6 +55,10 @@ LINE_ART_DARK_WEIGHT = 8.0
 # follow), and those scatter a haze of their own.
 LINE_ART_HAZE_WEIGHT = 3.0
 LINE_ART_HAZE_WEIGHT_BY_SHAPE = {"hemisphere": 0.3}
+# A photograph's start on the cube and the half-cylinder sends 70 % of the margin's light
+# into the picture (ot._canvas_density at 0.3); the hemisphere's printed picture and the
+# prism's correlation were worse for it, so they keep the flat density (benchmarks/results-haze).
+PHOTO_MARGIN_DENSITY_BY_SHAPE = {"cube": 0.3, "half_cylinder": 0.3}
 
 
 def line_art_share(target: np.ndarray) -> float:
@@ -106,6 +110,17 @@ def resolved_haze_weight(haze_weight: float | None, target: np.ndarray,
         return float(haze_weight)
     w = LINE_ART_HAZE_WEIGHT_BY_SHAPE.get(shape_kind or "", LINE_ART_HAZE_WEIGHT)
     return w * line_art_share(target)
+
+
+def margin_density(target: np.ndarray, shape_kind: str | None = None) -> float:
+    """The optimal-transport start's density over the margin between the picture and the
+    walls (``ot._canvas_density``; 1 is the flat top's own): 1 for line art, whose black
+    background's light goes there; for a photograph, which has no black to spare and draws
+    less grain with more of the light, the shape's ``PHOTO_MARGIN_DENSITY_BY_SHAPE``
+    (default 1); geometric between them by ``line_art_share``."""
+    photo = PHOTO_MARGIN_DENSITY_BY_SHAPE.get(shape_kind or "", 1.0)
+    w = line_art_share(target)
+    return float(math.exp((1.0 - w) * math.log(photo)))
 
 
 def resolved_crease(crease: float | None, shape_kind: str | None = None) -> float:

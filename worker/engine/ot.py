@@ -38,6 +38,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import fft, ndimage
 
+from .auto import margin_density
 from .fastrender import top_geometry
 from .shapes import Shape, resample_heightmap
 
@@ -127,17 +128,19 @@ def source_flux(shape: Shape, light_height_mm: float, x: np.ndarray, y: np.ndarr
 
 
 def _canvas_density(shape: Shape, extent_mm: tuple[float, float], t: np.ndarray,
-                    floor: float) -> tuple[np.ndarray, tuple[float, float]]:
+                    floor: float, margin: float = 1.0
+                    ) -> tuple[np.ndarray, tuple[float, float]]:
     """The density the light should have on the plate, and the canvas's half extents (mm).
 
     The canvas is the extent, padded (at the image's pixel pitch) to the shape's lit
     rectangle where that is larger (``Shape.lit_half_extents``; for the hemisphere the lit
     disk's bounding square, with ``EMPTY`` beyond the lit disk, where no light can go).
     Over the extent the density is the target plus ``floor`` of its mean, scaled to a mean
-    of 1; over the margin it is 1. So the top's light over the margin stays in the margin
-    and the rest forms the picture: on the hemisphere the steep flanks, which steer light
-    poorly, send theirs past the picture instead of onto its dark background
-    (benchmarks/results-haze). A margin density above 1, sending a dark background's light
+    of 1; over the margin it is ``margin`` (1: the flat top's density, so the top's light
+    over the margin stays in the margin and the rest forms the picture; below 1, some of the
+    margin's light is sent into the picture, see ``auto.margin_density``): on the hemisphere
+    the steep flanks, which steer light poorly, send theirs past the picture instead of onto
+    its dark background (benchmarks/results-haze). A margin density above 1, sending a dark background's light
     there from the start, made the start's relief scatter it instead (text on the cube)."""
     ex, ey = extent_mm
     H, W = t.shape
@@ -147,7 +150,7 @@ def _canvas_density(shape: Shape, extent_mm: tuple[float, float], t: np.ndarray,
     pc = max(0, int(round((lx - ex / 2) * W / ex)))
     pr = max(0, int(round((ly - ey / 2) * H / ey)))
     inner = t + floor * t.mean()
-    tau = np.pad(inner / inner.mean(), ((pr, pr), (pc, pc)), constant_values=1.0)
+    tau = np.pad(inner / inner.mean(), ((pr, pr), (pc, pc)), constant_values=margin)
     half = (ex / 2 * (W + 2 * pc) / W, ey / 2 * (H + 2 * pr) / H)
     if shape.kind == "hemisphere" and (pr or pc):  # no light reaches beyond the lit disk
         Hc, Wc = tau.shape
@@ -160,10 +163,12 @@ def _canvas_density(shape: Shape, extent_mm: tuple[float, float], t: np.ndarray,
 
 def ot_transport_map(shape: Shape, light_height_mm: float, extent_mm: tuple[float, float],
                      target: np.ndarray, grid_hw: tuple[int, int], floor: float = 0.02,
-                     passes: int = 4, steps: int = 16) -> tuple[np.ndarray, np.ndarray]:
+                     passes: int = 4, steps: int = 16, margin: float | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
     """Screen points (X, Y) in mm, each (ny, nx), where each heightmap vertex should send
     its light: onto the canvas of ``_canvas_density`` (the extent, and the margin between
-    it and the walls where the shape leaves one)."""
+    it and the walls where the shape leaves one, at density ``margin``; None takes
+    ``auto.margin_density(target, shape.kind)``)."""
     ny, nx = grid_hw
     x, y = shape.grid_xy(ny, nx)
     hx, hy = shape.half_extents
@@ -171,6 +176,8 @@ def ot_transport_map(shape: Shape, light_height_mm: float, extent_mm: tuple[floa
     if t.ndim == 3:
         t = t[..., :3].mean(axis=-1)
     t = np.nan_to_num(np.maximum(t, 0.0))
+    if margin is None:
+        margin = margin_density(t, shape.kind)
     long_side = max(max(t.shape), 1)
     cap = max(64, max(ny, nx))
     if long_side > cap:
@@ -179,7 +186,7 @@ def ot_transport_map(shape: Shape, light_height_mm: float, extent_mm: tuple[floa
         H, W = (max(4, round(t.shape[0] * cap / long_side)),
                 max(4, round(t.shape[1] * cap / long_side)))
         t = resize(t, (H, W), anti_aliasing=True)
-    tau, (cx, cy) = _canvas_density(shape, extent_mm, t, floor)
+    tau, (cx, cy) = _canvas_density(shape, extent_mm, t, floor, margin)
     H, W = tau.shape
 
     # the source, 2x supersampled over the vertex grid (cell-centred sub-points)
