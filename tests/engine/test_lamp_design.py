@@ -51,8 +51,11 @@ def test_result_records_the_lamp_and_judges_the_picture_under_it(lamp_design):
     point = scene.render(*args, seed=prm.seed + 1).image
     # the design's verification is that render under the 10 mm lamp (the same rays) ...
     assert result["fidelity"]["correlation"] == pytest.approx(pearson(under, p.target), abs=2e-3)
-    # ... and not the point lamp's
-    assert abs(pearson(point, p.target) - pearson(under, p.target)) > 5e-3
+    # ... and not the point lamp's: the verification's picture (caustic.npy) is that render,
+    # which differs from the point lamp's (their correlations may differ by little)
+    caustic = np.load(out / "caustic.npy")
+    np.testing.assert_allclose(caustic, under, rtol=1e-5, atol=1e-6 * float(under.max()))
+    assert np.abs(caustic - point).max() > 0.05 * float(point.max())
 
 
 def test_tolerance_is_after_the_best_shift_and_scale_with_lamp_sizes(lamp_design):
