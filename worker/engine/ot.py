@@ -140,8 +140,9 @@ def _canvas_density(shape: Shape, extent_mm: tuple[float, float], t: np.ndarray,
     over the margin stays in the margin and the rest forms the picture; below 1, some of the
     margin's light is sent into the picture, see ``auto.margin_density``): on the hemisphere
     the steep flanks, which steer light poorly, send theirs past the picture instead of onto
-    its dark background (benchmarks/results-haze). A margin density above 1, sending a dark background's light
-    there from the start, made the start's relief scatter it instead (text on the cube)."""
+    its dark background (benchmarks/results-haze). A margin density above 1, sending a dark
+    background's light there from the start, made the start's relief scatter it instead
+    (text on the cube)."""
     ex, ey = extent_mm
     H, W = t.shape
     top = t.max()

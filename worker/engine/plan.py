@@ -11,7 +11,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import images
-from .auto import resolved_crease, resolved_dark_weight, resolved_haze_weight, resolved_smoothing
+from .auto import (
+    margin_density,
+    resolved_crease,
+    resolved_dark_weight,
+    resolved_haze_weight,
+    resolved_smoothing,
+)
 from .mold import BED_MM
 from .params import DesignParams
 from .printers import get_printer
@@ -82,7 +88,8 @@ def plan(target: np.ndarray, params: DesignParams) -> Plan:
     digest.update(repr((resolved_smoothing(params.smoothing, tgt, shape.kind),
                         resolved_dark_weight(params.dark_weight, tgt),
                         resolved_crease(params.crease, shape.kind),
-                        resolved_haze_weight(params.haze_weight, tgt, shape.kind))).encode())
+                        resolved_haze_weight(params.haze_weight, tgt, shape.kind),
+                        margin_density(tgt, shape.kind))).encode())
     print_block = get_printer(params.printer).print_block(shape)
     return Plan(params, shape, (ex, ey), image_hw, tgt, digest.hexdigest()[:16], print_block)
 
