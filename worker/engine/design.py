@@ -553,10 +553,10 @@ def _level_views(p: Plan, final: Callable[[], Any], levels: list[tuple[int, int]
     """Per-level (renderer, target) for the fast renderer; None for the Mitsuba renderer.
 
     The last level renders with ``final()`` (the full-size image; the mesh's facets when the
-    design is mesh-aware), asked for when that level begins. Coarser levels render the smooth heightmap at the level's own
-    resolution (at least MIN_LEVEL_RENDER px) at the preset's rays per pixel: a coarse
-    heightmap shapes only a coarse picture, and a sixteenth of the full image's rays draws
-    it as well (commit 9d7c84e has the figures)."""
+    design is mesh-aware), asked for when that level begins. Coarser levels render the
+    smooth heightmap at the level's own resolution (at least MIN_LEVEL_RENDER px) at the
+    preset's rays per pixel: a coarse heightmap shapes only a coarse picture, and a
+    sixteenth of the full image's rays draws it as well (commit 9d7c84e has the figures)."""
     if p.params.renderer != "fast":
         return None
     prm = p.params

@@ -12,6 +12,11 @@ a mean squared error of unit-mean images: independent of the light's power.
 The fast presets replace ``(L h)^2`` by ``smoothing_penalty``'s Charbonnier term, the same
 for small Laplacians and linear beyond ``params.crease`` (``paper`` keeps the poster's).
 
+Line art adds two image terms (weights from ``auto``; 0 for a photograph): the squared
+error of square roots (``dark_weight``), and the light on the target's black background
+times its distance from the nearest stroke (``haze_weight``, ``haze_potential``), whose
+gradient pulls each ray of a haze toward the strokes.
+
 Heights are held in millimetres; Adam's step is invariant to the gradient's scale, so a
 learning rate of 0.03 mm is the poster's 3e-5 (in metres).
 """
@@ -26,11 +31,12 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from .auto import resolved_crease, resolved_dark_weight, resolved_smoothing
+from .auto import resolved_crease, resolved_dark_weight, resolved_haze_weight, resolved_smoothing
 from .params import DesignParams
 from .shapes import Shape, resample_heightmap
 
 ROOT_EPS = 0.01  # of the unit mean: keeps the root's gradient finite at black
+HAZE_MARGIN_PX = 1.0  # the haze term spares light this close to a stroke (its blurred edge)
 # A coarse level's iterations after its renderer's first replay its kernels
 # (``_frozen_step``). The last level's are traced: frozen they were 10-15 % faster, but their
 # recordings kept 0.2-0.35 GB alive into the checks (peak 1.07 -> 1.3 GB).
@@ -154,6 +160,8 @@ def optimize(
     levels = level_resolutions(shape, params)
     lam = resolved_smoothing(params.smoothing, target, shape.kind)
     dark = resolved_dark_weight(params.dark_weight, target)
+    haze = resolved_haze_weight(params.haze_weight, target, shape.kind)
+    final_long = max(np.shape(target))
     crease = resolved_crease(params.crease, shape.kind)
 
     h_np = np.asarray(state.heightmap, np.float64)
@@ -177,9 +185,12 @@ def optimize(
             level_renderer, level_target = views(level)
             t_unit, npix = unit(level_target)
         elif renderer is not None:
-            level_renderer = renderer
+            level_renderer, level_target = renderer, target
         else:
             raise ValueError("optimize needs a renderer or per-level views")
+        pot = (mi.TensorXf(haze_potential(level_target, HAZE_MARGIN_PX,
+                                          final_long / max(np.shape(level_target)))
+                           .astype(np.float32)) if haze > 0 else None)
         lr0 = params.learning_rate * params.level_lr_scale ** level
         opt = mi.ad.Adam(lr=lr0)
         opt["h"] = mi.TensorXf(h_np.astype(np.float32))
@@ -200,13 +211,13 @@ def optimize(
             if id(r) in frozen:  # the same step, its kernels replayed (``_frozen_step``)
                 step, state = frozen[id(r)]
                 grad, img, image_loss, smooth_loss = step(
-                    dr.detach(h), r.next_key(), t_unit, state, lam, dark, crease, npix,
-                    npix_final)
+                    dr.detach(h), r.next_key(), t_unit, pot, state, lam, dark, haze, crease,
+                    npix, npix_final)
                 dr.set_grad(h, grad)
             else:
                 img = r.render(h)
-                image_loss, smooth_loss = _loss_terms(dr, h, img, t_unit, lam, dark, crease,
-                                                      npix, npix_final)
+                image_loss, smooth_loss = _loss_terms(dr, h, img, t_unit, pot, lam, dark,
+                                                      haze, crease, npix, npix_final)
                 dr.backward(image_loss + smooth_loss)
                 if FREEZE and level < len(levels) - 1 and hasattr(r, "device_state"):
                     frozen[id(r)] = (_frozen_step(dr, r), r.device_state())  # caches built
@@ -236,16 +247,20 @@ def optimize(
     return State(h_np, it, losses, time.perf_counter() - t_start)
 
 
-def _loss_terms(dr: Any, h: Any, img: Any, t_unit: Any, lam: float, dark: float,
-                crease: float, npix: float, npix_final: float) -> tuple[Any, Any]:
+def _loss_terms(dr: Any, h: Any, img: Any, t_unit: Any, pot: Any, lam: float, dark: float,
+                haze: float, crease: float, npix: float, npix_final: float
+                ) -> tuple[Any, Any]:
     """Eq. (1)'s two terms for heights ``h`` (mm) and their caustic ``img``: the image term
-    (with the square roots' term when ``dark``) and the smoothing term (0 when ``lam`` is)."""
+    (with the square roots' term when ``dark``, the haze term on the potential ``pot`` when
+    ``haze``) and the smoothing term (0 when ``lam`` is)."""
     mean = dr.maximum(dr.mean(img, axis=None), 1e-30)
     diff = img / mean - t_unit
     image_loss = dr.sum(diff * diff, axis=None) / npix
     if dark > 0:  # the same on square roots: a dim background costs as a bright one
         droot = dr.sqrt(img / mean + ROOT_EPS) - dr.sqrt(t_unit + ROOT_EPS)
         image_loss = image_loss + dark * dr.sum(droot * droot, axis=None) / npix
+    if haze > 0:  # every background ray is pulled toward the nearest stroke
+        image_loss = image_loss + haze * dr.sum(img / mean * pot, axis=None) / npix
     if lam <= 0:
         return image_loss, image_loss * 0.0
     hm = h * 1e-3  # 5-point Laplacian filter in metres (the poster's unit), on the grid
@@ -257,15 +272,16 @@ def _frozen_step(dr: Any, renderer: Any) -> Any:
     """One iteration's render, loss and gradient with ``renderer`` as a frozen function
     (``drjit.freeze``): traced and compiled on its first call, its kernels replayed on the
     next ones (for the same heightmap size), with the heights, the sample set's key, the
-    target and ``renderer.device_state()`` as its inputs: tracing the renderer in Python
-    was half of a coarse level's iteration."""
+    target, the haze potential and ``renderer.device_state()`` as its inputs: tracing the
+    renderer in Python was half of a coarse level's iteration."""
 
-    def step(h: Any, key: Any, t_unit: Any, state: Any, lam: float, dark: float,
-             crease: float, npix: float, npix_final: float) -> tuple[Any, Any, Any, Any]:
+    def step(h: Any, key: Any, t_unit: Any, pot: Any, state: Any, lam: float, dark: float,
+             haze: float, crease: float, npix: float, npix_final: float
+             ) -> tuple[Any, Any, Any, Any]:
         dr.enable_grad(h)
         img = renderer.render(h, key=key)
-        image_loss, smooth_loss = _loss_terms(dr, h, img, t_unit, lam, dark, crease, npix,
-                                              npix_final)
+        image_loss, smooth_loss = _loss_terms(dr, h, img, t_unit, pot, lam, dark, haze, crease,
+                                              npix, npix_final)
         dr.backward(image_loss + smooth_loss)
         return dr.grad(h), dr.detach(img), dr.detach(image_loss), dr.detach(smooth_loss)
 
@@ -296,6 +312,20 @@ def smoothing_penalty(lap: Any, crease: float) -> Any:
     if crease <= 0:
         return lap * lap
     return 2.0 * crease * crease * ((1.0 + (lap / crease) ** 2) ** 0.5 - 1.0)
+
+
+def haze_potential(target: np.ndarray, margin_px: float = 1.0,
+                   px_scale: float = 1.0) -> np.ndarray:
+    """(H, W) float: how far each pixel lies from the target's lit pixels (brighter than half
+    its white), less ``margin_px``, never negative, in pixels times ``px_scale`` (a coarse
+    level's pixels in the final image's). Light on it costs in proportion to the distance,
+    so the gradient pulls every ray of a black background toward the nearest stroke, however
+    far and however dim the haze (a per-pixel error only spreads a haze evenly)."""
+    from scipy import ndimage
+
+    t = np.asarray(target, np.float64)
+    dist = ndimage.distance_transform_edt(t <= 0.5 * float(t.max()))
+    return np.maximum(dist - margin_px, 0.0) * px_scale
 
 
 def laplacian_energy(h: np.ndarray) -> float:
