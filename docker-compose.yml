@@ -104,7 +104,7 @@ services:
         condition: service_completed_successfully
     # The compiled Dr.Jit kernels (~/.drjit) and the engine's geometric tables
     # (~/.cache/edible-caustics, engine/cache.py) outlive the container: a worker's first
-    # design otherwise compiles for about half a minute more.
+    # design otherwise builds them again (a few seconds: 31.3 s against 28.1 s warm).
     volumes:
       - worker-drjit:/home/caustics/.drjit
       - worker-cache:/home/caustics/.cache
