@@ -125,6 +125,7 @@ def test_design_writes_every_file_and_figure(finished):
                                                              abs=1e-4)
     assert 0.0 <= saved["fidelity"]["stray_light"] < 1.0
     assert saved["crease"] == auto.CREASE
+    assert saved["haze_weight"] == auto.resolved_haze_weight(None, target, "hemisphere") > 0
     # the recipe makes the jelly's volume (with a margin) at the design's refractive index
     assert saved["recipe"]["ior"] == saved["ior"]
     assert saved["recipe"]["make_ml"] >= saved["jelly"]["volume_ml"]

@@ -21,7 +21,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from . import images
-from .auto import line_art_share, resolved_crease, resolved_smoothing
+from .auto import line_art_share, resolved_crease, resolved_haze_weight, resolved_smoothing
 from .eta import Clock, optimise_part, stage_estimates
 from .files import FILES, atomic_write
 from .metrics import fidelity, pearson, stray_light
@@ -454,6 +454,7 @@ def _result(run: _Run, start: Start, opt: Optimised, exported: Exported, verifie
                  "verify_rays": int(verified.render.rays)},
         "lambda": resolved_smoothing(prm.smoothing, p.target, p.shape.kind),
         "crease": resolved_crease(prm.crease, p.shape.kind),
+        "haze_weight": resolved_haze_weight(prm.haze_weight, p.target, p.shape.kind),
         "iterations": state.iteration,
         "resumed_from_iteration": start.resumed_from,
         "seconds_per_iteration": round(run.seconds.get("optimize", 0.0) / max(
