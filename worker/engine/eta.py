@@ -2,8 +2,8 @@
 
 ``stage_estimates(plan)`` gives each stage's seconds on an idle 2-core machine from what its
 time grows with: rays traced (the optimisation's per iteration, each check's), triangles of
-the Mitsuba scenes built, pixels of the dessert. The constants are fitted to the stage
-table of ``benchmarks/run.py`` (standard and fine on the hemisphere). ``Clock`` turns them
+the Mitsuba scenes built, pixels of the dessert (the constants below say what they are
+fitted to). ``Clock`` turns them
 into a fraction done and an ETA: a running design rescales the stages still to come by how
 fast the stages so far went against their estimates, so a busy machine's ETA grows with it.
 """
@@ -14,20 +14,23 @@ import time
 
 from .plan import MIN_LEVEL_RENDER, Plan
 
-# seconds per unit on an idle 2-core machine, taken as half the process CPU seconds that
-# each stage of a standard design (the ring on the hemisphere) measured
-# (benchmarks/results-speed/README.md); what matters is their proportions, Clock rescales
+# seconds per unit on an idle 2-core machine, fitted to the stage times of standard designs
+# (the ring on the hemisphere, the star on the cube) after issue 17's second round
+# (benchmarks/results-speed/README.md, session 7); what matters is their proportions, Clock
+# rescales
 START_S = 0.4  # Mitsuba's initialisation, target.png
-OT_S_PER_CELL = 0.9e-4  # the optimal-transport solve, per cell of its grid (at most 128^2)
-OPT_S_PER_RAY = 1.0e-7  # one ray of one optimisation iteration (forward and backward)
-OPT_S_PER_ITERATION = 5.0e-3  # an iteration's fixed part (kernel launch, Adam, Python)
-GRID_MODEL_S = 1.4  # the printed grid's build (printed.printed_grid), when it is used
-EXPORT_S_PER_VERTEX = 7.9e-6  # jelly, mold, master, pour box and their files, per mesh vertex
+OT_S_PER_CELL = 1.1e-4  # the optimal-transport solve, per cell of its grid (at most 128^2)
+OPT_S_PER_RAY = 2.4e-8  # one ray of one coarse iteration (forward and backward, frozen)
+OPT_LAST_LEVEL_RAY_FACTOR = 2.0  # the last level's rays: the printed grid and the facets, traced
+OPT_S_PER_ITERATION = 2.7e-3  # an iteration's fixed part (kernel launches, Adam, Python)
+GRID_MODEL_S = 0.3  # the printed grid's build (cached on disk, built beside the OT start)
+EXPORT_S_PER_VERTEX = 1.05e-5  # jelly, mold, master, pour box and their files, per mesh vertex
 VERIFY_S_PER_RAY = 1.5e-7  # a Mitsuba light path through the jelly
-VERIFY_S_PER_RENDER = 0.25  # a Mitsuba render's fixed part
-BVH_S_PER_TRIANGLE = 1.3e-6  # Embree's high-quality build (single-threaded here)
+VERIFY_S_PER_RENDER = 0.1  # a Mitsuba render's fixed part (its kernels compiled already)
+BVH_S_PER_TRIANGLE = 7.0e-7  # Embree's build
 DESSERT_S_PER_SAMPLE = 6.0e-7  # one camera sample of the dessert's path tracer (depth 8)
-MITSUBA_FACTOR = 40.0  # the paper preset's differentiable Mitsuba renderer, per ray
+MITSUBA_FACTOR = 15.0  # the paper preset's differentiable Mitsuba renderer, per ray (6 s an
+# iteration at 256^2 and 256 rays)
 
 
 def stage_estimates(p: Plan) -> dict[str, float]:
@@ -79,7 +82,9 @@ def _level_costs(p: Plan) -> list[tuple[range, float]]:
         long_side = prm.render_res if k == len(levels) - 1 else min(
             prm.render_res, max(MIN_LEVEL_RENDER, max(levels[k])))
         rays = prm.spp * px * (long_side / prm.render_res) ** 2
-        cost = OPT_S_PER_ITERATION + OPT_S_PER_RAY * rays
+        last = k == len(levels) - 1 and prm.renderer == "fast"
+        cost = OPT_S_PER_ITERATION + OPT_S_PER_RAY * rays * (
+            OPT_LAST_LEVEL_RAY_FACTOR if last else 1.0)
         out.append((level_iterations(k, prm), cost * (MITSUBA_FACTOR if prm.renderer != "fast"
                                                       else 1.0)))
     return out
