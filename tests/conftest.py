@@ -53,8 +53,9 @@ def settings(tmp_path, redis_conn, monkeypatch):
     get_settings.cache_clear()
 
 
-@pytest.fixture
-def client(settings):
+def app_client(settings):
+    """A TestClient of a fresh app that reads ``settings`` (enter it to run the app's
+    start-up and shut-down)."""
     from fastapi.testclient import TestClient
 
     from app.core.config import get_settings
@@ -62,7 +63,12 @@ def client(settings):
 
     app = create_app()
     app.dependency_overrides[get_settings] = lambda: settings
-    with TestClient(app) as c:
+    return TestClient(app)
+
+
+@pytest.fixture
+def client(settings):
+    with app_client(settings) as c:
         yield c
 
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 from tests.api import seaweed
-from tests.conftest import ROOT, TEST_REDIS_URL, bearer, target_png, wait_for
+from tests.conftest import ROOT, TEST_REDIS_URL, app_client, bearer, target_png, wait_for
 
 DRAFT = {"shape": "hemisphere", "preset": "draft", "size_mm": "60", "printer": "fdm-0.1"}
 
@@ -56,14 +56,7 @@ def s3_settings(s3, redis_conn, tmp_path, monkeypatch):
 
 @pytest.fixture
 def s3_client(s3_settings):
-    from fastapi.testclient import TestClient
-
-    from app.core.config import get_settings
-    from app.main import create_app
-
-    app = create_app()
-    app.dependency_overrides[get_settings] = lambda: s3_settings
-    with TestClient(app) as c:
+    with app_client(s3_settings) as c:
         yield c
 
 

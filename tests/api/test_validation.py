@@ -9,7 +9,7 @@ import sys
 import numpy as np
 from PIL import Image
 
-from tests.conftest import ROOT, bearer, submit, target_png, wait_for
+from tests.conftest import ROOT, app_client, bearer, submit, target_png, wait_for
 
 GOOD = target_png()
 
@@ -195,15 +195,8 @@ def test_health_reports_redis_and_workers(client, start_worker):
 
 
 def test_health_without_redis(settings):
-    from fastapi.testclient import TestClient
-
-    from app.core.config import get_settings
-    from app.main import create_app
-
-    app = create_app()
     dead = settings.model_copy(update={"redis_url": "redis://127.0.0.1:1/0"})
-    app.dependency_overrides[get_settings] = lambda: dead
-    r = TestClient(app).get("/api/health")
+    r = app_client(dead).get("/api/health")
     assert r.status_code == 503 and r.json()["redis"] == "unreachable"
 
 

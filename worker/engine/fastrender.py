@@ -160,31 +160,23 @@ def apply_taps(dr, arr, taps):
     return arr
 
 
-def _has_device(v, depth: int = 0) -> bool:
-    """Whether ``v`` is a Dr.Jit array or a dict, list or tuple holding one."""
-    import drjit as dr
-
-    if dr.is_array_v(v):
-        return True
-    if depth < 5 and isinstance(v, dict):
-        return any(_has_device(x, depth + 1) for x in v.values())
-    if depth < 5 and isinstance(v, (list, tuple)):
-        return any(_has_device(x, depth + 1) for x in v)
-    return False
-
-
 def _device_tree(v, depth: int = 0):
-    """``v`` with every leaf that is not a Dr.Jit array replaced by None (dicts and tuples
-    as dicts and lists)."""
+    """The Dr.Jit arrays of ``v`` (dicts, lists and tuples walked; tuples become lists, other
+    leaves None), or None when it holds none."""
     import drjit as dr
 
     if dr.is_array_v(v):
         return v
-    if depth < 5 and isinstance(v, dict):
-        return {k: _device_tree(x, depth + 1) for k, x in v.items()}
-    if depth < 5 and isinstance(v, (list, tuple)):
-        return [_device_tree(x, depth + 1) for x in v]
-    return None
+    if depth >= 5:
+        return None
+    if isinstance(v, dict):
+        tree = {k: _device_tree(x, depth + 1) for k, x in v.items()}
+        found = tree.values()
+    elif isinstance(v, (list, tuple)):
+        tree = found = [_device_tree(x, depth + 1) for x in v]
+    else:
+        return None
+    return tree if any(x is not None for x in found) else None
 
 
 class FastRenderer:
@@ -315,7 +307,8 @@ class FastRenderer:
         the inputs a frozen function (``drjit.freeze``) that renders with it must be given,
         since it may not read device arrays it was not passed. Render once first, so that
         the caches for the heightmap's size exist."""
-        return {k: _device_tree(v) for k, v in vars(self).items() if _has_device(v)}
+        trees = {k: _device_tree(v) for k, v in vars(self).items()}
+        return {k: t for k, t in trees.items() if t is not None}
 
     def _set_key(self, k: int):
         """The TEA key of sample set ``k``, opaque: a literal would make every call a new

@@ -48,9 +48,16 @@ def fidelity(caustic: np.ndarray, target: np.ndarray, blur_px: float = 0.0) -> d
     return {"ssim": ssim(c, target), "correlation": pearson(c, target)}
 
 
+def stroke_distance(target: np.ndarray) -> np.ndarray:
+    """(H, W) float: each pixel's distance in pixels from the nearest lit pixel of the
+    target (lit: brighter than half the target's white; 0 on the strokes)."""
+    t = np.asarray(target, np.float64)
+    return ndimage.distance_transform_edt(t <= 0.5 * float(t.max()))
+
+
 def stray_light(caustic: np.ndarray, target: np.ndarray, px: float = 3.0) -> float:
     """The share of the picture's light that lands more than ``px`` pixels from every lit
-    pixel of the target (lit: brighter than half the target's white): the haze over a dark
+    pixel of the target (``stroke_distance``): the haze over a dark
     background that correlation forgives and SSIM and a diner do not. In [0, 1]; a figure
     for line art and text (a photograph's dark greys count as background)."""
     if caustic.shape != target.shape:
@@ -59,7 +66,7 @@ def stray_light(caustic: np.ndarray, target: np.ndarray, px: float = 3.0) -> flo
     top = float(t.max())
     if not top > 0:
         raise ValueError("the target is black; there is no picture to judge")
-    far = ndimage.distance_transform_edt(t <= 0.5 * top) > px
+    far = stroke_distance(t) > px
     c = np.clip(np.asarray(caustic, np.float64), 0.0, None)
     total = float(c.sum())
     return float(c[far].sum() / total) if total > 0 else 0.0

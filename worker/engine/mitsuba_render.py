@@ -115,8 +115,7 @@ class _Tracer:
         self.mi, self.scene, self.bsdf = mi, scene, bsdf
         # Every number that changes from render to render (the lamp, the extent, the mesh's
         # size, the seed) enters the kernels as an opaque value, not a literal: each distinct
-        # literal would compile the light-tracing kernel anew (0.2-0.4 s each, a new
-        # picture's design compiled 17 of them for its tolerance renders alone).
+        # literal would compile the light-tracing kernel anew (0.2-0.4 s each).
         self._opaque = lambda v: dr.opaque(mi.Float, float(v))
         self.light_z = self._opaque(light_z)
         self.ex, self.ey = self._opaque(extent_mm[0]), self._opaque(extent_mm[1])
@@ -327,8 +326,7 @@ class MeshScene:
     def move_vertices(self, vertices: np.ndarray) -> None:
         """The same triangles at new vertex positions (n, 3) mm (the BVH is rebuilt; the
         scene, its mesh and the winding are kept: the new positions must keep it outward).
-        The printed verification renders its raw and its finished top so, a quarter faster
-        than building a second scene."""
+        The printed verification renders its raw and its finished top so, in one scene."""
         v = np.asarray(vertices, np.float64).reshape(-1, 3)
         params = self.mi.traverse(self.scene)
         params["jelly.vertex_positions"] = self.mi.Float(np.ascontiguousarray(v, np.float32)

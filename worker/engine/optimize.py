@@ -38,8 +38,8 @@ from .shapes import Shape, resample_heightmap
 ROOT_EPS = 0.01  # of the unit mean: keeps the root's gradient finite at black
 HAZE_MARGIN_PX = 1.0  # the haze term spares light this close to a stroke (its blurred edge)
 # A coarse level's iterations after its renderer's first replay its kernels
-# (``_frozen_step``). The last level's are traced: frozen they were 10-15 % faster, but their
-# recordings kept 0.2-0.35 GB alive into the checks (peak 1.07 -> 1.3 GB).
+# (``_frozen_step``). The last level's are traced: their recordings would hold the last
+# level's buffers (a few hundred MB) through the checks.
 FREEZE = True
 
 
@@ -209,9 +209,9 @@ def optimize(
             h = opt["h"]
             r = level_renderer.pick() if hasattr(level_renderer, "pick") else level_renderer
             if id(r) in frozen:  # the same step, its kernels replayed (``_frozen_step``)
-                step, state = frozen[id(r)]
+                step, arrays = frozen[id(r)]
                 grad, img, image_loss, smooth_loss = step(
-                    dr.detach(h), r.next_key(), t_unit, pot, state, lam, dark, haze, crease,
+                    dr.detach(h), r.next_key(), t_unit, pot, arrays, lam, dark, haze, crease,
                     npix, npix_final)
                 dr.set_grad(h, grad)
             else:
@@ -273,7 +273,7 @@ def _frozen_step(dr: Any, renderer: Any) -> Any:
     (``drjit.freeze``): traced and compiled on its first call, its kernels replayed on the
     next ones (for the same heightmap size), with the heights, the sample set's key, the
     target, the haze potential and ``renderer.device_state()`` as its inputs: tracing the
-    renderer in Python was half of a coarse level's iteration."""
+    renderer in Python is about half of a coarse level's iteration."""
 
     def step(h: Any, key: Any, t_unit: Any, pot: Any, state: Any, lam: float, dark: float,
              haze: float, crease: float, npix: float, npix_final: float
@@ -321,11 +321,9 @@ def haze_potential(target: np.ndarray, margin_px: float = 1.0,
     level's pixels in the final image's). Light on it costs in proportion to the distance,
     so the gradient pulls every ray of a black background toward the nearest stroke, however
     far and however dim the haze (a per-pixel error only spreads a haze evenly)."""
-    from scipy import ndimage
+    from .metrics import stroke_distance
 
-    t = np.asarray(target, np.float64)
-    dist = ndimage.distance_transform_edt(t <= 0.5 * float(t.max()))
-    return np.maximum(dist - margin_px, 0.0) * px_scale
+    return np.maximum(stroke_distance(target) - margin_px, 0.0) * px_scale
 
 
 def laplacian_energy(h: np.ndarray) -> float:

@@ -57,18 +57,17 @@ def verify_printed(vertices: np.ndarray, faces: np.ndarray, p: Plan, rays_per_pi
         raw = fin = designed
     else:
         top = measured_top(vertices, faces, p, scene)
-        out = []
-        printed_scene = None
-        for z in (top.raw, top.finished):
-            v, f = top_surface(top, z)  # normals up and out; the same triangles both times
-            if printed_scene is None:
-                printed_scene = MeshScene(v, f, prm.ior, outward=True)
-            else:
-                printed_scene.move_vertices(v)
-            out.append(np.asarray(printed_scene.render(
+        # normals up and out; the finished top is the raw one's triangles moved
+        printed = MeshScene(*top_surface(top, top.raw), prm.ior, outward=True)
+
+        def render() -> np.ndarray:
+            return np.asarray(printed.render(
                 prm.light_height_mm, p.extent_mm, p.image_hw, rays_per_pixel, seed=seed,
-                lamp_diameter_mm=prm.lamp_diameter_mm).image, np.float64))
-        raw, fin = out
+                lamp_diameter_mm=prm.lamp_diameter_mm).image, np.float64)
+
+        raw = render()
+        printed.move_vertices(top_surface(top, top.finished)[0])
+        fin = render()
     figures = {"grid_mm": GRID_MM, "raw": _figures(raw, p.target),
                "finished": _figures(fin, p.target)}
     return PrintedRenders(raw, fin, figures, time.perf_counter() - t0)
