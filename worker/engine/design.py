@@ -11,6 +11,7 @@ import io
 import json
 import math
 import platform
+import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -219,6 +220,8 @@ class Start:
 def _start(run: _Run) -> Start:
     """target.png, Mitsuba, and the checkpoint if it is this request's."""
     p = run.p
+    # the export's modules (trimesh alone takes 0.6 s to import) load in a thread meanwhile
+    threading.Thread(target=_import_export_modules, name="imports", daemon=True).start()
     images.save_gray_png(p.target, run.path("target"))
     run.made_final("target")
     from .backend import init_mitsuba
@@ -236,6 +239,10 @@ def _start(run: _Run) -> Start:
         run.loss = state.losses[-1][1] if state.losses else None
         _write_optimised(run, state)
     return Start(levels, state, state.iteration, optimised=optimised)
+
+
+def _import_export_modules() -> None:
+    from . import mold, route  # noqa: F401  (trimesh, manifold3d)
 
 
 def _ot_start(run: _Run, start: Start) -> Start:
@@ -329,13 +336,23 @@ def _export(run: _Run, opt: Optimised) -> Exported:
 
     p, prm = run.p, run.p.params
     jelly = build_jelly_mesh(p.shape, opt.state.heightmap, prm.mesh_res)
-    write_stl(jelly, run.path("jelly"))
-    write_stl(build_mold(jelly, wall_mm=prm.mold_wall_mm, bed_mm=PRINTER_BED_MM),
-              run.path("mold"))
-    route = write_print_files(jelly, p.shape, get_printer(prm.printer), run.out)
-    vertices, faces = read_stl(run.path("jelly"))
-    jelly_info = mesh_report_arrays(vertices, faces)
-    mold_info = mesh_report_arrays(*read_stl(run.path("mold")))
+
+    def mold() -> dict[str, Any]:
+        own = jelly.copy(include_cache=False)  # trimesh's lazy caches are not thread-safe
+        write_stl(build_mold(own, wall_mm=prm.mold_wall_mm, bed_mm=PRINTER_BED_MM),
+                  run.path("mold"))
+        return mesh_report_arrays(*read_stl(run.path("mold")))
+
+    write_stl(jelly, run.path("jelly"))  # checks that it is a closed solid first
+    # the mold, the print files and the jelly's read-back are independent and mostly numpy
+    # and manifold3d, which let go of the GIL: three threads keep both cores busy
+    with ThreadPoolExecutor(2, thread_name_prefix="export") as pool:
+        mold_done = pool.submit(mold)
+        route_done = pool.submit(write_print_files, jelly, p.shape, get_printer(prm.printer),
+                                 run.out)
+        vertices, faces = read_stl(run.path("jelly"))
+        jelly_info = mesh_report_arrays(vertices, faces)
+        mold_info, route = mold_done.result(), route_done.result()
     rec = recipe(jelly_info["volume_ml"], ior=prm.ior)
     lamp = lamp_guidance(prm.light_height_mm, jelly_info["bbox_mm"][2], prm.ior,
                          prm.lamp_diameter_mm, target=p.target, extent_mm=p.extent_mm)
