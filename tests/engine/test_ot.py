@@ -70,3 +70,37 @@ def test_uniform_target_gives_near_zero_heights():
     # noise), but stays small
     h = ot_initial_heightmap(sh, LIGHT, IOR, ext, flat, grid)
     assert np.isfinite(h).all() and np.abs(h).max() < 2.0
+
+
+def test_the_device_flow_moves_points_as_scipy_interpolation_would():
+    """``ot._flow`` (Dr.Jit) against the same RK2 steps with scipy's bilinear
+    ``map_coordinates`` (mode "nearest"), on random fields and points that start and wander
+    beyond the outer pixel centres."""
+    from scipy import ndimage
+
+    from worker.engine.ot import _flow
+
+    rng = np.random.default_rng(3)
+    H, W, n, steps = 23, 31, 500, 8
+    sig, tau = rng.uniform(0.2, 2.0, (H, W)), rng.uniform(0.2, 2.0, (H, W))
+    gr, gc = rng.normal(0, 3.0, (H, W)), rng.normal(0, 3.0, (H, W))
+    r0, c0 = rng.uniform(-0.5, H - 0.5, n), rng.uniform(-0.5, W - 0.5, n)
+    floor = 0.3
+
+    def at(a, rr, cc):
+        return ndimage.map_coordinates(a, [rr, cc], order=1, mode="nearest")
+
+    def vel(rr, cc, t):
+        rho = np.maximum((1 - t) * at(sig, rr, cc) + t * at(tau, rr, cc), floor)
+        return at(gr, rr, cc) / rho, at(gc, rr, cc) / rho
+
+    r, c, dt = r0.copy(), c0.copy(), 1.0 / steps
+    for k in range(steps):
+        vr, vc = vel(r, c, k * dt)
+        vr, vc = vel(np.clip(r + 0.5 * dt * vr, 0, H - 1), np.clip(c + 0.5 * dt * vc, 0, W - 1),
+                     (k + 0.5) * dt)
+        r, c = np.clip(r + dt * vr, -0.5, H - 0.5), np.clip(c + dt * vc, -0.5, W - 0.5)
+    got_r, got_c = _flow(r0, c0, sig, tau, gr, gc, floor, steps)
+    assert np.abs(r - r0).max() > 1.0  # the points did move
+    np.testing.assert_allclose(got_r, r, atol=1e-9)
+    np.testing.assert_allclose(got_c, c, atol=1e-9)

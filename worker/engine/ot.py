@@ -94,26 +94,53 @@ def _moser_pass(r, c, m, tau, steps: int):
     phi = _poisson_neumann(sig - tau)  # L phi = sig - tau  <=>  Laplace(phi) = tau - sig
     # grad of the continuum phi with Laplace(phi) = sig - tau is -grad(this phi)
     gr, gc = np.gradient(-phi)
-    floor = 1e-3 * tau.mean()
+    return _flow(r, c, sig, tau, gr, gc, 1e-3 * tau.mean(), steps)
+
+
+def _flow(r, c, sig, tau, gr, gc, floor: float, steps: int):
+    """The points (r, c) (pixel coordinates, centres at integers) moved along
+    ``v_t = (gr, gc) / max((1 - t) sig + t tau, floor)`` for t from 0 to 1 in ``steps`` RK2
+    steps, each field read bilinearly and held constant beyond the outer pixel centres
+    (``ndimage.map_coordinates(order=1, mode="nearest")``). On the device in float64: 128
+    velocity evaluations a start, 1.2 s of scipy for the standard preset's 80 k points."""
+    from .backend import init_mitsuba
+
+    mi = init_mitsuba()
+    import drjit as dr
+
+    F = mi.Float64
+    H, W = tau.shape
+    dev = [F(np.ascontiguousarray(a, np.float64).ravel()) for a in (sig, tau, gr, gc)]
+    r, c = F(np.asarray(r, np.float64)), F(np.asarray(c, np.float64))
+    r1, c1 = (W if H > 1 else 0), (1 if W > 1 else 0)
+    floor = dr.opaque(F, floor)  # the target's: not a literal, or each design compiles anew
 
     def vel(rr, cc, t):
-        pts = [rr, cc]
-        rho = (1 - t) * ndimage.map_coordinates(sig, pts, order=1, mode="nearest") \
-            + t * ndimage.map_coordinates(tau, pts, order=1, mode="nearest")
-        rho = np.maximum(rho, floor)
-        return (ndimage.map_coordinates(gr, pts, order=1, mode="nearest") / rho,
-                ndimage.map_coordinates(gc, pts, order=1, mode="nearest") / rho)
+        rr, cc = dr.clip(rr, 0.0, H - 1.0), dr.clip(cc, 0.0, W - 1.0)
+        r0, c0 = dr.minimum(dr.floor(rr), max(H - 2, 0)), dr.minimum(dr.floor(cc), max(W - 2, 0))
+        fr, fc = rr - r0, cc - c0
+        i = mi.UInt32(r0) * W + mi.UInt32(c0)
+
+        def at(a):
+            top = dr.lerp(dr.gather(F, a, i), dr.gather(F, a, i + c1), fc)
+            return dr.lerp(top, dr.lerp(dr.gather(F, a, i + r1), dr.gather(F, a, i + r1 + c1),
+                                        fc), fr)
+
+        s_, t_, g_r, g_c = (at(a) for a in dev)
+        rho = dr.maximum((1.0 - t) * s_ + t * t_, floor)
+        return g_r / rho, g_c / rho
 
     dt = 1.0 / steps
     for k in range(steps):
-        t = k * dt
+        t = dr.opaque(F, k * dt)  # not a literal: one kernel for every step
         vr, vc = vel(r, c, t)
-        rm = np.clip(r + 0.5 * dt * vr, 0, H - 1)
-        cm = np.clip(c + 0.5 * dt * vc, 0, W - 1)
+        rm = dr.clip(r + 0.5 * dt * vr, 0.0, H - 1.0)
+        cm = dr.clip(c + 0.5 * dt * vc, 0.0, W - 1.0)
         vr, vc = vel(rm, cm, t + 0.5 * dt)
-        r = np.clip(r + dt * vr, -0.5, H - 0.5)
-        c = np.clip(c + dt * vc, -0.5, W - 0.5)
-    return r, c
+        r = dr.clip(r + dt * vr, -0.5, H - 0.5)
+        c = dr.clip(c + dt * vc, -0.5, W - 0.5)
+        dr.eval(r, c)
+    return r.numpy(), c.numpy()
 
 
 def source_flux(shape: Shape, light_height_mm: float, x: np.ndarray, y: np.ndarray
