@@ -119,7 +119,12 @@ def _init_and_optimise(run: _Run, start: Start) -> tuple[Start, Optimised]:
         final = pool.submit(_final_renderer, run.p)
         if run.p.params.init == "ot":
             start = run.stage("init", _ot_start, start)
-        return start, run.stage("optimize", _optimise, start, final)
+        start, opt = start, run.stage("optimize", _optimise, start, final)
+    del final
+    import drjit as dr
+
+    dr.flush_malloc_cache()  # the renderers' memory back to the system, not kept for reuse
+    return start, opt
 
 
 class _Run:
@@ -353,6 +358,7 @@ def _export(run: _Run, opt: Optimised) -> Exported:
         vertices, faces = read_stl(run.path("jelly"))
         jelly_info = mesh_report_arrays(vertices, faces)
         mold_info, route = mold_done.result(), route_done.result()
+    _trim_heap()
     rec = recipe(jelly_info["volume_ml"], ior=prm.ior)
     lamp = lamp_guidance(prm.light_height_mm, jelly_info["bbox_mm"][2], prm.ior,
                          prm.lamp_diameter_mm, target=p.target, extent_mm=p.extent_mm)
@@ -360,6 +366,18 @@ def _export(run: _Run, opt: Optimised) -> Exported:
         rec, silicone=route["silicone"], split_master="parts" in route["master"], lamp=lamp))
     run.made_final("jelly", "mold", "master", "pour_box", "printer_config", "recipe")
     return Exported(vertices, faces, jelly_info, mold_info, route, rec)
+
+
+def _trim_heap() -> None:
+    """Give the C heap's free memory back to the system (glibc's ``malloc_trim``; nothing
+    elsewhere): what the export's threads freed in their own malloc arenas is otherwise kept
+    through the checks (about 0.1 GB of the design's peak)."""
+    import ctypes
+
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc
+        pass
 
 
 @dataclass

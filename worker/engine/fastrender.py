@@ -214,7 +214,6 @@ class FastRenderer:
         self._seed = int(seed)
         self._calls = 0
         self.lamp_diameter_mm = 0.0  # > 0: each sample sees its own point of a disk lamp
-        self.n_samples, self._incident = self._incident_estimate()
 
     def _incident_estimate(self) -> tuple[int, float]:
         """(samples, flux in W) striking the undisplaced top: the first jittered set of the
@@ -234,10 +233,21 @@ class FastRenderer:
         return int(keep.sum()), float(np.sum(INTENSITY_W_PER_SR * cosN / dist**3) * dx * dy)
 
     # ------------------------------------------------------------------------------------
+    @functools.cached_property
+    def _incident(self) -> tuple[int, float]:
+        # on first use only: a design never asks, and on the last level's 1.6 M facets the
+        # estimate is 0.4 s of numpy
+        return self._incident_estimate()
+
+    @property
+    def n_samples(self) -> int:
+        """The samples of a render that fall on the top (``_incident_estimate``)."""
+        return self._incident[0]
+
     def incident_flux(self) -> float:
         """Flux (W) from the light striking the jelly's top (the undisplaced one; the
         displacement fades to zero at the rim, so the subtended solid angle is unchanged)."""
-        return self._incident
+        return self._incident[1]
 
     def _subgrid(self) -> tuple[int, int, float, float]:
         """(columns, rows, dx, dy) of the sub-grid of about ``spp * H * W`` sample cells over
