@@ -11,7 +11,6 @@ import io
 import json
 import math
 import platform
-import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -225,8 +224,6 @@ class Start:
 def _start(run: _Run) -> Start:
     """target.png, Mitsuba, and the checkpoint if it is this request's."""
     p = run.p
-    # the export's modules (trimesh alone takes 0.6 s to import) load in a thread meanwhile
-    threading.Thread(target=_import_export_modules, name="imports", daemon=True).start()
     images.save_gray_png(p.target, run.path("target"))
     run.made_final("target")
     from .backend import init_mitsuba
@@ -244,10 +241,6 @@ def _start(run: _Run) -> Start:
         run.loss = state.losses[-1][1] if state.losses else None
         _write_optimised(run, state)
     return Start(levels, state, state.iteration, optimised=optimised)
-
-
-def _import_export_modules() -> None:
-    from . import mold, route  # noqa: F401  (trimesh, manifold3d)
 
 
 def _ot_start(run: _Run, start: Start) -> Start:

@@ -16,15 +16,12 @@ import functools
 import math
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
+import trimesh
 
 from .files import atomic_write
 from .shapes import Shape, sample_heightmap
-
-if TYPE_CHECKING:  # trimesh takes 0.6 s to import; design() imports it while it optimises
-    import trimesh
 
 MIN_THICKNESS_MM = 2.0
 
@@ -255,8 +252,6 @@ def build_jelly_mesh(shape: Shape, heightmap: np.ndarray, mesh_res: int) -> trim
         raise ValueError(f"mesh_res must be an integer of at least 8, got {mesh_res!r}")
     h = _check_heights(shape, heightmap)
     verts, faces = _BUILDERS[shape.kind](shape, h, int(mesh_res))
-    import trimesh
-
     return trimesh.Trimesh(vertices=verts, faces=faces.astype(np.int64), process=False,
                            validate=False)
 
@@ -341,8 +336,6 @@ def as_stored_in_stl(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     the sliver faces between them collapse to faces with a repeated corner. Those are removed
     here (they carry no area), so what we check is what gets printed.
     """
-    import trimesh
-
     v, f = _stored_arrays(mesh.vertices, mesh.faces)
     return trimesh.Trimesh(v, f, process=False, validate=False)
 

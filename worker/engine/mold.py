@@ -22,13 +22,10 @@ other than its base, reversed, as the cavity. That is exactly the boolean ``bloc
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import manifold3d
 import numpy as np
-
-if TYPE_CHECKING:  # see mesh.py
-    import trimesh
+import trimesh
 
 # The poster's printer: Creality Ender-3 S1 Pro build volume (x, y, z) in mm.
 BED_MM: tuple[float, float, float] = (220.0, 220.0, 250.0)
@@ -136,8 +133,6 @@ def build_mold(jelly: trimesh.Trimesh, wall_mm: float = 4.0,
     turned = np.column_stack([v[:, 0], -v[:, 1], sz - (v[:, 2] - lo)])
     direct = _mold_direct(turned, f, v[:, 2] - lo, size)
     if direct is not None:
-        import trimesh
-
         return trimesh.Trimesh(vertices=direct[0], faces=direct[1], process=False,
                                validate=False)
     return _mold_boolean(v, f, lo, size)
@@ -213,8 +208,6 @@ def _mold_direct(turned: np.ndarray, f: np.ndarray, height: np.ndarray,
 def _mold_boolean(v: np.ndarray, f: np.ndarray, lo: float,
                   size: tuple[float, float, float]) -> trimesh.Trimesh:
     """The mold by manifold3d's boolean ``block - jelly`` (any closed jelly)."""
-    import trimesh
-
     sx, sy, sz = size
     jelly = trimesh.Trimesh(v, f, process=False, validate=False)
     verts, faces = _with_collar(jelly, _OVERSHOOT_MM)
