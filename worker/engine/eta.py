@@ -15,16 +15,15 @@ import time
 from .plan import MIN_LEVEL_RENDER, Plan
 
 # seconds per unit on an idle 2-core machine, fitted to the stage times of standard designs
-# (the ring on the hemisphere, the star on the cube) after issue 17's second round
-# (benchmarks/results-speed/README.md, session 7); what matters is their proportions, Clock
-# rescales
+# (the ring on the hemisphere, the star on the cube; benchmarks/results-speed/README.md,
+# sessions 7 and 8); what matters is their proportions, Clock rescales
 START_S = 0.4  # Mitsuba's initialisation, target.png
-OT_S_PER_CELL = 1.1e-4  # the optimal-transport solve, per cell of its grid (at most 128^2)
+OT_S_PER_CELL = 4.6e-5  # the optimal-transport solve, per cell of its grid (at most 128^2)
 OPT_S_PER_RAY = 2.4e-8  # one ray of one coarse iteration (forward and backward, frozen)
 OPT_LAST_LEVEL_RAY_FACTOR = 2.0  # the last level's rays: the printed grid and the facets, traced
 OPT_S_PER_ITERATION = 2.7e-3  # an iteration's fixed part (kernel launches, Adam, Python)
 GRID_MODEL_S = 0.3  # the printed grid's build (cached on disk, built beside the OT start)
-EXPORT_S_PER_VERTEX = 1.05e-5  # jelly, mold, master, pour box and their files, per mesh vertex
+EXPORT_S_PER_VERTEX = 7.5e-6  # jelly, mold, master, pour box and their files, per mesh vertex
 VERIFY_S_PER_RAY = 1.5e-7  # a Mitsuba light path through the jelly
 VERIFY_S_PER_RENDER = 0.1  # a Mitsuba render's fixed part (its kernels compiled already)
 BVH_S_PER_TRIANGLE = 7.0e-7  # Embree's build
