@@ -113,16 +113,17 @@ def design(
 def _init_and_optimise(run: _Run, start: Start) -> tuple[Start, Optimised]:
     """The stages init (the OT start, unless the request starts flat) and optimize, with the
     last level's renderer built in a thread meanwhile; it is freed on return, before the
-    checks (its device arrays are a third of the design's peak memory)."""
+    checks (its device arrays are a third of the design's peak memory), and Dr.Jit gives
+    its memory back to the system rather than keeping it for reuse."""
+    import drjit as dr
+
     with ThreadPoolExecutor(1, thread_name_prefix="final-renderer") as pool:
         final = pool.submit(_final_renderer, run.p)
         if run.p.params.init == "ot":
             start = run.stage("init", _ot_start, start)
-        start, opt = start, run.stage("optimize", _optimise, start, final)
+        opt = run.stage("optimize", _optimise, start, final)
     del final
-    import drjit as dr
-
-    dr.flush_malloc_cache()  # the renderers' memory back to the system, not kept for reuse
+    dr.flush_malloc_cache()
     return start, opt
 
 
