@@ -224,3 +224,29 @@ def test_bad_inputs_raise_value_error(tmp_path, slab, change, message):
     with pytest.raises(ValueError, match=message):
         render_dessert(**args)
     assert not (tmp_path / "dessert.png").exists()
+
+
+def test_the_verification_render_can_be_the_light_pass(lens):
+    """A render of the jelly that splats on ``plate_texture`` too (the design's verification)
+    stands in for the dessert's own light pass: the same picture within the photons' noise,
+    its rays counted; a texture of another size is refused."""
+    from worker.engine.mitsuba_render import MeshScene
+
+    v, f = np.asarray(lens.vertices), np.asarray(lens.faces)
+    scene = MeshScene(v, f, IOR)
+    kw = dict(SMALL, elevation_deg=90.0, scene=scene)
+    own, info_own = render_dessert_hdr(v, f, LIGHT, IOR, **kw)
+    n = SMALL["bake_res"]
+    verify = scene.render(LIGHT, (30.0, 30.0), (32, 32), 64, seed=9,
+                          also=dessert.plate_texture(v, n))
+    shared, info = render_dessert_hdr(v, f, LIGHT, IOR, bake=verify, **kw)
+    assert info["light_pass"]["traced"] == "by the verification render"
+    assert info_own["light_pass"]["traced"] == "for the dessert"
+    assert info["light_pass"]["rays"] == verify.rays
+    a, b = luminance(centre(own)), luminance(centre(shared))
+    assert abs(b.mean() / a.mean() - 1.0) < 0.05
+    assert np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.9
+    with pytest.raises(ValueError, match="plate_texture"):
+        render_dessert_hdr(v, f, LIGHT, IOR, bake=scene.render(
+            LIGHT, (30.0, 30.0), (32, 32), 4, seed=9, also=dessert.plate_texture(v, n // 2)),
+            **kw)

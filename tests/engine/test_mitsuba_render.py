@@ -195,3 +195,20 @@ def test_one_scene_renders_every_lamp_and_ior_as_a_fresh_one():
     # the lamp 20 mm to +x: the focus 20 mm below the lens moves about 20 * 20 / 280 mm
     # (1.4 mm, 1.1 px) to -x
     assert c1 < c0 - 0.5 and abs(r1 - r0) < 0.2
+
+
+def test_a_second_picture_takes_the_same_light_paths():
+    """``render(also=)`` splats every landing on a second square too: the render's own
+    picture is unchanged, and the second is what a render over that square with as many
+    rays (the same stratified paths) gives."""
+    from worker.engine.mitsuba_render import MeshScene
+
+    lens = heightfield_solid(lambda x, y: 20 + 10 * np.exp(-(x**2 + y**2) / 60.0), 15, 15, 33)
+    scene = MeshScene(np.asarray(lens.vertices), np.asarray(lens.faces), IOR)
+    plain = scene.render(LIGHT, (20.0, 20.0), (32, 32), 16, seed=3)
+    both = scene.render(LIGHT, (20.0, 20.0), (32, 32), 16, seed=3, also=((90.0, 90.0), (64, 64)))
+    alone = scene.render(LIGHT, (90.0, 90.0), (64, 64), 4, seed=3)  # 16 x 32^2 = 4 x 64^2
+    assert plain.also is None and both.also.shape == (64, 64)
+    assert np.allclose(both.image, plain.image, rtol=1e-5, atol=1e-12)
+    assert np.allclose(both.also, alone.image, rtol=1e-5, atol=1e-12)
+    assert alone.image.sum() > 1.05 * plain.image.sum()  # the wider square holds more light

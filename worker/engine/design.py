@@ -382,13 +382,18 @@ class Verified:
 
 
 def _verify(run: _Run, exported: Exported) -> Verified:
-    """The caustic of jelly.stl by Mitsuba's full light transport: caustic.png and .npy."""
+    """The caustic of jelly.stl by Mitsuba's full light transport: caustic.png and .npy
+    (and, under a point lamp, the dessert's plate texture from the same light paths)."""
+    from .dessert import plate_texture
     from .mitsuba_render import MeshScene
 
     p, prm = run.p, run.p.params
     scene = MeshScene(exported.vertices, exported.faces, prm.ior)
+    # under a point lamp these light paths are the dessert's light pass too (its lamp is one)
+    also = (plate_texture(exported.vertices) if prm.dessert_px and prm.lamp_diameter_mm == 0
+            else None)
     render = scene.render(prm.light_height_mm, p.extent_mm, p.image_hw, prm.verify_spp,
-                          seed=prm.seed + 1, lamp_diameter_mm=prm.lamp_diameter_mm)
+                          seed=prm.seed + 1, lamp_diameter_mm=prm.lamp_diameter_mm, also=also)
     caustic = np.asarray(render.image, np.float64)
     images.save_caustic_png(caustic, run.path("caustic"))
     np.save(run.path("caustic_npy"), caustic.astype(np.float32))
@@ -429,7 +434,7 @@ def _verify_printed(run: _Run, exported: Exported, verified: Verified) -> Any:
 
 def _dessert(run: _Run, exported: Exported, verified: Verified) -> dict[str, Any]:
     """dessert.png: the jelly on its plate under the lamp, as a diner sees it (its light
-    pass in the verification's scene)."""
+    pass is the verification render's, or under a disk lamp its own in that scene)."""
     from .dessert import render_dessert
 
     prm = run.p.params
@@ -437,7 +442,8 @@ def _dessert(run: _Run, exported: Exported, verified: Verified) -> dict[str, Any
     dessert = render_dessert(exported.vertices, exported.faces, prm.light_height_mm, prm.ior,
                              run.path("dessert"), size_px=(w_px, w_px * 3 // 4),
                              seed=prm.seed, spp=16 if w_px >= 480 else 4,
-                             scene=verified.scene)
+                             scene=verified.scene,
+                             bake=verified.render if verified.render.also is not None else None)
     run.made_final("dessert")
     run.figures["dessert"] = dessert
     return dessert

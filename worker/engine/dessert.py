@@ -39,7 +39,9 @@ jelly just the same. ptracer + path would render the jelly with a black picture 
    one specular vertex, then the plate). Rays that miss the jelly are not traced here. The
    texture is a photon density estimate (``_density``: each texel takes the narrowest
    Gaussian that holds 24 photons), so the sparse stray light is smooth and the focused
-   picture stays sharp.
+   picture stays sharp. A design under a point lamp takes these photons from its own
+   verification render, which splats its landings on the plate's texture too
+   (``plate_texture``, ``bake``): the same paths, 4.2 M of them, at no cost of their own.
 2. **Camera pass.** Mitsuba's ``path`` integrator renders the scene from the camera, with the
    plate turned into an area emitter of radiance rho E(x) / pi (the diffuse plate's
    reflection of the stored light, exactly what an L S+ D path adds at its first diffuse
@@ -71,9 +73,10 @@ from above, 64 spp): under the jelly they give 0.0004 and 0.005 of the bare plat
 radiance, these two passes 2.5 (the focused light).
 
 Cost (640 x 480, the standard hemisphere's 530 k triangles, 16 spp, 512^2 texture at 8 rays
-per texel = 2.1 M light rays), five fresh processes on this 2-core machine shared at a load
-average of 12-15: 6.4-6.8 CPU-seconds (median 6.7, Dr.Jit's threads included), 17-24 s wall
-(median 19.5: the process got a third of a core); 10-12 s wall in a warm process.
+per texel = 2.1 M light rays of its own), five fresh processes on this 2-core machine shared
+at a load average of 12-15: 6.4-6.8 CPU-seconds (median 6.7, Dr.Jit's threads included),
+17-24 s wall (median 19.5: the process got a third of a core); 10-12 s wall in a warm
+process.
 
 Tone mapping: linear radiance is scaled so that the white plate lit straight from the lamp
 (its centre, had the jelly not been there) is ``EXPOSURE`` of full white, highlights are
@@ -220,11 +223,29 @@ def tonemap(rgb: np.ndarray, level: float) -> np.ndarray:
     return np.round(srgb * 255.0).astype(np.uint8)
 
 
+def plate_radius_mm(vertices: np.ndarray) -> float:
+    """The plate's radius for a jelly (n, 3) mm centred on the z axis: 1.75 times the
+    jelly's, and at least 30 mm of rim around it."""
+    r_jelly = float(np.max(np.hypot(vertices[:, 0], vertices[:, 1])))
+    return max(1.75 * r_jelly, r_jelly + 30.0)
+
+
+def plate_texture(vertices: np.ndarray, bake_res: int = BAKE_RES
+                  ) -> tuple[tuple[float, float], tuple[int, int]]:
+    """The light pass's texture over the plate: ((width, height) mm, (rows, columns)),
+    centred under the jelly, as ``mitsuba_render.MeshScene.render``'s ``also`` takes it: a
+    render of the design's point lamp that splats there too is the dessert's light pass
+    (``bake``)."""
+    side = 2.0 * plate_radius_mm(np.asarray(vertices, np.float64).reshape(-1, 3))
+    return (side, side), (int(bake_res), int(bake_res))
+
+
 def render_dessert(vertices: np.ndarray, faces: np.ndarray, light_height_mm: float,
                    ior: float, path: Path | str, size_px: tuple[int, int] = (640, 480),
                    seed: int = 0, spp: int = SPP, bake_res: int = BAKE_RES,
                    bake_rays_per_px: int = BAKE_RAYS_PER_PX,
-                   elevation_deg: float = ELEVATION_DEG, scene: Any = None) -> dict[str, Any]:
+                   elevation_deg: float = ELEVATION_DEG, scene: Any = None,
+                   bake: Any = None) -> dict[str, Any]:
     """Render the jelly on a white plate under its lamp, seen by a diner, to ``path`` (PNG).
 
     vertices : (n, 3) float, millimetres -- the exported jelly (``jelly.stl`` as read back),
@@ -237,6 +258,10 @@ def render_dessert(vertices: np.ndarray, faces: np.ndarray, light_height_mm: flo
     elevation_deg : the camera's height above the table as seen from the jelly (5..90).
     scene : the jelly's ``mitsuba_render.MeshScene`` for the light pass, if one is built
         already (the verification's): its BVH is not built again.
+    bake : the light pass itself, if traced already: a ``CausticRender`` of this jelly
+        under a point lamp at ``light_height_mm`` whose ``also`` is the ``plate_texture``
+        (the verification's render, whose light paths then serve both; ``bake_rays_per_px``
+        is not used).
 
     Writes ``path`` atomically (a temporary file renamed). Deterministic for a given seed.
     Returns a small JSON-able dict for result.json (seconds, samples, camera).
@@ -249,7 +274,7 @@ def render_dessert(vertices: np.ndarray, faces: np.ndarray, light_height_mm: flo
     rgb, info = render_dessert_hdr(vertices, faces, light_height_mm, ior, size_px, seed=seed,
                                    spp=spp, bake_res=bake_res,
                                    bake_rays_per_px=bake_rays_per_px,
-                                   elevation_deg=elevation_deg, scene=scene)
+                                   elevation_deg=elevation_deg, scene=scene, bake=bake)
     from PIL import Image
 
     from .images import _atomic_save
@@ -265,7 +290,8 @@ def render_dessert_hdr(vertices: np.ndarray, faces: np.ndarray, light_height_mm:
                        spp: int = SPP, bake_res: int = BAKE_RES,
                        bake_rays_per_px: int = BAKE_RAYS_PER_PX,
                        elevation_deg: float = ELEVATION_DEG, with_jelly: bool = True,
-                       scene: Any = None) -> tuple[np.ndarray, dict[str, Any]]:
+                       scene: Any = None, bake: Any = None
+                       ) -> tuple[np.ndarray, dict[str, Any]]:
     """``render_dessert``'s picture before tone mapping: (height, width, 3) float64 linear
     radiance for a lamp whose direct irradiance at the plate's centre is 1 (W/mm^2), and the
     info dict (with ``plate_radiance``, the white plate's radiance there under the lamp alone,
@@ -287,9 +313,8 @@ def render_dessert_hdr(vertices: np.ndarray, faces: np.ndarray, light_height_mm:
     elif _signed_volume(v, f) < 0:  # the dielectric needs outward normals
         f = f[:, ::-1]
     light_z = float(light_height_mm)
-    r_jelly = float(np.max(np.hypot(v[:, 0], v[:, 1])))
     h_jelly = float(v[:, 2].max())
-    r_plate = max(1.75 * r_jelly, r_jelly + 30.0)
+    r_plate = plate_radius_mm(v)
     intensity = light_z**2  # W/sr: the lamp's direct irradiance at the plate's centre is 1
 
     # --- 1. light pass: irradiance of the paths L S+ D on the plate ----------------------
@@ -298,15 +323,22 @@ def render_dessert_hdr(vertices: np.ndarray, faces: np.ndarray, light_height_mm:
     lost = 0.0
     rays = 0
     if with_jelly:
-        bake = (scene if scene is not None else MeshScene(v, f, float(ior))).render(
-            light_z, (2 * r_plate, 2 * r_plate), (n_tex, n_tex), int(bake_rays_per_px),
-            seed=int(seed), ior=float(ior))
-        irradiance = _density(bake.image) * (intensity / texel_mm**2)  # W/mm^2
-        rays = int(bake.rays)
-        if bake.flux_on_plate:  # light through the jelly landing off the plate's disc
+        if bake is None:
+            own = (scene if scene is not None else MeshScene(v, f, float(ior))).render(
+                light_z, (2 * r_plate, 2 * r_plate), (n_tex, n_tex), int(bake_rays_per_px),
+                seed=int(seed), ior=float(ior))
+            texture, rays, on_plate = own.image, int(own.rays), float(own.flux_on_plate)
+        else:
+            texture = np.asarray(bake.also if bake.also is not None else (), np.float64)
+            if texture.shape != (n_tex, n_tex):
+                raise ValueError(f"the light pass's texture is {texture.shape}, not the "
+                                 f"plate's {(n_tex, n_tex)}: render it over plate_texture()")
+            rays, on_plate = int(bake.rays), float(bake.flux_on_plate)
+        irradiance = _density(texture) * (intensity / texel_mm**2)  # W/mm^2
+        if on_plate:  # light through the jelly landing off the plate's disc
             c = (np.arange(n_tex) + 0.5) * texel_mm - r_plate
             on_disc = np.hypot(c[None, :], c[:, None]) <= r_plate
-            lost = 1.0 - float(bake.image[on_disc].sum()) / bake.flux_on_plate
+            lost = 1.0 - float(texture[on_disc].sum()) / on_plate
     else:
         irradiance = np.zeros((n_tex, n_tex))
     t_bake = time.perf_counter() - t0
@@ -366,7 +398,8 @@ def render_dessert_hdr(vertices: np.ndarray, faces: np.ndarray, light_height_mm:
         "size_px": [width, height],
         "seconds": {"light_pass": round(t_bake, 3), "camera_pass": round(t_camera, 3)},
         "light_pass": {"integrator": "mitsuba_render.render_mesh_caustic (light tracing)",
-                       "paths": "L S+ D", "rays": rays, "texture_px": n_tex,
+                       "traced": "by the verification render" if bake is not None
+                       else "for the dessert", "paths": "L S+ D", "rays": rays, "texture_px": n_tex,
                        "texel_mm": round(texel_mm, 4), "lost_fraction": round(lost, 5)},
         "camera_pass": {"integrator": "path", "spp": int(spp), "max_depth": MAX_DEPTH,
                         "sampler": SAMPLER},

@@ -59,7 +59,9 @@ def stage_estimates(p: Plan) -> dict[str, float]:
     if prm.dessert_px:
         w = prm.dessert_px
         spp = 16 if w >= 480 else 4  # as design._dessert asks
-        est["dessert"] = (BVH_S_PER_TRIANGLE * jelly_tris + render(8, 512**2)
+        # its light pass is the verification render's under a point lamp (design._verify)
+        light_pass = render(8, 512**2) if prm.lamp_diameter_mm > 0 else 0.0
+        est["dessert"] = (BVH_S_PER_TRIANGLE * jelly_tris + light_pass
                           + DESSERT_S_PER_SAMPLE * w * (w * 3 // 4) * spp)
     from .verify import LAMP_SIZES_MM, TOLERANCE_CASES
 

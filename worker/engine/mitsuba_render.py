@@ -61,6 +61,7 @@ class CausticRender:
     flux_on_plate: float  # landing anywhere on z = 0 after passing through the jelly
     rays: int
     seconds: float
+    also: np.ndarray | None = None  # the same landings over ``render(also=)``'s square
 
 
 # --- helpers -------------------------------------------------------------------------------
@@ -136,15 +137,19 @@ class _Tracer:
     def _rand(self, idx: Any, seed: int, dim: int) -> Any:
         return self.mi.sample_tea_float32(idx, self._key(seed, dim), 6)
 
-    def _splat_box(self, img: Any, x: Any, y: Any, w: Any, active: Any) -> None:
+    def _splat_box(self, img: Any, x: Any, y: Any, w: Any, active: Any,
+                   grid: tuple[Any, Any, int, int] | None = None) -> None:
+        """Box splat into ``img`` over the extent, or over ``grid`` (width mm, height mm,
+        columns, rows), centred at the origin too."""
         import drjit as dr
 
         mi = self.mi
-        fx = (x + 0.5 * self.ex) * (self.W / self.ex)  # the extent is centred at the origin
-        fy = (0.5 * self.ey - y) * (self.H / self.ey)
+        ex, ey, W, H = (self.ex, self.ey, self.W, self.H) if grid is None else grid
+        fx = (x + 0.5 * ex) * (W / ex)  # the extent is centred at the origin
+        fy = (0.5 * ey - y) * (H / ey)
         c, r = mi.Int32(dr.floor(fx)), mi.Int32(dr.floor(fy))
-        inside = active & (fx >= 0) & (fy >= 0) & (c >= 0) & (c < self.W) & (r >= 0) & (r < self.H)
-        idx = mi.UInt32(dr.select(inside, r * self.W + c, 0))
+        inside = active & (fx >= 0) & (fy >= 0) & (c >= 0) & (c < W) & (r >= 0) & (r < H)
+        idx = mi.UInt32(dr.select(inside, r * W + c, 0))
         dr.scatter_reduce(dr.ReduceOp.Add, img, w, idx, inside)
 
     def _splat_bilinear(self, img: Any, x: Any, y: Any, w: Any, active: Any) -> None:
@@ -207,10 +212,12 @@ class _Tracer:
                 idx = dr.gather(mi.UInt32, idx, sel)
         return incident, plate
 
-    def trace_fast(self, n_rays: int, seed: int, cos_max: float, img: Any
+    def trace_fast(self, n_rays: int, seed: int, cos_max: float, img: Any,
+                   also: tuple[Any, tuple[Any, Any, int, int]] | None = None
                    ) -> tuple[float, float]:
         """``trace`` with box splats in one symbolic loop (no AD): each lane runs its path to
-        the end inside one kernel, which avoids compacting the path state every bounce."""
+        the end inside one kernel, which avoids compacting the path state every bounce.
+        ``also`` = (image, grid): every landing is splatted there too (``_splat_box``)."""
         import drjit as dr
 
         mi = self.mi
@@ -225,7 +232,7 @@ class _Tracer:
             si = self.scene.ray_intersect(ray)
             active = si.is_valid()
             incident += _count(active) * w_ray
-            landed = self._loop(img, si, idx, active, seed, self._opaque(w_ray))
+            landed = self._loop(img, si, idx, active, seed, self._opaque(w_ray), also)
             plate += float(dr.sum(landed)[0])
         return incident, plate
 
@@ -249,8 +256,14 @@ class _Tracer:
         sa, ca = dr.sincos(2.0 * math.pi * self._rand(idx, seed, 101))
         return mi.Ray3f(mi.Point3f(self.lx + rho * ca, self.ly + rho * sa, self.light_z), d)
 
-    def _loop(self, img: Any, si: Any, idx: Any, active: Any, seed: int, w: Any) -> Any:
+    def _loop(self, img: Any, si: Any, idx: Any, active: Any, seed: int, w: Any,
+              also: tuple[Any, tuple[Any, Any, int, int]] | None = None) -> Any:
         import drjit as dr
+
+        def splat(x: Any, y: Any, on: Any) -> None:
+            self._splat_box(img, x, y, w, on)
+            if also is not None:
+                self._splat_box(also[0], x, y, w, on, also[1])
 
         mi = self.mi
         ctx = mi.BSDFContext(mi.TransportMode.Importance)
@@ -266,7 +279,7 @@ class _Tracer:
         def body(si, active, landed, depth, ray):
             base = (dr.abs(si.p.z) <= eps) & (si.n.z < -0.5)
             landed = dr.select(base, w, landed)
-            self._splat_box(img, si.p.x, si.p.y, w, base)
+            splat(si.p.x, si.p.y, base)
             go = active & ~base & (depth < max_depth)
             u = mi.sample_tea_float32(idx, key0 + depth * 7919, 6)
             bs, bw = bsdf.sample(ctx, si, u, mi.Point2f(0.5, 0.5), go)
@@ -274,7 +287,7 @@ class _Tracer:
             si = scene.ray_intersect(ray, go)
             down = go & ~si.is_valid() & (ray.d.z < 0)
             t = -ray.o.z / dr.select(down, ray.d.z, -1.0)
-            self._splat_box(img, ray.o.x + t * ray.d.x, ray.o.y + t * ray.d.y, w, down)
+            splat(ray.o.x + t * ray.d.x, ray.o.y + t * ray.d.y, down)
             landed = dr.select(down, w, landed)
             return si, go & si.is_valid(), landed, depth + 1, ray
 
@@ -337,12 +350,17 @@ class MeshScene:
     def render(self, light_height_mm: float, extent_mm: tuple[float, float],
                image_hw: tuple[int, int], rays_per_pixel: int, seed: int = 0,
                max_depth: int = 10, light_offset_mm: tuple[float, float] = (0.0, 0.0),
-               ior: float | None = None, lamp_diameter_mm: float = 0.0) -> CausticRender:
+               ior: float | None = None, lamp_diameter_mm: float = 0.0,
+               also: tuple[tuple[float, float], tuple[int, int]] | None = None
+               ) -> CausticRender:
         """The caustic on the plate z = 0 under a lamp of 1 W/sr centred at (offset x,
         offset y, light_height_mm), the image centred under the jelly: a point, or a
         horizontal disk of ``lamp_diameter_mm`` whose every point emits equally in every
         direction (the lamp's intensity spread uniformly over its area). ``ior`` (default
-        the scene's) is the jelly's refractive index for this render. See
+        the scene's) is the jelly's refractive index for this render. ``also`` = ((width,
+        height) mm, (rows, columns)): the same light paths' landings on a second picture
+        centred under the jelly too (``CausticRender.also``), e.g. the dessert's plate
+        texture (``dessert.plate_texture``), which then costs no rays of its own. See
         ``render_mesh_caustic``."""
         import drjit as dr
 
@@ -366,12 +384,20 @@ class MeshScene:
         cos_max = _cone_cos(self.lo - off - grow, self.hi - off + grow, float(light_height_mm))
         n_rays = int(rays_per_pixel) * H * W
         img = dr.zeros(mi.Float, H * W)
-        incident, plate = tracer.trace_fast(n_rays, int(seed), cos_max, img)
+        second = None
+        if also is not None:
+            (aw, ah), (ar, ac) = also
+            second = (dr.zeros(mi.Float, int(ar) * int(ac)),
+                      (tracer._opaque(aw), tracer._opaque(ah), int(ac), int(ar)))
+        incident, plate = tracer.trace_fast(n_rays, int(seed), cos_max, img, second)
         image = np.asarray(img, np.float64).reshape(H, W)
         k = _side(n_rays)
         return CausticRender(image=image, incident_flux=incident,
                              flux_in_extent=float(image.sum()), flux_on_plate=plate,
-                             rays=k * k, seconds=time.perf_counter() - t0)
+                             rays=k * k, seconds=time.perf_counter() - t0,
+                             also=None if second is None else np.asarray(
+                                 second[0], np.float64).reshape(int(also[1][0]),
+                                                                int(also[1][1])))
 
 
 def render_mesh_caustic(vertices: np.ndarray, faces: np.ndarray, light_height_mm: float,
