@@ -39,8 +39,8 @@ def _warp(image: np.ndarray, shift_px: tuple[float, float], scale: float) -> np.
     0 where the source point lies outside the image (``ndimage.map_coordinates`` with
     order 1 and mode "constant", which it equals: tests/engine/test_lamp.py). The warp is
     separable (rows and columns each move by an affine map of their own index), so the
-    weights are computed per row and per column: ten times faster than map_coordinates,
-    and the alignment evaluates it about sixty times a picture."""
+    weights are computed once per row and once per column, not per pixel; the alignment
+    evaluates it about sixty times a picture."""
     H, W = image.shape
     rows = _axis_taps(H, scale, float(shift_px[1]))
     cols = _axis_taps(W, scale, float(shift_px[0]))

@@ -329,10 +329,11 @@ def render_dessert_hdr(vertices: np.ndarray, faces: np.ndarray, light_height_mm:
                 seed=int(seed), ior=float(ior))
             texture, rays, on_plate = own.image, int(own.rays), float(own.flux_on_plate)
         else:
-            texture = np.asarray(bake.also if bake.also is not None else (), np.float64)
-            if texture.shape != (n_tex, n_tex):
-                raise ValueError(f"the light pass's texture is {texture.shape}, not the "
-                                 f"plate's {(n_tex, n_tex)}: render it over plate_texture()")
+            shape = None if bake.also is None else bake.also.shape
+            if shape != (n_tex, n_tex):
+                raise ValueError(f"the light pass's texture is {shape}, not the plate's "
+                                 f"{(n_tex, n_tex)}: render it over plate_texture()")
+            texture = np.asarray(bake.also, np.float64)
             rays, on_plate = int(bake.rays), float(bake.flux_on_plate)
         irradiance = _density(texture) * (intensity / texel_mm**2)  # W/mm^2
         if on_plate:  # light through the jelly landing off the plate's disc
@@ -398,8 +399,9 @@ def render_dessert_hdr(vertices: np.ndarray, faces: np.ndarray, light_height_mm:
         "size_px": [width, height],
         "seconds": {"light_pass": round(t_bake, 3), "camera_pass": round(t_camera, 3)},
         "light_pass": {"integrator": "mitsuba_render.render_mesh_caustic (light tracing)",
-                       "traced": "by the verification render" if bake is not None
-                       else "for the dessert", "paths": "L S+ D", "rays": rays, "texture_px": n_tex,
+                       "traced": ("by the verification render" if bake is not None
+                                  else "for the dessert"),
+                       "paths": "L S+ D", "rays": rays, "texture_px": n_tex,
                        "texel_mm": round(texel_mm, 4), "lost_fraction": round(lost, 5)},
         "camera_pass": {"integrator": "path", "spp": int(spp), "max_depth": MAX_DEPTH,
                         "sampler": SAMPLER},

@@ -213,11 +213,12 @@ class _Tracer:
         return incident, plate
 
     def trace_fast(self, n_rays: int, seed: int, cos_max: float, img: Any,
-                   also: tuple[Any, tuple[Any, Any, int, int]] | None = None
+                   also: tuple[Any, tuple[float, float, int, int]] | None = None
                    ) -> tuple[float, float]:
         """``trace`` with box splats in one symbolic loop (no AD): each lane runs its path to
         the end inside one kernel, which avoids compacting the path state every bounce.
-        ``also`` = (image, grid): every landing is splatted there too (``_splat_box``)."""
+        ``also`` = (image, (width mm, height mm, columns, rows)): every landing is splatted
+        there too (``_splat_box``)."""
         import drjit as dr
 
         mi = self.mi
@@ -225,6 +226,9 @@ class _Tracer:
         k = _side(n_rays)
         w_ray = omega / (k * k)
         incident = plate = 0.0
+        if also is not None:
+            second, (aw, ah, ac, ar) = also
+            also = (second, (self._opaque(aw), self._opaque(ah), int(ac), int(ar)))
         for start in range(0, k * k, MAX_BATCH):
             n = min(MAX_BATCH, k * k - start)
             idx = dr.arange(mi.UInt32, n) + start
@@ -258,6 +262,8 @@ class _Tracer:
 
     def _loop(self, img: Any, si: Any, idx: Any, active: Any, seed: int, w: Any,
               also: tuple[Any, tuple[Any, Any, int, int]] | None = None) -> Any:
+        """The paths' bounces to the plate, splatted on ``img`` (and on ``also``'s picture,
+        its sizes opaque); the weight that landed, per lane."""
         import drjit as dr
 
         def splat(x: Any, y: Any, on: Any) -> None:
@@ -387,17 +393,18 @@ class MeshScene:
         second = None
         if also is not None:
             (aw, ah), (ar, ac) = also
-            second = (dr.zeros(mi.Float, int(ar) * int(ac)),
-                      (tracer._opaque(aw), tracer._opaque(ah), int(ac), int(ar)))
-        incident, plate = tracer.trace_fast(n_rays, int(seed), cos_max, img, second)
+            ar, ac = int(ar), int(ac)
+            second = dr.zeros(mi.Float, ar * ac)
+        incident, plate = tracer.trace_fast(
+            n_rays, int(seed), cos_max, img,
+            None if second is None else (second, (float(aw), float(ah), ac, ar)))
         image = np.asarray(img, np.float64).reshape(H, W)
         k = _side(n_rays)
         return CausticRender(image=image, incident_flux=incident,
                              flux_in_extent=float(image.sum()), flux_on_plate=plate,
                              rays=k * k, seconds=time.perf_counter() - t0,
-                             also=None if second is None else np.asarray(
-                                 second[0], np.float64).reshape(int(also[1][0]),
-                                                                int(also[1][1])))
+                             also=None if second is None
+                             else np.asarray(second, np.float64).reshape(ar, ac))
 
 
 def render_mesh_caustic(vertices: np.ndarray, faces: np.ndarray, light_height_mm: float,

@@ -38,8 +38,8 @@ from .shapes import Shape, resample_heightmap
 ROOT_EPS = 0.01  # of the unit mean: keeps the root's gradient finite at black
 HAZE_MARGIN_PX = 1.0  # the haze term spares light this close to a stroke (its blurred edge)
 # A coarse level's iterations after its renderer's first replay its kernels
-# (``_frozen_step``). The last level's are traced: their recordings would hold the last
-# level's buffers (a few hundred MB) through the checks.
+# (``_frozen_step``). The last level's are traced: it is kernel-bound, so a replay gains
+# nothing there, and its recordings would hold a few hundred MB through the checks.
 FREEZE = True
 
 

@@ -101,8 +101,8 @@ def _flow(r, c, sig, tau, gr, gc, floor: float, steps: int):
     """The points (r, c) (pixel coordinates, centres at integers) moved along
     ``v_t = (gr, gc) / max((1 - t) sig + t tau, floor)`` for t from 0 to 1 in ``steps`` RK2
     steps, each field read bilinearly and held constant beyond the outer pixel centres
-    (``ndimage.map_coordinates(order=1, mode="nearest")``). On the device in float64: 128
-    velocity evaluations a start, 1.2 s of scipy for the standard preset's 80 k points."""
+    (``ndimage.map_coordinates(order=1, mode="nearest")``), on the device in float64: a
+    start evaluates the velocity of all its points 128 times."""
     from .backend import init_mitsuba
 
     mi = init_mitsuba()

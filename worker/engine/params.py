@@ -192,13 +192,10 @@ PRESETS: dict[str, dict[str, object]] = {
         learning_rate=0.05, spp=16, smoothing=None, init="ot", mesh_res=512, verify_spp=64,
         preview_every=10, checkpoint_every=25,
     ),
-    # fine is standard with a third more iterations at every level, within 30 s on two cores
-    # (29.3 s against standard's 25.7 s, the hidden ring, farm-bench). On the six pictures of
-    # benchmarks/unseen_pictures.py (hemisphere, jelly.stl at 64 rays, 1 px blur) it beats
-    # standard on five (star SSIM 0.809 -> 0.830, text 0.746 -> 0.765, camera r 0.928 ->
-    # 0.942) and ties on the ring (0.873 / 0.871), whose haze the optimiser cannot see.
-    # 1000 iterations of 24 rays give a little more (ring 0.879, camera 0.566 / r 0.953) in
-    # about 52 s: --iterations 1000 --spp 24.
+    # fine is standard with a third more iterations at every level, within 30 s on two
+    # cores: sharper than standard on the unseen pictures but the ring, whose haze the
+    # optimiser cannot see (benchmarks/results-speed/README.md, "fine"). 1000 iterations of
+    # 24 rays give a little more in about twice the time: --iterations 1000 --spp 24.
     "fine": dict(
         renderer="fast", render_res=256, heightmap_res=256, upsampling_steps=3, iterations=800,
         learning_rate=0.05, spp=16, smoothing=None, init="ot", mesh_res=512, verify_spp=64,
