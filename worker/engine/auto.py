@@ -61,6 +61,13 @@ LINE_ART_HAZE_WEIGHT_BY_SHAPE = {"hemisphere": 0.3}
 PHOTO_MARGIN_DENSITY_BY_SHAPE = {"cube": 0.3, "half_cylinder": 0.3}
 
 
+# The optimal-transport start's density beside the picture when the design sees the whole
+# plate: next to none of the light is meant to land there (0 would tear the map).
+PLATE_MARGIN_DENSITY = 0.05
+# The plate term's weight: light beside the picture, per pixel of distance from it.
+PLATE_WEIGHT = 0.02
+
+
 def line_art_share(target: np.ndarray) -> float:
     """In [0, 1]: 0 for a photograph, 1 for two-tone line art or text.
 
@@ -112,12 +119,23 @@ def resolved_haze_weight(haze_weight: float | None, target: np.ndarray,
     return w * line_art_share(target)
 
 
-def margin_density(target: np.ndarray, shape_kind: str | None = None) -> float:
+def resolved_plate_weight(plate_weight: float | None, target: np.ndarray) -> float:
+    """The weight of the plate term (light beside the picture times its distance from it,
+    ``optimize``): the given one, or for None ``PLATE_WEIGHT``."""
+    if plate_weight is not None:
+        return float(plate_weight)
+    return PLATE_WEIGHT
+
+
+def margin_density(target: np.ndarray, shape_kind: str | None = None,
+                   whole_plate: bool = False) -> float:
     """The optimal-transport start's density over the margin between the picture and the
     walls (``ot._canvas_density``; 1 is the flat top's own): 1 for line art, whose black
     background's light goes there; for a photograph, which has no black to spare and draws
     less grain with more of the light, the shape's ``PHOTO_MARGIN_DENSITY_BY_SHAPE``
     (default 1); geometric between them by ``line_art_share``."""
+    if whole_plate:
+        return PLATE_MARGIN_DENSITY
     photo = PHOTO_MARGIN_DENSITY_BY_SHAPE.get(shape_kind or "", 1.0)
     w = line_art_share(target)
     return float(math.exp((1.0 - w) * math.log(photo)))

@@ -21,13 +21,21 @@ from typing import Any, TypeVar
 import numpy as np
 
 from . import images
-from .auto import line_art_share, resolved_crease, resolved_haze_weight, resolved_smoothing
+from .auto import (
+    line_art_share,
+    margin_density,
+    resolved_crease,
+    resolved_haze_weight,
+    resolved_plate_weight,
+    resolved_smoothing,
+)
 from .eta import Clock, optimise_part, stage_estimates
 from .files import FILES, atomic_write
 from .metrics import fidelity, pearson, stray_light
-from .optimize import Cancelled, State, Step, level_resolutions, optimize
+from .optimize import Cancelled, State, Step, View, level_resolutions, optimize
 from .params import DesignParams
 from .plan import MIN_LEVEL_RENDER, PRINTER_BED_MM, Plan, _image_hw, plan
+from .plate import window
 from .printers import changes_top
 from .shapes import resample_heightmap
 
@@ -253,7 +261,9 @@ def _ot_start(run: _Run, start: Start) -> Start:
     p, prm = run.p, run.p.params
     ot_grid = p.shape.grid_shape(min(OT_MAX_RES, max(start.levels[-1])))
     h = ot_initial_heightmap(p.shape, prm.light_height_mm, prm.ior, p.extent_mm, p.target,
-                             ot_grid, max_abs_mm=prm.max_displacement_mm)
+                             ot_grid, max_abs_mm=prm.max_displacement_mm,
+                             margin=margin_density(p.target, p.shape.kind,
+                                                   prm.whole_plate and prm.renderer == "fast"))
     detail = resample_heightmap(np.asarray(h, np.float64), *start.levels[-1])
     state = start.state if start.resumed_from is not None else State(detail)
     return Start(start.levels, state, start.resumed_from, detail)
@@ -294,6 +304,8 @@ def _optimise(run: _Run, start: Start, final: Future) -> Optimised:
     run.loss = state.losses[-1][1] if state.losses else None
     primary = renderer.renderers[0] if isinstance(renderer, _InTurn) else renderer
     internal = primary.render(run.mi.TensorXf(state.heightmap.astype(np.float32))).numpy()
+    if prm.whole_plate and prm.renderer == "fast":
+        internal = p.plate.crop(internal)
     done = Optimised(state, np.asarray(internal, np.float64), _sees(renderer))
     _write_optimised(run, state)
     _save_checkpoint(out, p.fingerprint, state, done)
@@ -490,6 +502,8 @@ def _result(run: _Run, start: Start, opt: Optimised, exported: Exported, verifie
         "lambda": resolved_smoothing(prm.smoothing, p.target, p.shape.kind),
         "crease": resolved_crease(prm.crease, p.shape.kind),
         "haze_weight": resolved_haze_weight(prm.haze_weight, p.target, p.shape.kind),
+        "plate_weight": resolved_plate_weight(prm.plate_weight, p.target)
+        if prm.whole_plate else 0.0,
         "iterations": state.iteration,
         "resumed_from_iteration": start.resumed_from,
         "seconds_per_iteration": round(run.seconds.get("optimize", 0.0) / max(
@@ -520,44 +534,56 @@ def _result(run: _Run, start: Start, opt: Optimised, exported: Exported, verifie
 
 # --- the optimiser's views ----------------------------------------------------------------
 def make_renderer(p: Plan, image_hw: tuple[int, int] | None = None, spp: int | None = None,
-                  seed_offset: int = 0, facets: bool = False, printed: bool = False) -> Any:
+                  seed_offset: int = 0, facets: bool = False, printed: bool = False,
+                  plate: bool = False) -> Any:
     """See ``_make_renderer``; a fast renderer also renders the plan's lamp
-    (``lamp_diameter_mm``: each sample sees its own point of the disk; benchmarks/lamp.py)."""
-    r = _make_renderer(p, image_hw, spp, seed_offset, facets, printed)
-    if p.params.renderer == "fast":
+    (``lamp_diameter_mm``: each sample sees its own point of the disk; benchmarks/lamp.py).
+    ``plate``: a fast renderer's image is the plate window around the picture of
+    ``image_hw`` (``plate.window``), with the picture's rays (``rays_hw``) and the light
+    beyond the window held on its border."""
+    hw = image_hw or p.image_hw
+    fast = p.params.renderer == "fast"
+    win = window(p.shape, p.extent_mm, hw) if plate and fast else None
+    r = _make_renderer(p, win.extent_mm if win else p.extent_mm,
+                       win.image_hw if win else hw, spp, seed_offset, facets, printed, hw)
+    if fast:
         r.lamp_diameter_mm = p.params.lamp_diameter_mm
+        if win is not None:
+            r.rays_hw, r.hold_in_image = hw, True
     return r
 
 
-def _make_renderer(p: Plan, image_hw: tuple[int, int] | None = None, spp: int | None = None,
-                   seed_offset: int = 0, facets: bool = False, printed: bool = False) -> Any:
-    """The differentiable renderer the preset asks for (by default at the plan's image size
-    and the preset's rays per pixel); ``facets`` renders the exported mesh's flat facets,
-    ``printed`` the top as the plan's printer lays and finishes it (fast renderer only):
-    for standing layers exactly as the verification measures it (``PrintedGridRenderer``),
-    for upright ones by the smooth surface's staircase model (``FastRenderer._printed``)."""
+def _make_renderer(p: Plan, extent_mm: tuple[float, float], hw: tuple[int, int],
+                   spp: int | None = None, seed_offset: int = 0, facets: bool = False,
+                   printed: bool = False, rays_hw: tuple[int, int] | None = None) -> Any:
+    """The differentiable renderer the preset asks for, of an image of ``hw`` pixels over
+    ``extent_mm`` at the preset's rays per pixel (or ``spp``); ``facets`` renders the
+    exported mesh's flat facets, ``printed`` the top as the plan's printer lays and finishes
+    it (fast renderer only): for standing layers exactly as the verification measures it
+    (``PrintedGridRenderer``), for upright ones by the smooth surface's staircase model
+    (``FastRenderer._printed``). ``rays_hw``: the image size whose pixels set the rays
+    (default ``hw``)."""
     prm = p.params
-    hw = image_hw or p.image_hw
     spp = spp or prm.spp
     if prm.renderer == "fast":
         block = p.print_block if printed else None
-        if _grid_model(p, hw, spp, block):
+        if _grid_model(p, rays_hw or hw, spp, block):
             from .facetrender import PrintedGridRenderer
 
-            return PrintedGridRenderer(p.shape, prm.light_height_mm, prm.ior, p.extent_mm, hw,
+            return PrintedGridRenderer(p.shape, prm.light_height_mm, prm.ior, extent_mm, hw,
                                        spp, prm.mesh_res, block, seed=prm.seed + seed_offset)
         if facets:
             from .facetrender import FacetRenderer
 
-            return FacetRenderer(p.shape, prm.light_height_mm, prm.ior, p.extent_mm, hw, spp,
+            return FacetRenderer(p.shape, prm.light_height_mm, prm.ior, extent_mm, hw, spp,
                                  prm.mesh_res, seed=prm.seed + seed_offset, print_block=block)
         from .fastrender import FastRenderer
 
-        return FastRenderer(p.shape, prm.light_height_mm, prm.ior, p.extent_mm, hw, spp,
+        return FastRenderer(p.shape, prm.light_height_mm, prm.ior, extent_mm, hw, spp,
                             seed=prm.seed + seed_offset, print_block=block)
     from .mitsuba_render import MitsubaRenderer
 
-    return MitsubaRenderer(p.shape, prm.light_height_mm, prm.ior, p.extent_mm, hw, spp,
+    return MitsubaRenderer(p.shape, prm.light_height_mm, prm.ior, extent_mm, hw, spp,
                            prm.mesh_res, seed=prm.seed + seed_offset)
 
 
@@ -586,29 +612,39 @@ def _finish_smooths_facets(p: Plan) -> bool:
 
 
 def _level_views(p: Plan, final: Callable[[], Any], levels: list[tuple[int, int]]) -> Any:
-    """Per-level (renderer, target) for the fast renderer; None for the Mitsuba renderer.
+    """Per-level ``optimize.View`` for the fast renderer; None for the Mitsuba renderer.
 
     The last level renders with ``final()`` (the full-size image; the mesh's facets when the
     design is mesh-aware), asked for when that level begins. Coarser levels render the
     smooth heightmap at the level's own resolution (at least MIN_LEVEL_RENDER px) at the
     preset's rays per pixel: a coarse heightmap shapes only a coarse picture, and a
-    sixteenth of the full image's rays draws it as well (commit 9d7c84e has the figures)."""
+    sixteenth of the full image's rays draws it as well (commit 9d7c84e has the figures).
+    With ``whole_plate`` each level's image is the plate window around its picture
+    (``plate``), its target the picture in it, black beside it."""
     if p.params.renderer != "fast":
         return None
     prm = p.params
     last = len(levels) - 1
-    cache: dict[int, tuple[Any, np.ndarray]] = {}
+    cache: dict[int, View] = {}
 
-    def view(level: int) -> tuple[Any, np.ndarray]:
+    def make(renderer: Any, hw: tuple[int, int]) -> View:
+        picture = p.target if hw == p.image_hw else images.resize_to(p.target, hw)
+        if not prm.whole_plate:
+            return View(renderer, picture, hw[0] * hw[1])
+        win = window(p.shape, p.extent_mm, hw)
+        return View(renderer, win.embed(picture), hw[0] * hw[1], win.distance_outside_px(),
+                    win.crop)
+
+    def view(level: int) -> View:
         if level == last:
             cache.clear()
-            return final(), p.target
+            return make(final(), p.image_hw)
         if level not in cache:
             cache.clear()  # levels only go up: free the coarser level's rays
             long_side = min(prm.render_res, max(MIN_LEVEL_RENDER, max(levels[level])))
             hw = _image_hw(p.extent_mm, long_side)
-            cache[level] = (make_renderer(p, hw, prm.spp, seed_offset=101 * level),
-                            images.resize_to(p.target, hw))
+            cache[level] = make(make_renderer(p, hw, prm.spp, seed_offset=101 * level,
+                                              plate=prm.whole_plate), hw)
         return cache[level]
 
     return view
@@ -643,9 +679,10 @@ def _final_renderer(p: Plan) -> Any:
     (``_grid_model``)."""
     prm = p.params
     final = make_renderer(p, facets=prm.mesh_aware and not _finish_smooths_facets(p),
-                          printed=prm.print_aware)
+                          printed=prm.print_aware, plate=prm.whole_plate)
     if prm.print_aware and prm.renderer == "fast" and changes_top(p.print_block):
-        return _InTurn(final, make_renderer(p, facets=prm.mesh_aware, seed_offset=7))
+        return _InTurn(final, make_renderer(p, facets=prm.mesh_aware, seed_offset=7,
+                                            plate=prm.whole_plate))
     return final
 
 

@@ -63,7 +63,7 @@ class FacetRenderer(FastRenderer):
         """Per sample (built once): its triangle, its stratum j of the triangle's k samples;
         on the host (numpy) and on the device (corners, j, k, the triangle's index)."""
         mi, dr = self.mi, self.dr
-        H, W = self.image_hw
+        H, W = self.rays_hw
         hx, hy = self.shape.half_extents
         # as many samples per unit of projected area as the smooth renderer's sub-grid
         density = max(4, self.spp * H * W) / (4.0 * hx * hy)
@@ -272,7 +272,7 @@ class PrintedGridRenderer(FacetRenderer):
 
     @property
     def per_cell(self) -> int:
-        H, W = self.image_hw
+        H, W = self.rays_hw
         return max(1, round(self.spp * H * W / len(self._quads)))
 
     def _incident_estimate(self) -> tuple[int, float]:

@@ -214,6 +214,12 @@ class FastRenderer:
         self._seed = int(seed)
         self._calls = 0
         self.lamp_diameter_mm = 0.0  # > 0: each sample sees its own point of a disk lamp
+        # the image size that sets the number of samples (``spp`` per pixel of it): the
+        # picture's, when the image is the plate window around it (``plate.Window``)
+        self.rays_hw = self.image_hw
+        # True: light landing beyond the image is laid on its border pixels (a plate window,
+        # where it costs as light beside the picture does) instead of dropped
+        self.hold_in_image = False
 
     def _incident_estimate(self) -> tuple[int, float]:
         """(samples, flux in W) striking the undisplaced top: the first jittered set of the
@@ -251,8 +257,8 @@ class FastRenderer:
 
     def _subgrid(self) -> tuple[int, int, float, float]:
         """(columns, rows, dx, dy) of the sub-grid of about ``spp * H * W`` sample cells over
-        the footprint's bounding box."""
-        H, W = self.image_hw
+        the footprint's bounding box (``rays_hw``)."""
+        H, W = self.rays_hw
         hx, hy = self.shape.half_extents
         n_total = max(4, self.spp * H * W)
         nsx = max(2, round(math.sqrt(n_total * hx / hy)))
@@ -523,6 +529,9 @@ class FastRenderer:
         ex, ey = self.extent_mm
         u = (lx + 0.5 * ex) * (W / ex) - 0.5
         v = (0.5 * ey - ly) * (H / ey) - 0.5
+        if self.hold_in_image:
+            u = dr.clip(u, 0.0, W - 1.0)
+            v = dr.clip(v, 0.0, H - 1.0)
         uf, vf = dr.floor(u), dr.floor(v)
         fu, fv = u - uf, v - vf
         iu, iv = mi.Int32(uf), mi.Int32(vf)

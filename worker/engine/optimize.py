@@ -31,7 +31,13 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from .auto import resolved_crease, resolved_dark_weight, resolved_haze_weight, resolved_smoothing
+from .auto import (
+    resolved_crease,
+    resolved_dark_weight,
+    resolved_haze_weight,
+    resolved_plate_weight,
+    resolved_smoothing,
+)
 from .params import DesignParams
 from .shapes import Shape, resample_heightmap
 
@@ -53,6 +59,22 @@ class CausticRenderer(Protocol):
 
     def incident_flux(self) -> float:
         ...
+
+
+@dataclass
+class View:
+    """What one level renders and fits: its renderer, the target of its image (the picture,
+    or the plate window with the picture inside it, ``plate.Window``), the picture's pixel
+    count (the image term is a mean over the picture's pixels, with the caustic and the
+    target scaled to unit mean over them, so a window beside the picture adds only its
+    light's cost), each pixel's distance from the picture (0 inside it; None for a picture
+    alone) and the picture's pixels of an image (``crop``)."""
+
+    renderer: Any
+    target: np.ndarray
+    pixels: int
+    outside_px: np.ndarray | None = None
+    crop: Callable[[np.ndarray], np.ndarray] | None = None
 
 
 @dataclass
@@ -127,7 +149,7 @@ def optimize(
     should_cancel: Callable[[], bool] | None = None,
     on_checkpoint: Callable[[State], None] | None = None,
     detail: np.ndarray | None = None,
-    views: Callable[[int], tuple[CausticRenderer, np.ndarray]] | None = None,
+    views: Callable[[int], View] | None = None,
 ) -> State:
     """Run the remaining iterations of ``state`` and return the final state.
 
@@ -139,29 +161,31 @@ def optimize(
     ``h_k = up(h_{k-1}) + detail_k - up(detail_{k-1})``. Without it, a fine start would be
     blurred away by the coarse levels.
 
-    ``views(level)`` may give each level its own (renderer, target): a coarse heightmap can
-    only shape a coarse caustic, so a coarse level is better served by a coarser image with
-    as many rays (less noise per pixel) than by the full-size one. ``renderer`` (every
-    level's, and ``target`` its image size) is needed only without ``views``.
+    ``views(level)`` may give each level its own ``View``: a coarse heightmap can only shape
+    a coarse caustic, so a coarse level is better served by a coarser image with as many
+    rays (less noise per pixel) than by the full-size one; and a view of the plate window
+    counts the light beside the picture (``plate``), charged by ``plate_weight`` times its
+    distance from the picture on top of the image term. ``renderer`` (every level's, and
+    ``target`` its image size) is needed only without ``views``.
     """
     from .backend import init_mitsuba
 
     mi = init_mitsuba()
     import drjit as dr
 
-    def unit(t: np.ndarray):
+    def unit(t: np.ndarray, pixels: int):
         t = np.asarray(t, np.float64)
         if t.mean() <= 0:
             raise ValueError("the target image is black")
-        return mi.TensorXf((t / t.mean()).astype(np.float32)), float(t.size)
+        return mi.TensorXf((t * (pixels / t.sum())).astype(np.float32)), float(pixels)
 
-    t_unit, npix = unit(target)
+    t_unit, npix = unit(target, np.size(target))
     npix_final = npix  # the smoothing term keeps Eq. (1)'s weight on every level
     levels = level_resolutions(shape, params)
     lam = resolved_smoothing(params.smoothing, target, shape.kind)
     dark = resolved_dark_weight(params.dark_weight, target)
     haze = resolved_haze_weight(params.haze_weight, target, shape.kind)
-    final_long = max(np.shape(target))
+    plate = resolved_plate_weight(params.plate_weight, target)
     crease = resolved_crease(params.crease, shape.kind)
 
     h_np = np.asarray(state.heightmap, np.float64)
@@ -182,15 +206,21 @@ def optimize(
         h_np = np.clip(h_np, lo, hi)
         lo_t, hi_t = mi.TensorXf(lo.astype(np.float32)), mi.TensorXf(hi.astype(np.float32))
         if views is not None:
-            level_renderer, level_target = views(level)
-            t_unit, npix = unit(level_target)
+            view = views(level)
         elif renderer is not None:
-            level_renderer, level_target = renderer, target
+            view = View(renderer, target, int(np.size(target)))
         else:
             raise ValueError("optimize needs a renderer or per-level views")
-        pot = (mi.TensorXf(haze_potential(level_target, HAZE_MARGIN_PX,
-                                          final_long / max(np.shape(level_target)))
-                           .astype(np.float32)) if haze > 0 else None)
+        level_renderer, level_target = view.renderer, view.target
+        t_unit, npix = unit(level_target, view.pixels)
+        px_scale = math.sqrt(np.size(target) / view.pixels)  # this level's pixels in the last's
+        potential = np.zeros(np.shape(level_target))
+        if haze > 0:
+            potential += haze * haze_potential(level_target, HAZE_MARGIN_PX, px_scale)
+        if plate > 0 and view.outside_px is not None:
+            potential += plate * view.outside_px * px_scale
+        pot = mi.TensorXf(potential.astype(np.float32)) if potential.any() else None
+        crop = view.crop
         lr0 = params.learning_rate * params.level_lr_scale ** level
         opt = mi.ad.Adam(lr=lr0)
         opt["h"] = mi.TensorXf(h_np.astype(np.float32))
@@ -211,13 +241,13 @@ def optimize(
             if id(r) in frozen:  # the same step, its kernels replayed (``_frozen_step``)
                 step, arrays = frozen[id(r)]
                 grad, img, image_loss, smooth_loss = step(
-                    dr.detach(h), r.next_key(), t_unit, pot, arrays, lam, dark, haze, crease,
+                    dr.detach(h), r.next_key(), t_unit, pot, arrays, lam, dark, crease,
                     npix, npix_final)
                 dr.set_grad(h, grad)
             else:
                 img = r.render(h)
                 image_loss, smooth_loss = _loss_terms(dr, h, img, t_unit, pot, lam, dark,
-                                                      haze, crease, npix, npix_final)
+                                                      crease, npix, npix_final)
                 dr.backward(image_loss + smooth_loss)
                 if FREEZE and level < len(levels) - 1 and hasattr(r, "device_state"):
                     frozen[id(r)] = (_frozen_step(dr, r), r.device_state())  # caches built
@@ -233,7 +263,7 @@ def optimize(
                 detached = dr.detach(img)
                 on_step(Step(it, params.iterations, level, li + ls, li, ls,
                              time.perf_counter() - t_start,
-                             lambda d=detached: d.numpy().astype(np.float64)))
+                             lambda d=detached, c=crop: _picture(d.numpy(), c)))
             if on_checkpoint is not None and it % params.checkpoint_every == 0:
                 on_checkpoint(State(_host(opt["h"]), it, losses,
                                     time.perf_counter() - t_start))
@@ -247,20 +277,27 @@ def optimize(
     return State(h_np, it, losses, time.perf_counter() - t_start)
 
 
+def _picture(image: np.ndarray, crop: Callable[[np.ndarray], np.ndarray] | None
+             ) -> np.ndarray:
+    """A level's image as float64, cut to the picture's pixels when it is a plate window."""
+    image = np.asarray(image, np.float64)
+    return crop(image) if crop is not None else image
+
+
 def _loss_terms(dr: Any, h: Any, img: Any, t_unit: Any, pot: Any, lam: float, dark: float,
-                haze: float, crease: float, npix: float, npix_final: float
-                ) -> tuple[Any, Any]:
+                crease: float, npix: float, npix_final: float) -> tuple[Any, Any]:
     """Eq. (1)'s two terms for heights ``h`` (mm) and their caustic ``img``: the image term
-    (with the square roots' term when ``dark``, the haze term on the potential ``pot`` when
-    ``haze``) and the smoothing term (0 when ``lam`` is)."""
-    mean = dr.maximum(dr.mean(img, axis=None), 1e-30)
+    (the caustic at unit mean over the ``npix`` picture pixels; with the square roots' term
+    when ``dark``, and the light on the potential ``pot``, the haze and the plate terms, when
+    given) and the smoothing term (0 when ``lam`` is)."""
+    mean = dr.maximum(dr.sum(img, axis=None) / npix, 1e-30)
     diff = img / mean - t_unit
     image_loss = dr.sum(diff * diff, axis=None) / npix
     if dark > 0:  # the same on square roots: a dim background costs as a bright one
         droot = dr.sqrt(img / mean + ROOT_EPS) - dr.sqrt(t_unit + ROOT_EPS)
         image_loss = image_loss + dark * dr.sum(droot * droot, axis=None) / npix
-    if haze > 0:  # every background ray is pulled toward the nearest stroke
-        image_loss = image_loss + haze * dr.sum(img / mean * pot, axis=None) / npix
+    if pot is not None:  # every background ray is pulled toward the nearest stroke
+        image_loss = image_loss + dr.sum(img / mean * pot, axis=None) / npix
     if lam <= 0:
         return image_loss, image_loss * 0.0
     hm = h * 1e-3  # 5-point Laplacian filter in metres (the poster's unit), on the grid
@@ -276,11 +313,10 @@ def _frozen_step(dr: Any, renderer: Any) -> Any:
     renderer in Python is about half of a coarse level's iteration."""
 
     def step(h: Any, key: Any, t_unit: Any, pot: Any, state: Any, lam: float, dark: float,
-             haze: float, crease: float, npix: float, npix_final: float
-             ) -> tuple[Any, Any, Any, Any]:
+             crease: float, npix: float, npix_final: float) -> tuple[Any, Any, Any, Any]:
         dr.enable_grad(h)
         img = renderer.render(h, key=key)
-        image_loss, smooth_loss = _loss_terms(dr, h, img, t_unit, pot, lam, dark, haze, crease,
+        image_loss, smooth_loss = _loss_terms(dr, h, img, t_unit, pot, lam, dark, crease,
                                               npix, npix_final)
         dr.backward(image_loss + smooth_loss)
         return dr.grad(h), dr.detach(img), dr.detach(image_loss), dr.detach(smooth_loss)

@@ -261,19 +261,21 @@ def ot_initial_heightmap(shape: Shape, light_height_mm: float, ior: float,
                          extent_mm: tuple[float, float], target: np.ndarray,
                          grid_hw: tuple[int, int], floor: float = 0.02,
                          fixed_point_passes: int = 2, max_abs_mm: float | None = None,
-                         fit_iterations: int = 4, refine_steps: int = 30
-                         ) -> np.ndarray:
+                         fit_iterations: int = 4, refine_steps: int = 30,
+                         margin: float | None = None) -> np.ndarray:
     """(ny, nx) heights in mm on the contract's grid whose caustic approximates ``target``.
 
     The heights respect ``optimize.height_bounds`` with ``max_abs_mm`` (default
     ``min(25, 0.3 * height)``): a curved top never bulges past its rim and the top stays
     3 mm above the base. ``fit_iterations`` Gauss-Newton steps on the landing residual (curved
     tops only) and ``refine_steps`` Adam steps on the fast renderer's image loss follow the
-    first-order solution; 0 switches either off.
+    first-order solution; 0 switches either off. ``margin``: the canvas's density beside
+    the picture (``ot_transport_map``).
     """
     from .optimize import height_bounds
 
-    TX, TY = ot_transport_map(shape, light_height_mm, extent_mm, target, grid_hw, floor)
+    TX, TY = ot_transport_map(shape, light_height_mm, extent_mm, target, grid_hw, floor,
+                              margin=margin)
     limit = max_abs_mm if max_abs_mm is not None else min(25.0, 0.3 * shape.height_mm)
     lo, hi = height_bounds(shape, grid_hw, limit)
     # Low index contrast needs steep slopes: a full transport can need more displacement than

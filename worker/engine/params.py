@@ -89,6 +89,17 @@ class DesignParams(BaseModel):
         "the target and the shape (auto.resolved_haze_weight: on for line art and text, off "
         "for a photograph); 0 switches it off.",
     )
+    whole_plate: bool = Field(
+        True, description="The loss sees the whole plate the light can reach (the "
+        "footprint and a margin, black beside the picture), so light that lands beside the "
+        "picture costs and the picture gets it. Fast renderer only; off: the picture's "
+        "rectangle alone.",
+    )
+    plate_weight: float | None = Field(
+        None, ge=0.0, le=100.0, description="Weight of the light beside the picture times "
+        "its distance (px) from the picture, with whole_plate: it pulls that light toward "
+        "the picture. None chooses it (auto.resolved_plate_weight); 0 switches it off.",
+    )
     crease: float | None = Field(
         None, ge=0.0, le=1.0, description="Where the smoothing term turns from squared to "
         "linear: a Charbonnier penalty 2 c^2 (sqrt(1 + (L / c)^2) - 1) of each 5-point "

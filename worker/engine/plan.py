@@ -16,10 +16,12 @@ from .auto import (
     resolved_crease,
     resolved_dark_weight,
     resolved_haze_weight,
+    resolved_plate_weight,
     resolved_smoothing,
 )
 from .mold import BED_MM
 from .params import DesignParams
+from .plate import Window, window
 from .printers import get_printer
 from .recipe import check_ior
 from .shapes import Shape
@@ -39,6 +41,7 @@ class Plan:
     target: np.ndarray  # (H, W) float64 in [0, 1], resized to image_hw
     fingerprint: str
     print_block: dict  # the printer profile's layers and finish for this shape (printers.py)
+    plate: Window  # the plate window around the picture at its pixel pitch (plate.py)
 
 
 def _image_hw(extent: tuple[float, float], long_side: int) -> tuple[int, int]:
@@ -89,9 +92,11 @@ def plan(target: np.ndarray, params: DesignParams) -> Plan:
                         resolved_dark_weight(params.dark_weight, tgt),
                         resolved_crease(params.crease, shape.kind),
                         resolved_haze_weight(params.haze_weight, tgt, shape.kind),
-                        margin_density(tgt, shape.kind))).encode())
+                        margin_density(tgt, shape.kind, params.whole_plate),
+                        resolved_plate_weight(params.plate_weight, tgt))).encode())
     print_block = get_printer(params.printer).print_block(shape)
-    return Plan(params, shape, (ex, ey), image_hw, tgt, digest.hexdigest()[:16], print_block)
+    return Plan(params, shape, (ex, ey), image_hw, tgt, digest.hexdigest()[:16], print_block,
+                window(shape, (ex, ey), image_hw))
 
 
 def _check_bed(shape: Shape, params: DesignParams) -> None:
