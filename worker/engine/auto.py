@@ -64,6 +64,11 @@ PHOTO_MARGIN_DENSITY_BY_SHAPE = {"cube": 0.3, "half_cylinder": 0.3}
 # The optimal-transport start's density beside the picture when the design sees the whole
 # plate: next to none of the light is meant to land there (0 would tear the map).
 PLATE_MARGIN_DENSITY = 0.05
+# ... rising to the flat top's own at this distance from the picture (ot._canvas_density)
+PLATE_REACH_MM = 15.0
+# The squared errors' weight beside the picture (resolved_outside_weight).
+OUTSIDE_WEIGHT_LINE_ART = 0.2
+OUTSIDE_WEIGHT_PHOTO = 1.0
 # The plate term's weight: light beside the picture, per pixel of distance from it.
 PLATE_WEIGHT = 0.02
 
@@ -125,6 +130,17 @@ def resolved_plate_weight(plate_weight: float | None, target: np.ndarray) -> flo
     if plate_weight is not None:
         return float(plate_weight)
     return PLATE_WEIGHT
+
+
+def resolved_outside_weight(target: np.ndarray) -> float:
+    """The weight of the squared errors beside the picture, with the whole plate, against 1
+    on it: between ``OUTSIDE_WEIGHT_PHOTO`` and ``OUTSIDE_WEIGHT_LINE_ART`` by
+    ``line_art_share``. Light that cannot reach a line drawing's strokes lands either on its
+    black background or beside the picture; a diner sees a dim glow beside it far less than
+    a haze over the picture's black."""
+    w = line_art_share(target)
+    return float(math.exp((1.0 - w) * math.log(OUTSIDE_WEIGHT_PHOTO)
+                          + w * math.log(OUTSIDE_WEIGHT_LINE_ART)))
 
 
 def margin_density(target: np.ndarray, shape_kind: str | None = None,

@@ -22,6 +22,7 @@ import numpy as np
 
 from . import images
 from .auto import (
+    PLATE_REACH_MM,
     line_art_share,
     margin_density,
     resolved_crease,
@@ -260,10 +261,11 @@ def _ot_start(run: _Run, start: Start) -> Start:
 
     p, prm = run.p, run.p.params
     ot_grid = p.shape.grid_shape(min(OT_MAX_RES, max(start.levels[-1])))
+    plate = prm.whole_plate and prm.renderer == "fast"
     h = ot_initial_heightmap(p.shape, prm.light_height_mm, prm.ior, p.extent_mm, p.target,
                              ot_grid, max_abs_mm=prm.max_displacement_mm,
-                             margin=margin_density(p.target, p.shape.kind,
-                                                   prm.whole_plate and prm.renderer == "fast"))
+                             margin=margin_density(p.target, p.shape.kind, plate),
+                             reach_mm=PLATE_REACH_MM if plate else 0.0)
     detail = resample_heightmap(np.asarray(h, np.float64), *start.levels[-1])
     state = start.state if start.resumed_from is not None else State(detail)
     return Start(start.levels, state, start.resumed_from, detail)

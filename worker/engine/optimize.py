@@ -35,6 +35,7 @@ from .auto import (
     resolved_crease,
     resolved_dark_weight,
     resolved_haze_weight,
+    resolved_outside_weight,
     resolved_plate_weight,
     resolved_smoothing,
 )
@@ -75,6 +76,13 @@ class View:
     pixels: int
     outside_px: np.ndarray | None = None
     crop: Callable[[np.ndarray], np.ndarray] | None = None
+
+    def weights(self, outside: float) -> np.ndarray | None:
+        """Each pixel's weight in the image term: 1 on the picture, ``outside`` beside it
+        (None: all 1)."""
+        if self.outside_px is None or outside == 1.0:
+            return None
+        return np.where(self.outside_px > 0, outside, 1.0)
 
 
 @dataclass
@@ -186,6 +194,7 @@ def optimize(
     dark = resolved_dark_weight(params.dark_weight, target)
     haze = resolved_haze_weight(params.haze_weight, target, shape.kind)
     plate = resolved_plate_weight(params.plate_weight, target)
+    beside = resolved_outside_weight(target)
     crease = resolved_crease(params.crease, shape.kind)
 
     h_np = np.asarray(state.heightmap, np.float64)
@@ -219,6 +228,10 @@ def optimize(
             potential += haze * haze_potential(level_target, HAZE_MARGIN_PX, px_scale)
         if plate > 0 and view.outside_px is not None:
             potential += plate * view.outside_px * px_scale
+        wmap = view.weights(beside)
+        if wmap is not None:  # beside the picture every term costs ``beside`` times
+            potential *= wmap
+            wmap = mi.TensorXf(wmap.astype(np.float32))
         pot = mi.TensorXf(potential.astype(np.float32)) if potential.any() else None
         crop = view.crop
         lr0 = params.learning_rate * params.level_lr_scale ** level
@@ -241,13 +254,13 @@ def optimize(
             if id(r) in frozen:  # the same step, its kernels replayed (``_frozen_step``)
                 step, arrays = frozen[id(r)]
                 grad, img, image_loss, smooth_loss = step(
-                    dr.detach(h), r.next_key(), t_unit, pot, arrays, lam, dark, crease,
+                    dr.detach(h), r.next_key(), t_unit, pot, wmap, arrays, lam, dark, crease,
                     npix, npix_final)
                 dr.set_grad(h, grad)
             else:
                 img = r.render(h)
-                image_loss, smooth_loss = _loss_terms(dr, h, img, t_unit, pot, lam, dark,
-                                                      crease, npix, npix_final)
+                image_loss, smooth_loss = _loss_terms(dr, h, img, t_unit, pot, wmap, lam,
+                                                      dark, crease, npix, npix_final)
                 dr.backward(image_loss + smooth_loss)
                 if FREEZE and level < len(levels) - 1 and hasattr(r, "device_state"):
                     frozen[id(r)] = (_frozen_step(dr, r), r.device_state())  # caches built
@@ -284,18 +297,21 @@ def _picture(image: np.ndarray, crop: Callable[[np.ndarray], np.ndarray] | None
     return crop(image) if crop is not None else image
 
 
-def _loss_terms(dr: Any, h: Any, img: Any, t_unit: Any, pot: Any, lam: float, dark: float,
-                crease: float, npix: float, npix_final: float) -> tuple[Any, Any]:
+def _loss_terms(dr: Any, h: Any, img: Any, t_unit: Any, pot: Any, wmap: Any, lam: float,
+                dark: float, crease: float, npix: float, npix_final: float
+                ) -> tuple[Any, Any]:
     """Eq. (1)'s two terms for heights ``h`` (mm) and their caustic ``img``: the image term
     (the caustic at unit mean over the ``npix`` picture pixels; with the square roots' term
     when ``dark``, and the light on the potential ``pot``, the haze and the plate terms, when
-    given) and the smoothing term (0 when ``lam`` is)."""
+    given; each pixel's squared errors weighed by ``wmap`` when given) and the smoothing
+    term (0 when ``lam`` is)."""
     mean = dr.maximum(dr.sum(img, axis=None) / npix, 1e-30)
     diff = img / mean - t_unit
-    image_loss = dr.sum(diff * diff, axis=None) / npix
+    sq = diff * diff
     if dark > 0:  # the same on square roots: a dim background costs as a bright one
         droot = dr.sqrt(img / mean + ROOT_EPS) - dr.sqrt(t_unit + ROOT_EPS)
-        image_loss = image_loss + dark * dr.sum(droot * droot, axis=None) / npix
+        sq = sq + dark * droot * droot
+    image_loss = dr.sum(sq if wmap is None else sq * wmap, axis=None) / npix
     if pot is not None:  # every background ray is pulled toward the nearest stroke
         image_loss = image_loss + dr.sum(img / mean * pot, axis=None) / npix
     if lam <= 0:
@@ -312,11 +328,12 @@ def _frozen_step(dr: Any, renderer: Any) -> Any:
     target, the haze potential and ``renderer.device_state()`` as its inputs: tracing the
     renderer in Python is about half of a coarse level's iteration."""
 
-    def step(h: Any, key: Any, t_unit: Any, pot: Any, state: Any, lam: float, dark: float,
-             crease: float, npix: float, npix_final: float) -> tuple[Any, Any, Any, Any]:
+    def step(h: Any, key: Any, t_unit: Any, pot: Any, wmap: Any, state: Any, lam: float,
+             dark: float, crease: float, npix: float, npix_final: float
+             ) -> tuple[Any, Any, Any, Any]:
         dr.enable_grad(h)
         img = renderer.render(h, key=key)
-        image_loss, smooth_loss = _loss_terms(dr, h, img, t_unit, pot, lam, dark, crease,
+        image_loss, smooth_loss = _loss_terms(dr, h, img, t_unit, pot, wmap, lam, dark, crease,
                                               npix, npix_final)
         dr.backward(image_loss + smooth_loss)
         return dr.grad(h), dr.detach(img), dr.detach(image_loss), dr.detach(smooth_loss)

@@ -155,7 +155,7 @@ def source_flux(shape: Shape, light_height_mm: float, x: np.ndarray, y: np.ndarr
 
 
 def _canvas_density(shape: Shape, extent_mm: tuple[float, float], t: np.ndarray,
-                    floor: float, margin: float = 1.0
+                    floor: float, margin: float = 1.0, reach_mm: float = 0.0
                     ) -> tuple[np.ndarray, tuple[float, float]]:
     """The density the light should have on the plate, and the canvas's half extents (mm).
 
@@ -169,7 +169,10 @@ def _canvas_density(shape: Shape, extent_mm: tuple[float, float], t: np.ndarray,
     the steep flanks, which steer light poorly, send theirs past the picture instead of onto
     its dark background (benchmarks/results-haze). A margin density above 1, sending a dark
     background's light there from the start, made the start's relief scatter it instead
-    (text on the cube)."""
+    (text on the cube). ``reach_mm`` > 0: the margin's density is ``margin`` at the
+    picture's edge and rises (a smoothstep) to 1 at ``reach_mm`` from it, so the light near
+    the picture, which a modest relief can steer, is sent into it, and the light far from
+    it, which no relief within the bounds can steer there, stays spread where it lands."""
     ex, ey = extent_mm
     H, W = t.shape
     top = t.max()
@@ -180,6 +183,14 @@ def _canvas_density(shape: Shape, extent_mm: tuple[float, float], t: np.ndarray,
     inner = t + floor * t.mean()
     tau = np.pad(inner / inner.mean(), ((pr, pr), (pc, pc)), constant_values=margin)
     half = (ex / 2 * (W + 2 * pc) / W, ey / 2 * (H + 2 * pr) / H)
+    if reach_mm > 0 and (pr or pc):  # the margin's density rises from ``margin`` to 1
+        Hc, Wc = tau.shape
+        rr, cc = np.mgrid[:Hc, :Wc]
+        d = np.hypot(np.maximum(np.maximum(pr - rr, rr - (pr + H - 1)), 0) * ey / H,
+                     np.maximum(np.maximum(pc - cc, cc - (pc + W - 1)), 0) * ex / W)
+        ramp = np.clip(d / reach_mm, 0.0, 1.0)
+        ramp = ramp * ramp * (3.0 - 2.0 * ramp)
+        tau = np.where(d > 0, margin + (1.0 - margin) * ramp, tau)
     if shape.kind == "hemisphere" and (pr or pc):  # no light reaches beyond the lit disk
         Hc, Wc = tau.shape
         xs = -half[0] + (np.arange(Wc) + 0.5) * 2 * half[0] / Wc
@@ -191,8 +202,8 @@ def _canvas_density(shape: Shape, extent_mm: tuple[float, float], t: np.ndarray,
 
 def ot_transport_map(shape: Shape, light_height_mm: float, extent_mm: tuple[float, float],
                      target: np.ndarray, grid_hw: tuple[int, int], floor: float = 0.02,
-                     passes: int = 4, steps: int = 16, margin: float | None = None
-                     ) -> tuple[np.ndarray, np.ndarray]:
+                     passes: int = 4, steps: int = 16, margin: float | None = None,
+                     reach_mm: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Screen points (X, Y) in mm, each (ny, nx), where each heightmap vertex should send
     its light: onto the canvas of ``_canvas_density`` (the extent, and the margin between
     it and the walls where the shape leaves one, at density ``margin``; None takes
@@ -214,7 +225,7 @@ def ot_transport_map(shape: Shape, light_height_mm: float, extent_mm: tuple[floa
         H, W = (max(4, round(t.shape[0] * cap / long_side)),
                 max(4, round(t.shape[1] * cap / long_side)))
         t = resize(t, (H, W), anti_aliasing=True)
-    tau, (cx, cy) = _canvas_density(shape, extent_mm, t, floor, margin)
+    tau, (cx, cy) = _canvas_density(shape, extent_mm, t, floor, margin, reach_mm)
     H, W = tau.shape
 
     # the source, 2x supersampled over the vertex grid (cell-centred sub-points)
@@ -262,20 +273,20 @@ def ot_initial_heightmap(shape: Shape, light_height_mm: float, ior: float,
                          grid_hw: tuple[int, int], floor: float = 0.02,
                          fixed_point_passes: int = 2, max_abs_mm: float | None = None,
                          fit_iterations: int = 4, refine_steps: int = 30,
-                         margin: float | None = None) -> np.ndarray:
+                         margin: float | None = None, reach_mm: float = 0.0) -> np.ndarray:
     """(ny, nx) heights in mm on the contract's grid whose caustic approximates ``target``.
 
     The heights respect ``optimize.height_bounds`` with ``max_abs_mm`` (default
     ``min(25, 0.3 * height)``): a curved top never bulges past its rim and the top stays
     3 mm above the base. ``fit_iterations`` Gauss-Newton steps on the landing residual (curved
     tops only) and ``refine_steps`` Adam steps on the fast renderer's image loss follow the
-    first-order solution; 0 switches either off. ``margin``: the canvas's density beside
-    the picture (``ot_transport_map``).
+    first-order solution; 0 switches either off. ``margin`` and ``reach_mm``: the canvas's
+    density beside the picture (``_canvas_density``).
     """
     from .optimize import height_bounds
 
     TX, TY = ot_transport_map(shape, light_height_mm, extent_mm, target, grid_hw, floor,
-                              margin=margin)
+                              margin=margin, reach_mm=reach_mm)
     limit = max_abs_mm if max_abs_mm is not None else min(25.0, 0.3 * shape.height_mm)
     lo, hi = height_bounds(shape, grid_hw, limit)
     # Low index contrast needs steep slopes: a full transport can need more displacement than

@@ -18,6 +18,7 @@ ShapeKind = Literal["hemisphere", "cube", "half_cylinder", "rectangular_prism"]
 RendererKind = Literal["fast", "mitsuba"]
 InitKind = Literal["flat", "ot"]
 PresetName = Literal["draft", "standard", "fine", "paper"]
+OutlineKind = Literal["rectangle", "round"]
 PrinterName = Literal["fdm-0.2", "fdm-0.1", "resin-0.05", "resin-0.025", "ideal"]
 
 
@@ -47,6 +48,11 @@ class DesignParams(BaseModel):
         default=None,
         description="Caustic rectangle (width x, height y) in mm, centred at the origin; None "
         "takes the largest rectangle with the target's aspect inside the footprint.",
+    )
+    picture_outline: OutlineKind = Field(
+        "rectangle", description="The picture's outline on the plate: its rectangle, or "
+        "round: the ellipse inside the extent (on the hemisphere by default a disk of "
+        "ROUND_FILL of its radius), dark beyond it.",
     )
 
     # --- the optimisation ------------------------------------------------------------------

@@ -21,7 +21,7 @@ from .auto import (
 )
 from .mold import BED_MM
 from .params import DesignParams
-from .plate import Window, window
+from .plate import Window, round_extent, round_picture, window
 from .printers import get_printer
 from .recipe import check_ior
 from .shapes import Shape
@@ -62,11 +62,17 @@ def plan(target: np.ndarray, params: DesignParams) -> Plan:
         raise ValueError("the target image is completely black: there is no picture to form")
     shape = Shape.make(params.shape, params.size_mm)
     h_px, w_px = target.shape
-    extent = params.extent_mm or shape.default_extent(w_px / h_px)
+    round_ = params.picture_outline == "round"
+    extent = params.extent_mm or (round_extent(shape) if round_ else None) \
+        or shape.default_extent(w_px / h_px)
     ex, ey = (float(v) for v in extent)
     if not (ex > 0 and ey > 0):
         raise ValueError("the caustic extent must be positive in both directions")
-    inside = shape.contains(np.array([ex / 2, -ex / 2]), np.array([ey / 2, -ey / 2])).all()
+    if round_:  # the ellipse inside the extent must lie under the jelly
+        a = np.linspace(0.0, 2.0 * np.pi, 64, endpoint=False)
+        inside = shape.contains(0.999 * ex / 2 * np.cos(a), 0.999 * ey / 2 * np.sin(a)).all()
+    else:
+        inside = shape.contains(np.array([ex / 2, -ex / 2]), np.array([ey / 2, -ey / 2])).all()
     if not inside:
         raise ValueError(
             f"the caustic extent {ex:g} x {ey:g} mm does not fit inside the jelly's footprint "
@@ -83,6 +89,10 @@ def plan(target: np.ndarray, params: DesignParams) -> Plan:
     image_hw = _image_hw((ex, ey), params.render_res)
     # (an extent of another aspect than the image stretches the image to it)
     tgt = np.clip(images.resize_to(target, image_hw), 0.0, 1.0)
+    if round_:
+        tgt = round_picture(tgt)
+        if tgt.max() <= 0:
+            raise ValueError("the round picture is completely black: its middle is empty")
     digest = hashlib.sha256()
     digest.update(params.model_dump_json().encode())
     digest.update(np.ascontiguousarray(tgt, np.float32).tobytes())

@@ -23,6 +23,7 @@ from .shapes import Shape
 
 MARGIN = 0.04  # of the footprint's size, on each side beyond it, and at least ...
 MARGIN_PX = 2  # ... this many of the picture's pixels: the tent splat's reach and then some
+ROUND_FILL = 0.9  # a round picture on the hemisphere: this share of the footprint's radius
 
 
 @dataclass(frozen=True)
@@ -81,3 +82,25 @@ def window(shape: Shape, extent_mm: tuple[float, float], image_hw: tuple[int, in
     pr = max(margin_px, math.ceil(((fy * (1 + 2 * margin)) - ey) / 2 / py))
     return Window((ex + 2 * pc * px, ey + 2 * pr * py), (H + 2 * pr, W + 2 * pc),
                   (pr, pc, H, W))
+
+
+def round_picture(picture: np.ndarray) -> np.ndarray:
+    """The picture inside the ellipse inscribed in its rectangle, black beyond it (the edge
+    antialiased over a pixel)."""
+    t = np.asarray(picture, np.float64)
+    H, W = t.shape
+    yy, xx = np.mgrid[:H, :W]
+    u = (xx + 0.5 - W / 2) / (W / 2)
+    v = (yy + 0.5 - H / 2) / (H / 2)
+    rho = np.hypot(u, v)
+    edge = 2.0 / min(H, W)  # one pixel, in the unit disk's radius
+    return t * np.clip((1.0 - rho) / edge + 0.5, 0.0, 1.0)
+
+
+def round_extent(shape: Shape) -> tuple[float, float] | None:
+    """The default extent of a round picture: on the hemisphere the square around a disk of
+    ``ROUND_FILL`` of its radius; None on the other shapes (their own default)."""
+    if shape.kind != "hemisphere":
+        return None
+    d = 2.0 * ROUND_FILL * shape.radius_mm
+    return d, d
