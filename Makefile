@@ -26,13 +26,15 @@ lint: setup
 
 ## Speed and fidelity per preset; every shape x the shipped targets; the printed result per
 ## printer profile (as designed, printed raw, printed and finished) and the line-width chart;
-## the lamp chart (correlation and SSIM against lamp diameter, designs for a point and a lamp).
+## the lamp chart (correlation and SSIM against lamp diameter, designs for a point and a lamp);
+## the whole plate per shape and kind of picture (share of the light in the picture, the peak around it).
 bench: setup
 	$(PY) benchmarks/run.py
 	$(PY) benchmarks/matrix.py
 	$(PY) benchmarks/printing.py
 	$(PY) benchmarks/printed_judge.py
 	$(PY) benchmarks/lamp.py
+	$(PY) benchmarks/plate.py --printed
 
 ## Status polls while a design runs: p50/p99 and req/s at 200 polls/s from 50 clients.
 bench-polls: setup
