@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from worker.engine import plate
+from worker.engine import auto, plate
 from worker.engine.design import design, plan
 from worker.engine.params import DesignParams
 from worker.engine.shapes import Shape
@@ -88,5 +88,20 @@ def test_whole_plate_design_sends_more_light_into_the_picture(tmp_path):
         prm = DesignParams.from_preset("draft", whole_plate=whole, **base)
         res = design(ring(), prm, tmp_path / str(whole))
         shares[whole] = res["fidelity"]["fraction_in_extent"]
-        assert res["plate_weight"] == (pytest.approx(0.02) if whole else 0.0)
+        assert res["plate_weight"] == (auto.resolved_plate_weight(None, ring()) if whole
+                                       else 0.0)
     assert shares[True] > shares[False] + 0.05, shares
+
+
+def test_a_photograph_fills_a_box_shape_and_line_art_keeps_its_margin():
+    """The default extent (auto.picture_fill): a photograph's picture is the cube's whole
+    footprint (its light has nowhere else to land), line art keeps the margin where its
+    black background's light can go; the hemisphere's is the lit disk's rectangle for both."""
+    photo = np.random.default_rng(4).random((40, 40)) * 0.8 + 0.1
+    prm = DesignParams.from_preset("draft", shape="cube")
+    cube = Shape.make("cube", None)
+    assert plan(photo, prm).extent_mm == pytest.approx((cube.width_mm, cube.depth_mm))
+    line = plan(ring(40), prm).extent_mm
+    assert line == pytest.approx(cube.default_extent(1.0)) and line[0] < 0.8 * cube.width_mm
+    hemi = DesignParams.from_preset("draft")
+    assert plan(photo, hemi).extent_mm == pytest.approx(plan(ring(40), hemi).extent_mm)

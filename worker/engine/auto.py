@@ -68,9 +68,9 @@ PLATE_MARGIN_DENSITY = 0.05
 PLATE_REACH_MM = 15.0
 # The squared errors' weight beside the picture (resolved_outside_weight).
 OUTSIDE_WEIGHT_LINE_ART = 0.2
-OUTSIDE_WEIGHT_PHOTO = 1.0
+OUTSIDE_WEIGHT_PHOTO = 0.5
 # The plate term's weight: light beside the picture, per pixel of distance from it.
-PLATE_WEIGHT = 0.02
+PLATE_WEIGHT = 0.0
 
 
 def line_art_share(target: np.ndarray) -> float:
@@ -126,10 +126,23 @@ def resolved_haze_weight(haze_weight: float | None, target: np.ndarray,
 
 def resolved_plate_weight(plate_weight: float | None, target: np.ndarray) -> float:
     """The weight of the plate term (light beside the picture times its distance from it,
-    ``optimize``): the given one, or for None ``PLATE_WEIGHT``."""
+    ``optimize``): the given one, or for None ``PLATE_WEIGHT`` for a photograph, 0 for line
+    art (by ``line_art_share``): a photograph has no black to spare and takes that light
+    anywhere in the picture; line art's would pile up at the picture's edge."""
     if plate_weight is not None:
         return float(plate_weight)
-    return PLATE_WEIGHT
+    return PLATE_WEIGHT * (1.0 - line_art_share(target))
+
+
+def picture_fill(target: np.ndarray, shape_kind: str) -> float:
+    """The share of the shape's lit region that the picture's default extent fills
+    (``Shape.default_extent``): the shape's ``DEFAULT_FILL`` for line art, which leaves a
+    margin where its black background's light can go, 1 for a photograph, which has no
+    black to spare and takes that light best in the picture itself (by ``line_art_share``)."""
+    from .shapes import DEFAULT_FILL
+
+    w = line_art_share(target)
+    return float((1.0 - w) * 1.0 + w * DEFAULT_FILL[shape_kind])
 
 
 def resolved_outside_weight(target: np.ndarray) -> float:

@@ -226,11 +226,11 @@ def optimize(
         potential = np.zeros(np.shape(level_target))
         if haze > 0:
             potential += haze * haze_potential(level_target, HAZE_MARGIN_PX, px_scale)
-        if plate > 0 and view.outside_px is not None:
-            potential += plate * view.outside_px * px_scale
+        if view.outside_px is not None:  # beside the picture: the plate term's alone
+            potential = np.where(view.outside_px > 0, plate * view.outside_px * px_scale,
+                                 potential)
         wmap = view.weights(beside)
-        if wmap is not None:  # beside the picture every term costs ``beside`` times
-            potential *= wmap
+        if wmap is not None:
             wmap = mi.TensorXf(wmap.astype(np.float32))
         pot = mi.TensorXf(potential.astype(np.float32)) if potential.any() else None
         crop = view.crop

@@ -13,6 +13,7 @@ import numpy as np
 from . import images
 from .auto import (
     margin_density,
+    picture_fill,
     resolved_crease,
     resolved_dark_weight,
     resolved_haze_weight,
@@ -64,7 +65,7 @@ def plan(target: np.ndarray, params: DesignParams) -> Plan:
     h_px, w_px = target.shape
     round_ = params.picture_outline == "round"
     extent = params.extent_mm or (round_extent(shape) if round_ else None) \
-        or shape.default_extent(w_px / h_px)
+        or shape.default_extent(w_px / h_px, picture_fill(target / target.max(), shape.kind))
     ex, ey = (float(v) for v in extent)
     if not (ex > 0 and ey > 0):
         raise ValueError("the caustic extent must be positive in both directions")
