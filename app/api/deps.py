@@ -3,11 +3,12 @@ the caller."""
 
 from __future__ import annotations
 
+import ipaddress
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Annotated
 
-from fastapi import Depends, Query, Request
+from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from redis import Redis
 from rq import Queue
@@ -56,29 +57,59 @@ _bearer = HTTPBearer(auto_error=False, description="An API key (`edible-caustics
 
 @dataclass(frozen=True)
 class Caller:
-    """Who is asking: an API key, or whatever secret came (a job token, maybe), or nobody."""
+    """Who is asking: an API key, or whatever secret came (a job token, maybe), or nobody.
+    Secrets come in the Authorization header only, never in a URL."""
 
     key: ApiKey | None
-    secret: str | None  # the bearer / ?token= value, as sent
+    secret: str | None  # the bearer value, as sent
     address: str
 
     @property
     def owner(self) -> str:
-        """The owner a new job gets: the key, or the anonymous client's address."""
-        return f"key:{self.key.name}" if self.key else f"anon:{self.address}"
+        """The owner a new job gets: the key's id, or the anonymous client's address."""
+        return self.key.owner if self.key else f"anon:{self.address}"
+
+
+@lru_cache(maxsize=16)
+def _networks(trusted: tuple[str, ...]) -> tuple[ipaddress.IPv4Network | ipaddress.IPv6Network,
+                                                  ...]:
+    return tuple(ipaddress.ip_network(t, strict=False) for t in trusted)
+
+
+def _trusted(address: str, nets: tuple) -> bool:
+    try:
+        ip = ipaddress.ip_address(address)
+    except ValueError:
+        return False
+    return any(ip in n for n in nets)
+
+
+def client_address(request: Request, trusted_proxies: tuple[str, ...]) -> str:
+    """The client's address: the peer's, or, when the peer is a trusted proxy, the last
+    address in X-Forwarded-For that is not itself a trusted proxy (the one the first trusted
+    proxy saw). Anything a client writes in the header before that is ignored."""
+    peer = request.client.host if request.client else "unknown"
+    nets = _networks(tuple(trusted_proxies))
+    if not nets or not _trusted(peer, nets):
+        return peer
+    hops = [h.strip() for h in ",".join(request.headers.getlist("x-forwarded-for")).split(",")
+            if h.strip()]
+    for hop in reversed(hops):
+        if not _trusted(hop, nets):
+            try:
+                return str(ipaddress.ip_address(hop))
+            except ValueError:
+                return peer  # a malformed hop: the proxy's own address, one shared quota
+    return peer
 
 
 async def get_caller(
     request: Request, settings: SettingsDep,
     bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
-    token: Annotated[str | None, Query(description="A job's token or an API key, for links "
-                                       "and images that cannot send a header",
-                                       max_length=200)] = None,
 ) -> Caller:
-    secret = bearer.credentials if bearer is not None else token
+    secret = bearer.credentials if bearer is not None else None
     key = KEYRING.lookup(settings.storage_dir, secret) if secret else None
-    address = request.client.host if request.client else "unknown"
-    return Caller(key, secret or None, address)
+    return Caller(key, secret or None, client_address(request, settings.trusted_proxies))
 
 
 CallerDep = Annotated[Caller, Depends(get_caller)]

@@ -11,7 +11,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
-from pydantic import AliasChoices, Field, field_validator
+from pydantic import AliasChoices, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 DEFAULT_REDIS_URL = "redis://127.0.0.1:6379/0"
@@ -68,6 +68,32 @@ class Settings(BaseSettings):
                                       "one anonymous client (by address) may have.")
     key_max_active: int = Field(4, ge=1, le=10000, description="Default quota of a new key.")
     max_queued: int = Field(200, ge=1, description="Global queue cap: beyond it, 503.")
+    anonymous_max_queued: int = Field(
+        100, ge=0, description="Queued + running anonymous jobs, all addresses together: "
+        "anonymous work has this share of the queue, so the rest is always left to keys.")
+    anonymous_max_seconds: float = Field(
+        900.0, gt=0, description="Estimated design time (s, idle 2-core machine) open to "
+        "everyone (anonymous clients, keys without large budgets); more: 422.")
+    anonymous_max_stored_mb: float = Field(
+        300.0, gt=0, description="Estimated stored files of one job (MB) open to everyone.")
+    anonymous_max_owner_stored_mb: float = Field(
+        2000.0, gt=0, description="Storage quota of one anonymous client (by address): the "
+        "estimated files of its jobs still kept.")
+    key_max_stored_mb: float = Field(
+        50_000.0, gt=0, description="Storage quota of one API key, likewise.")
+    decode_concurrency: int = Field(
+        2, ge=1, le=64, description="Uploads decoded and planned at once per API process "
+        "(each may take a few hundred MB for a 4096 x 4096 picture).")
+    trusted_proxies: tuple[str, ...] = Field(
+        (), description="Addresses or CIDR blocks of reverse proxies whose X-Forwarded-For "
+        "is believed (JSON list); empty: a client is the address that connected.")
+    secret_key: str | None = Field(
+        None, min_length=32, description="Signs download links and derives replayed "
+        "secrets; unset: generated once into <storage_dir>/secret.key (share it between "
+        "API processes).")
+    metrics_key: str | None = Field(
+        None, min_length=16, description="/metrics needs 'Authorization: Bearer KEY'; unset: "
+        "/metrics answers only to loopback clients.")
     standard_max_ray_iterations: float = Field(
         2.5e9, gt=0, description="Compute budget (rays x iterations) open to everyone; more, "
         "and the Mitsuba renderer, need a key allowed large budgets (`keys create --large`).")
@@ -87,6 +113,8 @@ class Settings(BaseSettings):
     webhook_allow_private: bool = Field(
         False, description="Allow callback URLs on loopback / private addresses (off for a "
         "shared service: a callback must not reach the service's own network).")
+    webhook_ports: tuple[int, ...] = Field(
+        (80, 443), description="Ports a callback URL may name (JSON list; [] allows any).")
     webhook_timeout_s: float = Field(5.0, gt=0, le=60)
     webhook_backoff_s: tuple[float, ...] = Field(
         (1.0, 5.0, 30.0, 120.0, 600.0), description="Waits before each retry of a failed "
@@ -110,6 +138,13 @@ class Settings(BaseSettings):
 
         parse_s3_url(v)
         return v
+
+    @model_validator(mode="after")
+    def _check_shares(self) -> Settings:
+        if self.anonymous_max_queued >= self.max_queued:
+            raise ValueError("EDIBLE_CAUSTICS_ANONYMOUS_MAX_QUEUED must be below "
+                             "EDIBLE_CAUSTICS_MAX_QUEUED, so that keys always find room")
+        return self
 
     @property
     def effective_scratch_dir(self) -> Path:

@@ -1,7 +1,9 @@
 """API keys: a small file of hashed keys in the storage folder, each with its quota.
 
-``storage/keys.json``: ``{name: {"sha256": ..., "max_active": n, "large": bool,
-"created_at": t, "revoked_at": t | null}}``. A key is ``ec_<name>_<43 random chars>``; only
+``storage/keys.json``: ``{name: {"id": ..., "sha256": ..., "max_active": n, "large": bool,
+"created_at": t, "revoked_at": t | null}}``. A key's jobs belong to its ``id``, 128 random
+bits made with the key and never reused: the name is a label, and a new key of a revoked
+key's name owns none of the old key's jobs. A key is ``ec_<name>_<43 random chars>``; only
 its SHA-256 is kept (keys are 256-bit random, so a plain hash is as good as a slow one). The
 file is shared by every API process and worker through the storage folder, written through a
 temporary file and a rename, and re-read when its mtime changes.
@@ -15,6 +17,7 @@ import re
 import secrets
 import threading
 import time
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,6 +32,12 @@ class ApiKey:
     name: str
     max_active: int
     large: bool
+    id: str | None = None  # None: a key made before ids (its jobs are owned by its name)
+
+    @property
+    def owner(self) -> str:
+        """The owner of this key's jobs."""
+        return f"key:{self.id}" if self.id else f"key:{self.name}"
 
 
 def digest(secret: str) -> str:
@@ -53,7 +62,8 @@ def create(storage: Path, name: str, max_active: int, large: bool = False) -> st
     if name in keys and keys[name].get("revoked_at") is None:
         raise ValueError(f"a key called {name!r} exists; revoke it first")
     key = f"ec_{name}_{secrets.token_urlsafe(32)}"
-    keys[name] = {"sha256": digest(key), "max_active": int(max_active), "large": bool(large),
+    keys[name] = {"id": uuid.uuid4().hex, "sha256": digest(key),
+                  "max_active": int(max_active), "large": bool(large),
                   "created_at": time.time(), "revoked_at": None}
     write_json_atomic(path, keys)
     return key
@@ -87,7 +97,7 @@ class KeyRing:
             cached = self._cache.get(path)
             if cached is None or cached[0] != mtime:
                 by_hash = {v["sha256"]: ApiKey(n, int(v.get("max_active", 1)),
-                                               bool(v.get("large")))
+                                               bool(v.get("large")), v.get("id"))
                            for n, v in _load(path).items() if v.get("revoked_at") is None}
                 cached = (mtime, by_hash)
                 self._cache[path] = cached

@@ -30,6 +30,12 @@ _JOB_ID = re.compile(r"^[0-9a-f]{8}-[0-9a-f]{4}-4[0-9a-f]{3}-[89ab][0-9a-f]{3}-[
 # (worker/engine/files.py). Nothing else leaves a job's storage.
 FILES: dict[str, str] = MEDIA_TYPES
 ENDED = ("succeeded", "failed", "cancelled")
+# Each owner's jobs, in Redis: a sorted set (id -> created_at) that the list reads, and a
+# hash (id -> the job's estimated stored bytes) that the storage quota sums.
+OWNER_JOBS = "edible-caustics:owner:{}:jobs"
+OWNER_BYTES = "edible-caustics:owner:{}:bytes"
+# what a client is told of where its job ran: no host names
+RAN_ON_PUBLIC = ("queue", "variant", "worker")
 
 
 def valid_job_id(job_id: str) -> bool:
@@ -167,6 +173,8 @@ def describe(redis: Redis, queue: Queue, storage: JobStorage, job_id: str,
     for key in ("ran_on", "final_files"):
         if ended and status_file.get(key) is not None:  # type: ignore[union-attr]
             info[key] = status_file[key]  # type: ignore[index]
+    if isinstance(info.get("ran_on"), dict):
+        info["ran_on"] = {k: v for k, v in info["ran_on"].items() if k in RAN_ON_PUBLIC}
     if state == "succeeded":
         info["final_files"] = existing_files(storage, job_id)
         info["percent"] = 100.0
@@ -221,20 +229,48 @@ def record_cancelled(storage: JobStorage, job_id: str) -> None:
                                            "finished_at": time.time()})
 
 
-def owner_jobs(storage: JobStorage, owner: str) -> list[str]:
-    """The owner's job ids, newest first."""
-    jobs = []
-    for job_id in storage.job_ids():
-        if valid_job_id(job_id):
-            p = PARAMS.get(storage, job_id)
-            if p is not None and p.get("owner") == owner:
-                jobs.append((p.get("created_at") or 0.0, job_id))
-    jobs.sort(key=lambda t: t[0], reverse=True)
-    return [j for _, j in jobs]
+def index_job(redis: Redis, owner: str, job_id: str, created_at: float,
+              stored_bytes: int) -> None:
+    """Put a new job in its owner's index."""
+    pipe = redis.pipeline()
+    pipe.zadd(OWNER_JOBS.format(owner), {job_id: created_at})
+    pipe.hset(OWNER_BYTES.format(owner), job_id, int(stored_bytes))
+    pipe.execute()
+
+
+def unindex_job(redis: Redis, owner: str, job_id: str) -> None:
+    pipe = redis.pipeline()
+    pipe.zrem(OWNER_JOBS.format(owner), job_id)
+    pipe.hdel(OWNER_BYTES.format(owner), job_id)
+    pipe.execute()
+
+
+def owner_jobs(redis: Redis, storage: JobStorage, owner: str, offset: int, limit: int
+               ) -> tuple[list[str], int]:
+    """(a page of the owner's job ids, newest first; how many the owner has), read from the
+    owner's own index: the cost does not grow with other owners' jobs. An id whose job is
+    gone (deleted by a reaper that had no Redis) leaves the index here."""
+    key = OWNER_JOBS.format(owner)
+    while True:
+        page = [i.decode() for i in redis.zrevrange(key, offset, offset + limit - 1)]
+        gone = [i for i in page if not job_exists(storage, i)]
+        if not gone:
+            return page, int(redis.zcard(key))
+        for i in gone:
+            unindex_job(redis, owner, i)
+
+
+def owner_stored_bytes(redis: Redis, owner: str) -> int:
+    """The estimated stored bytes of the owner's jobs still kept."""
+    return sum(int(v) for v in redis.hvals(OWNER_BYTES.format(owner)))
 
 
 def remove_job(redis: Redis | None, storage: JobStorage, job_id: str) -> None:
-    """Delete a job's files (and its RQ record when given a connection)."""
+    """Delete a job's files (and its RQ record and its place in its owner's index when given
+    a connection)."""
+    owner = stored(storage, job_id).get("owner") if valid_job_id(job_id) else None
+    if redis is not None and owner:
+        unindex_job(redis, owner, job_id)
     PARAMS.forget(storage, job_id)
     STATUS.drop(job_id)
     # params.json first: the job stops being a job (and a running design's watcher stops)

@@ -29,13 +29,22 @@ def test_second_client_gets_404_everywhere(client, settings):
     r = client.get(f"/api/jobs/{job_id}", headers=auth)
     assert r.status_code == 200 and r.json()["status"] == "queued"
     assert client.get(f"/api/jobs/{job_id}/files/mold.stl", headers=auth).status_code == 200
-    # the token also works as ?token= (links and images cannot send a header)
+    # a secret in a URL is not taken (it would end up in logs): ?token= reaches nothing
     token = auth["Authorization"].split()[1]
-    assert client.get(f"/api/jobs/{job_id}/files/mold.stl?token={token}").status_code == 200
+    assert client.get(f"/api/jobs/{job_id}/files/mold.stl?token={token}").status_code == 404
+    # links and images use the signed links of the job's status: one job, one file
+    info = client.get(f"/api/jobs/{job_id}", headers=auth).json()
+    link = info["links"]["files"]["mold.stl"]
+    assert "sig=" in link and token not in link
+    assert client.get(link).status_code == 200
+    assert client.get(link.replace("mold.stl", "target.png")).status_code == 404
+    assert client.get(link.replace(job_id, other_id)).status_code == 404
+    assert client.get(info["links"]["preview"]).status_code in (200, 404)
 
 
 def test_api_keys_own_their_jobs_and_list_them(client, settings):
-    from app.core import keys
+    from app.core import keys, store
+    from app.core.storage import storage_for
 
     alice = keys.create(settings.storage_dir, "alice", max_active=10)
     bob = keys.create(settings.storage_dir, "bob", max_active=10)
@@ -57,6 +66,15 @@ def test_api_keys_own_their_jobs_and_list_them(client, settings):
     keys.revoke(settings.storage_dir, "alice")
     assert client.get(f"/api/jobs/{ids[0]}", headers=bearer(alice)).status_code == 404
     assert client.get("/api/jobs", headers=bearer(alice)).status_code == 401
+    # a new key of the revoked key's name is another tenant: none of alice's jobs
+    alice2 = keys.create(settings.storage_dir, "alice", max_active=10)
+    assert client.get("/api/jobs", headers=bearer(alice2)).json() == {
+        "jobs": [], "total": 0, "next": None}
+    for i in ids:
+        for method, path in (("get", f"/api/jobs/{i}"), ("get", f"/api/jobs/{i}/preview.png"),
+                             ("post", f"/api/jobs/{i}/cancel"), ("delete", f"/api/jobs/{i}")):
+            assert getattr(client, method)(path, headers=bearer(alice2)).status_code == 404
+    assert all(store.job_exists(storage_for(settings), i) for i in ids)
 
 
 def test_keys_cli_prints_key_once_on_last_line(settings, tmp_path):
@@ -101,7 +119,7 @@ def test_cross_site_requests_refused(client, settings):
         r = client.post(f"/api/jobs/{job_id}/cancel", headers={**auth, **headers})
         assert r.status_code == 403
     assert client.get(f"/api/jobs/{job_id}", headers=auth).json()["status"] == "queued"
-    assert [p.name for p in settings.storage_dir.iterdir()] == [job_id]
+    assert [p.name for p in settings.storage_dir.iterdir() if p.is_dir()] == [job_id]
     # the page itself (same origin) may
     same = {"Origin": "http://testserver", "Sec-Fetch-Site": "same-origin"}
     assert client.post("/api/jobs", data=DRAFT, files=files, headers=same).status_code == 202

@@ -22,8 +22,12 @@ OT_S_PER_CELL = 4.6e-5  # the optimal-transport solve, per cell of its grid (at 
 OPT_S_PER_RAY = 2.4e-8  # one ray of one coarse iteration (forward and backward, frozen)
 OPT_LAST_LEVEL_RAY_FACTOR = 2.0  # the last level's rays: the printed grid and the facets, traced
 OPT_S_PER_ITERATION = 2.7e-3  # an iteration's fixed part (kernel launches, Adam, Python)
+OPT_S_PER_CELL = 1.15e-7  # one heightmap cell of one iteration (Adam, bounds, smoothing):
+# a 2048^2 heightmap, 0.52 s an iteration (benchmarks/admission.py, big-heightmap)
 GRID_MODEL_S = 0.3  # the printed grid's build (cached on disk, built beside the OT start)
 EXPORT_S_PER_VERTEX = 7.5e-6  # jelly, mold, master, pour box and their files, per mesh vertex
+EXPORT_VERTICES = 512**2  # ... at standard's mesh; beyond it the export grows faster,
+EXPORT_GROWTH = 0.69  # as vertices^1.69 (mesh_res 1024 against 512: 10.4x the time)
 VERIFY_S_PER_RAY = 1.5e-7  # a Mitsuba light path through the jelly
 VERIFY_S_PER_RENDER = 0.1  # a Mitsuba render's fixed part (its kernels compiled already)
 BVH_S_PER_TRIANGLE = 7.0e-7  # Embree's build
@@ -47,7 +51,8 @@ def stage_estimates(p: Plan) -> dict[str, float]:
         opt += GRID_MODEL_S
     est["optimize"] = opt
     mesh_vertices = prm.mesh_res**2
-    est["export"] = EXPORT_S_PER_VERTEX * mesh_vertices
+    est["export"] = EXPORT_S_PER_VERTEX * mesh_vertices * max(
+        1.0, mesh_vertices / EXPORT_VERTICES) ** EXPORT_GROWTH
     jelly_tris = 2.2 * mesh_vertices
     def render(rays_per_pixel: float, pixels: float = px) -> float:
         return VERIFY_S_PER_RENDER + VERIFY_S_PER_RAY * rays_per_pixel * pixels
@@ -84,8 +89,8 @@ def _level_costs(p: Plan) -> list[tuple[range, float]]:
             prm.render_res, max(MIN_LEVEL_RENDER, max(levels[k])))
         rays = prm.spp * px * (long_side / prm.render_res) ** 2
         last = k == len(levels) - 1 and prm.renderer == "fast"
-        cost = OPT_S_PER_ITERATION + OPT_S_PER_RAY * rays * (
-            OPT_LAST_LEVEL_RAY_FACTOR if last else 1.0)
+        cost = OPT_S_PER_ITERATION + OPT_S_PER_CELL * levels[k][0] * levels[k][1] + \
+            OPT_S_PER_RAY * rays * (OPT_LAST_LEVEL_RAY_FACTOR if last else 1.0)
         out.append((level_iterations(k, prm), cost * (MITSUBA_FACTOR if prm.renderer != "fast"
                                                       else 1.0)))
     return out

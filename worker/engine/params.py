@@ -145,19 +145,33 @@ class DesignParams(BaseModel):
         return self
 
     # --- compute budget: what a design costs, so a service can admit it or not ---------------
-    # Memory per ray and the fixed part fitted to the measured peaks (README "Benchmark"):
-    # fast standard (1.05 M rays an iteration) 1.6 GB, a 512^2 fine (4.2 M) 3.4 GB; Mitsuba paper
-    # (16.8 M, rendered in passes) 1.1-1.6 GB. Beyond the hard limits no machine here copes.
+    # Peak memory is the larger of the optimisation's (rays of an iteration, heightmap cells)
+    # and the export's (mesh vertices: the jelly, the mold, the master and their STLs), over
+    # a fixed part, or the printed verification's scene (about 2 M triangles) when it runs;
+    # fitted to measured peaks (benchmarks/admission.py: a 2048^2 heightmap 1.12 GB, mesh_res
+    # 1024 2.46 GB, 4.2 M rays an iteration 0.91 GB, standard 1.05 GB). Beyond the hard
+    # limits no machine here copes.
     MAX_RAYS: ClassVar[float] = 1e11
     MAX_MEMORY_GB: ClassVar[float] = 64.0
+    MEM_BASE: ClassVar[float] = 0.26e9  # Python, numpy, Mitsuba's libraries
+    MEM_PER_RAY: ClassVar[float] = 150.0  # the fast renderer's, one ray of an iteration
+    MEM_PER_MITSUBA_RAY: ClassVar[float] = 60.0  # Mitsuba renders in passes
+    MEM_PER_CELL: ClassVar[float] = 205.0  # the heightmap's: Adam, the bounds, the terms
+    MEM_PER_VERTEX: ClassVar[float] = 2.0e3  # the export's, per vertex of the top's grid
+    MEM_PRINTED: ClassVar[float] = 0.8e9  # the printed verification's scenes
 
     @property
     def budget(self) -> dict[str, float]:
-        """rays (optimisation + verification), rays_per_iteration and memory_gb (estimate)."""
+        """rays (optimisation + verification), rays_per_iteration and memory_gb (estimated
+        peak)."""
         per_it = float(self.render_res) ** 2 * self.spp
         verify = float(self.render_res) ** 2 * self.verify_spp
-        per_ray = 573.0 if self.renderer == "fast" else 60.0
-        memory = 1.0e9 + max(per_it * per_ray, verify * 60.0) + float(self.mesh_res) ** 2 * 1e3
+        per_ray = self.MEM_PER_RAY if self.renderer == "fast" else self.MEM_PER_MITSUBA_RAY
+        optimise = per_it * per_ray + float(self.heightmap_res) ** 2 * self.MEM_PER_CELL
+        export = float(self.mesh_res) ** 2 * self.MEM_PER_VERTEX
+        printed = self.MEM_PRINTED if self.verify_printed else 0.0
+        memory = self.MEM_BASE + max(optimise, verify * self.MEM_PER_MITSUBA_RAY, export,
+                                     printed)
         return {"rays": per_it * self.iterations + verify, "rays_per_iteration": per_it,
                 "memory_gb": round(memory / 1e9, 2)}
 

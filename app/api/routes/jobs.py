@@ -1,13 +1,24 @@
 """Design jobs: submit, watch, download, cancel, delete. Every job belongs to an owner (an
-API key, or for the page without a key the job's own token); a job route answers 404 to
-anyone else, as it does for a job that does not exist."""
+API key's id, or for the page without a key the job's own token); a job route answers 404 to
+anyone else, as it does for a job that does not exist. Secrets travel in the Authorization
+header only; a link that must work without one (an image, a download) is signed for one job
+and one file for a short time (``app.core.links``).
+
+A submission is refused cheaply before it costs anything: the quota, the queue and the
+storage quota are checked before the body is read, the body's size while it streams, the
+picture's declared size before it is decoded, and no more than ``decode_concurrency``
+uploads are decoded and planned at once; then the design's estimated cost
+(``worker.engine.cost``) decides whether it is open to this caller."""
 
 from __future__ import annotations
 
+import base64
 import hashlib
 import hmac
 import json
+import math
 import secrets
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -24,7 +35,7 @@ from starlette.datastructures import UploadFile
 from starlette.formparsers import FormParser, MultiPartException, MultiPartParser
 
 from app.api.deps import CallerDep, QueueDep, RedisDep, SettingsDep, StorageDep
-from app.core import store
+from app.core import links, store
 from app.core.config import Settings
 from app.core.form import SPECS, build_params, error
 from app.core.keys import digest
@@ -51,12 +62,31 @@ POLL_AFTER_S = 2
 LIVE = {b"queued", b"started", b"scheduled", b"deferred"}
 
 
-def _links(job_id: str, storage: JobStorage | None = None) -> JobLinks:
+ANON_ACTIVE = "edible-caustics:active:anonymous"  # every anonymous job queued or running
+
+
+def _links(job_id: str, storage: JobStorage | None = None,
+           settings: Settings | None = None) -> JobLinks:
+    """The job's links; with ``settings``, the preview and the files are signed links (for
+    an answer to a caller who may see the job)."""
     base = f"/api/jobs/{job_id}"
-    files = ({n: f"{base}/files/{n}" for n in store.existing_files(storage, job_id)}
-             if storage is not None else {})
-    return JobLinks(self=base, preview=f"{base}/preview.png", cancel=f"{base}/cancel",
-                    files=files)
+    names = store.existing_files(storage, job_id) if storage is not None else []
+    if settings is None:
+        return JobLinks(self=base, preview=f"{base}/preview.png", cancel=f"{base}/cancel",
+                        files={n: f"{base}/files/{n}" for n in names})
+    return JobLinks(self=base, preview=links.signed(settings, job_id, "preview.png"),
+                    cancel=f"{base}/cancel",
+                    files={n: links.signed(settings, job_id, n) for n in names})
+
+
+def _signed_info(info: dict[str, Any], settings: Settings) -> dict[str, Any]:
+    """A (cached) status answer with freshly signed links."""
+    job_id = info["id"]
+    files = info.get("links", {}).get("files", {})
+    signed = JobLinks(self=f"/api/jobs/{job_id}", cancel=f"/api/jobs/{job_id}/cancel",
+                      preview=links.signed(settings, job_id, "preview.png"),
+                      files={n: links.signed(settings, job_id, n) for n in files})
+    return {**info, "links": signed.model_dump()}
 
 
 def _refuse(code: int, reason: str, detail: str, retry_after: int | None = None
@@ -72,11 +102,27 @@ def _owned(storage: JobStorage, caller: Any, job_id: str) -> str:
     if not store.job_exists(storage, job_id):
         raise HTTPException(status.HTTP_404_NOT_FOUND, NOT_FOUND)
     p = store.stored(storage, job_id)
-    if caller.key is not None and p.get("owner") == f"key:{caller.key.name}":
+    if caller.key is not None and p.get("owner") == caller.key.owner:
         return job_id
     if caller.secret and hmac.compare_digest(digest(caller.secret), p.get("token_sha256", "")):
         return job_id
     raise HTTPException(status.HTTP_404_NOT_FOUND, NOT_FOUND)
+
+
+SignedExp = Annotated[str | None, Query(max_length=20, description="A signed link's expiry "
+                                        "(Unix seconds), as the job's links give it")]
+SignedSig = Annotated[str | None, Query(max_length=64, description="A signed link's "
+                                        "signature, as the job's links give it")]
+
+
+def _owned_or_signed(settings: Settings, storage: JobStorage, caller: Any, job_id: str,
+                     name: str, exp: str | None, sig: str | None) -> str:
+    """A file route's check: the caller may see the job, or the link is signed for this
+    job and this file and has not expired."""
+    if exp is not None and sig is not None and store.job_exists(storage, job_id) \
+            and links.valid(settings, job_id, name, exp, sig):
+        return job_id
+    return _owned(storage, caller, job_id)
 
 
 def _accepts_gzip(request: Request) -> bool:
@@ -189,9 +235,10 @@ _JOB_LINKS["get_file"] = {"operationId": "get_file", "parameters": {
     "job_id": "$response.body#/id", "name": "target.png"}}
 
 
-def _active_jobs(redis: Any, owner: str) -> int:
-    """How many of the owner's jobs are queued or running (ended ones leave the set)."""
-    key = active_key(owner)
+def _active_jobs(redis: Any, owner: str | None) -> int:
+    """How many of the owner's jobs (None: anonymous jobs, all owners) are queued or
+    running (ended ones leave the set)."""
+    key = active_key(owner) if owner is not None else ANON_ACTIVE
     ids = [i.decode() for i in redis.smembers(key)]
     if not ids:
         return 0
@@ -214,10 +261,91 @@ def _needs_large(settings: Settings, params: Any) -> str | None:
     if b["rays"] > settings.standard_max_ray_iterations:
         return (f"{b['rays']:.3g} rays (more than {settings.standard_max_ray_iterations:.3g}, "
                 "the budget open to everyone)")
-    if b["memory_gb"] > settings.standard_max_memory_gb:
-        return (f"about {b['memory_gb']:g} GB (more than {settings.standard_max_memory_gb:g} "
-                "GB, the budget open to everyone)")
     return None
+
+
+def _over_limits(settings: Settings, params: Any, cost: Any) -> list[str]:
+    """What of the estimated cost passes the limits open to everyone, each with what fits."""
+    from worker.engine.cost import STORED_BASE, STORED_PER_CELL, STORED_PER_VERTEX
+
+    out = []
+    limit_s = settings.anonymous_max_seconds
+    if cost.seconds > limit_s:
+        loop = cost.stages.get("optimize", 0.0) + cost.stages.get("checkpoints", 0.0)
+        per_it = loop / max(1, params.iterations)
+        fits = math.floor((limit_s - (cost.seconds - loop)) / per_it) if per_it > 0 else 0
+        hint = (f"iterations {fits} fits with the rest unchanged" if fits >= 1 else
+                "use a smaller heightmap_res, render_res, spp or mesh_res")
+        out.append(f"the design would take about {cost.seconds / 60:.0f} min, more than the "
+                   f"time limit open to everyone ({limit_s / 60:g} min): {hint}, or use an "
+                   "API key allowed large budgets")
+    limit_b = settings.standard_max_memory_gb * 1e9
+    if cost.memory_bytes > limit_b:
+        m = math.isqrt(max(0, int((limit_b - params.MEM_BASE) / params.MEM_PER_VERTEX)))
+        out.append(f"the design would need about {cost.memory_bytes / 1e9:.1f} GB of memory, "
+                   f"more than the memory limit open to everyone "
+                   f"({settings.standard_max_memory_gb:g} GB): mesh_res at most {m} fits "
+                   "(and fewer render_res x spp rays or a smaller heightmap_res), or use an "
+                   "API key allowed large budgets")
+    limit_st = settings.anonymous_max_stored_mb * 1e6
+    if cost.stored_bytes > limit_st:
+        cells = params.heightmap_res ** 2
+        m = math.isqrt(max(0, int((limit_st - STORED_BASE - STORED_PER_CELL * cells)
+                                  / STORED_PER_VERTEX)))
+        out.append(f"the design's files would take about {cost.stored_bytes / 1e6:.0f} MB, "
+                   f"more than the stored-files limit open to everyone "
+                   f"({settings.anonymous_max_stored_mb:g} MB): mesh_res at most {m} fits, "
+                   "or use an API key allowed large budgets")
+    return out
+
+
+def _storage_quota(settings: Settings, caller: Any) -> float:
+    return (settings.key_max_stored_mb if caller.key is not None
+            else settings.anonymous_max_owner_stored_mb) * 1e6
+
+
+def _check_room(settings: Settings, redis: Any, queue: Any, caller: Any,
+                more_bytes: float = 0.0) -> None:
+    """The queue, the anonymous share of it, the caller's quota of active jobs and of stored
+    bytes: a few Redis reads, no more. 503 / 429 when there is no room."""
+    if queue.count >= settings.max_queued:
+        raise _refuse(503, "queue_full", "The queue is full; try again later",
+                      settings.retry_after_s)
+    if caller.key is None and _active_jobs(redis, None) >= settings.anonymous_max_queued:
+        raise _refuse(503, "anonymous_share_full", "The queue's share for work without an API "
+                      "key is full; try again later", settings.retry_after_s)
+    quota = caller.key.max_active if caller.key else settings.anonymous_max_active
+    if _active_jobs(redis, caller.owner) >= quota:
+        raise _refuse(429, "quota", f"You have {quota} job(s) queued or running, your "
+                      "limit; wait for one to end or cancel one", settings.retry_after_s)
+    kept = store.owner_stored_bytes(redis, caller.owner)
+    limit = _storage_quota(settings, caller)
+    if kept + more_bytes > limit:
+        this = f", this one about {more_bytes / 1e6:.0f} MB" if more_bytes else ""
+        raise _refuse(429, "storage_quota", f"Your jobs' files take about {kept / 1e6:.0f} MB"
+                      f"{this}; your storage quota is {limit / 1e6:g} MB: delete jobs you "
+                      "no longer need")
+
+
+def _early_checks(settings: Settings, redis: Any, queue: Any, caller: Any,
+                  idem: str | None) -> None:
+    """Before the body is read: room for one more job (a replay of an idempotent request
+    needs none)."""
+    if idem is not None and 1 <= len(idem) <= 200 and redis.exists(_idem_key(caller, idem)):
+        return
+    _check_room(settings, redis, queue, caller)
+
+
+_DECODERS: dict[int, threading.BoundedSemaphore] = {}
+_DECODERS_LOCK = threading.Lock()
+DECODE_WAIT_S = 20.0
+
+
+def _decoders(n: int) -> threading.BoundedSemaphore:
+    with _DECODERS_LOCK:
+        if n not in _DECODERS:
+            _DECODERS[n] = threading.BoundedSemaphore(n)
+        return _DECODERS[n]
 
 
 @router.post(
@@ -243,6 +371,10 @@ async def create_job(request: Request, response: Response, settings: SettingsDep
     free = await run_in_threadpool(storage.free_bytes)  # None: a bucket, no disk of ours
     if free is not None and free < settings.min_free_bytes:
         raise _refuse(507, "disk", "The service's disk is nearly full; try again later")
+    # Cheap checks first: no body is read, no image decoded, no design planned for a caller
+    # who has no room.
+    await run_in_threadpool(_early_checks, settings, redis, queue, caller,
+                            request.headers.get("idempotency-key"))
     fields, image, body_sha = await _read_form(request, settings.max_upload_bytes
                                                + FORM_OVERHEAD)
     data = await image.read() if image is not None else None
@@ -267,8 +399,7 @@ def _submit(idem: str | None, settings: Settings, storage: JobStorage, redis: An
             raise RequestValidationError([{"loc": ["header", "Idempotency-Key"],
                                            "msg": "Idempotency-Key: 1 to 200 characters",
                                            "type": "value_error"}])
-        idem_key = IDEM_KEY.format(hashlib.sha256(f"{caller.owner}\n{idem}".encode())
-                                   .hexdigest())
+        idem_key = _idem_key(caller, idem)
         claimed = redis.set(idem_key, json.dumps({"pending": True, "body": body_sha}),
                             nx=True, ex=120)
         if not claimed:
@@ -281,23 +412,52 @@ def _submit(idem: str | None, settings: Settings, storage: JobStorage, redis: An
                 raise _refuse(409, "idempotency", "A request with this Idempotency-Key is "
                               "still being handled", POLL_AFTER_S)
             REFUSED.labels("replayed").inc()
-            return None, seen
+            return None, _replayed(settings, seen)
+    salt = secrets.token_urlsafe(16) if idem_key is not None else None
     try:
         created, headers = _admit(settings, storage, redis, queue, caller, fields, filename,
-                                  data)
+                                  data, salt)
     except BaseException:
         if idem_key is not None:
             redis.delete(idem_key)
         raise
     if idem_key is not None:
-        redis.set(idem_key, json.dumps({"body": body_sha, "response": created.model_dump(
-            mode="json"), "headers": headers}), ex=settings.idempotency_ttl_s)
+        # no secret is kept: the replay makes the token and the webhook secret again
+        answer = created.model_dump(mode="json", exclude={"token", "webhook_secret"})
+        redis.set(idem_key, json.dumps({"body": body_sha, "response": answer,
+                                        "salt": salt, "hook": created.webhook_secret is not None,
+                                        "headers": headers}), ex=settings.idempotency_ttl_s)
     return created, headers
 
 
+def _idem_key(caller: Any, idem: str) -> str:
+    return IDEM_KEY.format(hashlib.sha256(f"{caller.owner}\n{idem}".encode()).hexdigest())
+
+
+def _job_secrets(settings: Settings, job_id: str, salt: str | None) -> tuple[str, str]:
+    """(job token, webhook secret): random, or for an idempotent request made from the
+    server's key and the request's salt, so that a replay can give them again."""
+    if salt is None:
+        from worker.webhooks import new_secret
+
+        return "ect_" + secrets.token_urlsafe(32), new_secret()
+    tok = links.derived(settings, "job-token", job_id, salt, n=32)
+    hook = links.derived(settings, "webhook-secret", job_id, salt, n=24)
+    return ("ect_" + base64.urlsafe_b64encode(tok).decode().rstrip("="),
+            "whsec_" + base64.b64encode(hook).decode())
+
+
+def _replayed(settings: Settings, seen: dict[str, Any]) -> dict[str, Any]:
+    response = dict(seen["response"])
+    token, hook = _job_secrets(settings, response["id"], seen.get("salt"))
+    response["token"] = token
+    response["webhook_secret"] = hook if seen.get("hook") else None
+    return {"response": response, "headers": seen.get("headers", {})}
+
+
 def _admit(settings: Settings, storage: JobStorage, redis: Any, queue: Any, caller: Any,
-           fields: dict[str, str], filename: str | None, data: bytes | None
-           ) -> tuple[JobCreated, dict[str, str]]:
+           fields: dict[str, str], filename: str | None, data: bytes | None,
+           salt: str | None = None) -> tuple[JobCreated, dict[str, str]]:
     callback_url = fields.pop("callback_url", "").strip() or None
     params = build_params(fields)
     if callback_url is not None:
@@ -315,49 +475,64 @@ def _admit(settings: Settings, storage: JobStorage, redis: Any, queue: Any, call
                       f"{settings.max_upload_bytes / (1024 * 1024):g} MB upload limit")
     if not data:
         raise RequestValidationError([error("image", "image: the file is empty")])
-    try:
-        target = load_target(data, min_px=settings.min_image_px, max_px=settings.max_image_px)
-    except TargetImageError as exc:
-        raise RequestValidationError([error("image", f"image: {exc}")]) from None
-    from worker.engine.plan import plan
-
-    try:  # the engine's own checks: extent, lamp above the top, printer bed, ...
-        plan(target, params)
-    except ValueError as exc:
-        raise RequestValidationError([error("params", str(exc))]) from None
     large = _needs_large(settings, params)
     if large and not (caller.key is not None and caller.key.large):
         raise _refuse(403, "budget", f"This request needs {large}: only API keys allowed "
                       "large budgets may submit it; use a smaller preset")
+    from worker.engine.cost import estimate
+    from worker.engine.plan import plan
 
-    quota = caller.key.max_active if caller.key else settings.anonymous_max_active
+    decoders = _decoders(settings.decode_concurrency)
+    if not decoders.acquire(timeout=DECODE_WAIT_S):
+        raise _refuse(503, "busy", "The service is busy reading other uploads; try again "
+                      "shortly", settings.retry_after_s)
+    try:  # load_target refuses a picture by its declared size before it decodes it
+        try:
+            target = load_target(data, min_px=settings.min_image_px,
+                                 max_px=settings.max_image_px)
+        except TargetImageError as exc:
+            raise RequestValidationError([error("image", f"image: {exc}")]) from None
+        planned_px = target.shape[::-1]
+        try:  # the engine's own checks: extent, lamp above the top, printer bed, ...
+            planned = plan(target, params)
+        except ValueError as exc:
+            raise RequestValidationError([error("params", str(exc))]) from None
+        del target
+        cost = estimate(planned)
+        del planned
+    finally:
+        decoders.release()
+    if not (caller.key is not None and caller.key.large):
+        over = _over_limits(settings, params, cost)
+        if over:
+            REFUSED.labels("cost").inc()
+            raise RequestValidationError([error("params", m) for m in over])
+
     owner = caller.owner
     with redis.lock(f"edible-caustics:admit:{owner}", timeout=10, blocking_timeout=5):
-        if queue.count >= settings.max_queued:
-            raise _refuse(503, "queue_full", "The queue is full; try again later",
-                          settings.retry_after_s)
-        if _active_jobs(redis, owner) >= quota:
-            raise _refuse(429, "quota", f"You have {quota} job(s) queued or running, your "
-                          "limit; wait for one to end or cancel one", settings.retry_after_s)
+        _check_room(settings, redis, queue, caller, cost.stored_bytes)
         job_id = str(uuid.uuid4())
-        token = "ect_" + secrets.token_urlsafe(32)
-        hook_secret = None
+        token, hook_secret = _job_secrets(settings, job_id, salt)
+        created_at = time.time()
         try:
             suffix = Path(filename or "").suffix.lower()
             ok = suffix.isascii() and suffix[1:].isalnum() and len(suffix) <= 6
             storage.put(job_id, f"{UPLOAD_PREFIX}{suffix if ok else '.img'}", data)
             if callback_url is not None:
-                from worker.webhooks import new_secret
-
-                hook_secret = new_secret()
                 storage.put_json(job_id, WEBHOOK_FILE, {"url": callback_url,
                                                         "secret": hook_secret})
+            else:
+                hook_secret = None
             # params.json last: a job counts as one once it is there.
             storage.put_json(job_id, PARAMS_FILE, {
-                "id": job_id, "created_at": time.time(), "filename": filename,
-                "image_px": list(target.shape[::-1]), "params": params.model_dump(mode="json"),
+                "id": job_id, "created_at": created_at, "filename": filename,
+                "image_px": [int(v) for v in planned_px], "params": params.model_dump(mode="json"),
                 "owner": owner, "token_sha256": digest(token), "callback_url": callback_url,
+                "estimate": {"seconds": round(cost.seconds, 1),
+                             "memory_bytes": int(cost.memory_bytes),
+                             "stored_bytes": int(cost.stored_bytes)},
             })
+            store.index_job(redis, owner, job_id, created_at, int(cost.stored_bytes))
             # The id, never a path: the worker finds the files in its own view of the storage.
             queue.enqueue(
                 "worker.jobs.run_design", job_id, job_id=job_id,
@@ -367,7 +542,10 @@ def _admit(settings: Settings, storage: JobStorage, redis: Any, queue: Any, call
                 meta={"kill_retries": settings.kill_retries}, description=f"design {job_id}",
             )
             redis.sadd(active_key(owner), job_id)
+            if caller.key is None:
+                redis.sadd(ANON_ACTIVE, job_id)
         except BaseException:
+            store.unindex_job(redis, owner, job_id)
             store.remove_job(None, storage, job_id)  # nothing stays of a job not queued
             raise
     SUBMITTED.inc()
@@ -387,13 +565,12 @@ def list_jobs(settings: SettingsDep, redis: RedisDep, queue: QueueDep, caller: C
     if caller.key is None:
         raise HTTPException(401, "Listing jobs needs an API key ('Authorization: Bearer KEY')")
     limit = min(limit, settings.list_page_max)
-    ids = store.owner_jobs(storage, caller.owner)
-    page = ids[offset:offset + limit]
+    page, total = store.owner_jobs(redis, storage, caller.owner, offset, limit)
     jobs = [JobInfo(**store.describe(redis, queue, storage, i,
-                                     _links(i, storage).model_dump())) for i in page]
+                                     _links(i, storage, settings).model_dump())) for i in page]
     nxt = (f"/api/jobs?limit={limit}&offset={offset + limit}"
-           if offset + limit < len(ids) else None)
-    return JobList(jobs=jobs, total=len(ids), next=nxt)
+           if offset + limit < total else None)
+    return JobList(jobs=jobs, total=total, next=nxt)
 
 
 @router.get("/{job_id}", response_model=JobInfo, operation_id="get_job",
@@ -414,16 +591,17 @@ async def get_job(job_id: str, response: Response, settings: SettingsDep, redis:
             lambda: store.describe(redis, queue, storage, job_id,
                                    _links(job_id, storage).model_dump()))
         store.STATUS.put(job_id, info)
-    return JobInfo(**info)
+    return JobInfo(**_signed_info(info, settings))
 
 
 @router.get("/{job_id}/preview.png", operation_id="get_preview",
             summary="Latest caustic preview (final render when done)",
             response_class=FileResponse,
             responses={200: {"content": {"image/png": {}}}, **errors(404, 422)})
-def get_preview(job_id: str, request: Request, caller: CallerDep,
-                storage: StorageDep) -> Response:
-    _owned(storage, caller, job_id)
+def get_preview(job_id: str, request: Request, settings: SettingsDep, caller: CallerDep,
+                storage: StorageDep, exp: SignedExp = None, sig: SignedSig = None
+                ) -> Response:
+    _owned_or_signed(settings, storage, caller, job_id, "preview.png", exp, sig)
     for name in ("caustic.png", "preview.png"):
         obj = storage.open(job_id, name)
         if obj is not None:
@@ -442,8 +620,9 @@ def get_preview(job_id: str, request: Request, caller: CallerDep,
                        307: {"description": "Redirect to a presigned URL"},
                        **errors(404, 422)})
 def get_file(job_id: str, name: str, request: Request, settings: SettingsDep,
-             caller: CallerDep, storage: StorageDep) -> Response:
-    _owned(storage, caller, job_id)
+             caller: CallerDep, storage: StorageDep, exp: SignedExp = None,
+             sig: SignedSig = None) -> Response:
+    _owned_or_signed(settings, storage, caller, job_id, name, exp, sig)
     media_type = store.FILES.get(name)
     if media_type is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, "File not found")
@@ -483,13 +662,13 @@ def _stop(redis: Any, storage: JobStorage, job_id: str) -> Job | None:
              summary="Cancel a queued or running job",
              description="A running design stops within a few seconds, at any stage.",
              responses=errors(403, 404, 422, 503))
-def cancel_job(job_id: str, redis: RedisDep, queue: QueueDep, caller: CallerDep,
-               storage: StorageDep) -> JobInfo:
+def cancel_job(job_id: str, settings: SettingsDep, redis: RedisDep, queue: QueueDep,
+               caller: CallerDep, storage: StorageDep) -> JobInfo:
     _owned(storage, caller, job_id)
     _stop(redis, storage, job_id)  # ended jobs are left as they are: cancelling is idempotent
     store.STATUS.drop(job_id)
     return JobInfo(**store.describe(redis, queue, storage, job_id,
-                                    _links(job_id, storage).model_dump()))
+                                    _links(job_id, storage, settings).model_dump()))
 
 
 @router.delete("/{job_id}", status_code=status.HTTP_204_NO_CONTENT, operation_id="delete_job",

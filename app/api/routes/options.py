@@ -28,7 +28,8 @@ def _default_size_text(kind: str) -> str:
 
 @router.get("/options", summary="The form: every design parameter (from DesignParams), "
             "shapes, presets, printers and limits")
-def options(settings: SettingsDep) -> dict:
+async def options(settings: SettingsDep) -> dict:
+    # async: answered on the event loop, never queued behind uploads in the thread pool
     return {
         "fields": [spec.as_json() for spec in SPECS.values()],
         "printers": {name: {"summary": p.summary, "technology": p.technology,
@@ -45,5 +46,7 @@ def options(settings: SettingsDep) -> dict:
                    "anonymous": settings.anonymous,
                    "anonymous_max_active": settings.anonymous_max_active,
                    "standard_max_ray_iterations": settings.standard_max_ray_iterations,
-                   "standard_max_memory_gb": settings.standard_max_memory_gb},
+                   "standard_max_memory_gb": settings.standard_max_memory_gb,
+                   "anonymous_max_seconds": settings.anonymous_max_seconds,
+                   "anonymous_max_stored_mb": settings.anonymous_max_stored_mb},
     }
