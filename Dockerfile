@@ -50,4 +50,4 @@ USER caustics
 VOLUME ["/data"]
 EXPOSE 8000
 # The worker service overrides this with `python -m worker.service worker`.
-CMD ["uvicorn", "app.main:app", "--host", "0.0.0.0", "--port", "8000", "--proxy-headers"]
+CMD ["uvicorn", "app.main:app", "--host", "0.0.0.0", "--port", "8000", "--no-proxy-headers"]

@@ -51,21 +51,23 @@ class JobLinks(BaseModel):
     preview: str
     cancel: str
     files: dict[str, str] = Field(default_factory=dict, description="name -> URL of files "
-                                  "that exist now (add ?token= or the Authorization header)")
+                                  "that exist now: links signed for that file, good for "
+                                  "minutes without a header (ask the status again for new)")
 
 
 class JobCreated(BaseModel):
     id: str
     status: JobState
-    token: str = Field(description="The job's secret: it reaches this job's routes (as "
-                       "`Authorization: Bearer` or `?token=`). Shown once; keep it.")
+    token: str = Field(description="The job's secret: it reaches this job's routes as "
+                       "`Authorization: Bearer TOKEN` (never in a URL). Shown once; keep it.")
     webhook_secret: str | None = Field(None, description="`whsec_...`: verifies the "
                                        "callback's Standard Webhooks signature; shown once")
     links: JobLinks
 
 
 class RanOn(BaseModel):
-    host: str = Field(description="The worker's host name")
+    """Where a design ran, without host names (they are the operator's, not the client's)."""
+
     queue: str | None = Field(None, description="The queue it took the job from")
     worker: str | None = Field(None, description="The RQ worker's name")
     variant: str | None = Field(None, description="Mitsuba variant (llvm_ad_rgb: CPU, "

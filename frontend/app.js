@@ -18,13 +18,12 @@ function rememberJob(id, token) {
 function forgetJob(id) { saveJobs(myJobs().filter((j) => j.id !== id)); }
 function tokenFor(id) { const j = myJobs().find((x) => x.id === id); return j ? j.token : null; }
 function apiKey() { return localStorage.getItem(KEY_STORE) || ""; }
-// The secret that reaches a job: its token, or else the API key that owns it.
+// The secret that reaches a job: its token, or else the API key that owns it. It travels in
+// the Authorization header only, never in a URL: links and images use the short-lived links
+// the job's status gives, each signed for one file (refreshed while the page shows the job).
 function secretFor(id) { return tokenFor(id) || apiKey(); }
-// Links and images cannot send a header: they carry ?token=.
-function withToken(url, id) {
-  const t = secretFor(id);
-  return t ? `${url}${url.includes("?") ? "&" : "?"}token=${encodeURIComponent(t)}` : url;
-}
+const LINK_REFRESH_MS = 5 * 60 * 1000;
+const plain = (url) => (url || "").split("?")[0];
 function authHeaders(id) {
   const t = id ? secretFor(id) : apiKey();
   return t ? { Authorization: `Bearer ${t}` } : {};
@@ -230,6 +229,7 @@ async function poll() {
     pollTimer = setTimeout(poll, POLL_MS);
   } else {
     refreshRecent();
+    pollTimer = setTimeout(poll, LINK_REFRESH_MS);  // fresh signed links for the downloads
   }
 }
 
@@ -261,13 +261,15 @@ function render(info) {
   $("cancel").hidden = !(info.status === "queued" || info.status === "running");
 
   const files = (info.links && info.links.files) || {};
-  if (files["target.png"]) $("target-img").src = withToken(files["target.png"], info.id);
+  if (files["target.png"] && plain($("target-img").src) !== new URL(plain(files["target.png"]), location.href).href) {
+    $("target-img").src = files["target.png"];
+  }
   const key = `${info.iteration}-${info.stage}-${info.status}`;
   if ((files["preview.png"] || files["caustic.png"]) && key !== lastPreviewKey) {
     lastPreviewKey = key;
     const img = new Image();
     img.onload = () => { $("preview-img").src = img.src; $("preview-img").hidden = false; };
-    img.src = withToken(`${info.links.preview}?t=${Date.now()}`, info.id);
+    img.src = `${info.links.preview}&t=${Date.now()}`;
     $("preview-caption").textContent = files["caustic.png"] ? "Final caustic (rendered from the jelly mesh)" : "Caustic preview";
   }
   if (info.loss != null && info.iteration != null &&
@@ -319,7 +321,7 @@ function finalFiles(info) {
   const files = (info.links && info.links.files) || {};
   const names = info.status === "succeeded" ? Object.keys(files) : (info.final_files || []);
   const out = {};
-  for (const n of names) if (files[n]) out[n] = withToken(files[n], info.id);
+  for (const n of names) if (files[n]) out[n] = files[n];
   return out;
 }
 
@@ -329,8 +331,9 @@ async function showResult(info) {
   const id = info.id;
   const final = finalFiles(info);
   if (!final["mold.stl"]) return;
-  const fresh = (name) => final[name] && shown.get(name) !== final[name];
-  const mark = (name) => shown.set(name, final[name]);
+  // a file is new when its path is (a signed link's query changes as it is renewed)
+  const fresh = (name) => final[name] && shown.get(name) !== plain(final[name]);
+  const mark = (name) => shown.set(name, plain(final[name]));
   $("result").hidden = false;
   const busy = info.status === "running" || info.status === "queued";
   $("result-state").textContent = busy
@@ -421,7 +424,7 @@ function showLamp(figures) {
 // Mitsuba variant that ran, and the print files.
 function showExtras(final, figures, named) {
   const setImg = (imgId, name) => {
-    if (final[name] && shown.get(name) !== final[name]) { shown.set(name, final[name]); $(imgId).src = final[name]; }
+    if (final[name] && shown.get(name) !== plain(final[name])) { shown.set(name, plain(final[name])); $(imgId).src = final[name]; }
   };
   $("dessert").hidden = !final["dessert.png"];
   setImg("dessert-img", "dessert.png");

@@ -171,7 +171,8 @@ def live_api(settings, tmp_path):
         log = open(tmp_path / f"uvicorn-{len(procs)}.log", "wb")
         env = {**worker_env(settings), **env_extra}
         proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "app.main:app", "--host",
-                                 "127.0.0.1", "--port", str(port)], cwd=ROOT, env=env,
+                                 "127.0.0.1", "--port", str(port), "--no-proxy-headers"],
+                                cwd=ROOT, env=env,
                                 stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
         procs.append(proc)
         base = f"http://127.0.0.1:{port}"
@@ -185,6 +186,7 @@ def live_api(settings, tmp_path):
         wait_for(up, 30, what="uvicorn to answer")
         return base
 
+    start.procs = procs  # type: ignore[attr-defined]
     yield start
     for p in procs:
         p.terminate()

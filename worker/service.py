@@ -212,7 +212,8 @@ def serve(host: str = "127.0.0.1", port: int = 8000, s3_port: int | None = None)
     signal.signal(signal.SIGTERM, _exit_on_signal)
     try:
         keeper.start()
-        uvicorn.run("app.main:app", host=host, port=port, log_level="info")
+        uvicorn.run("app.main:app", host=host, port=port, log_level="info",
+                    proxy_headers=False)  # the app decides whom to believe (trusted_proxies)
     finally:
         keeper.stop()
         if redis_keeper is not None:

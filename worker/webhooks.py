@@ -6,6 +6,12 @@ with the headers ``webhook-id``, ``webhook-timestamp`` and ``webhook-signature``
 (``v1,<base64 HMAC-SHA256 of "id.timestamp.body">`` under the job's ``whsec_`` secret, which
 ``POST /api/jobs`` returned once).
 
+A delivery cannot be turned inward (Standard Webhooks' guidance for senders): the host is
+resolved once, every address it has must be public (unless ``webhook_allow_private``), the
+connection goes to the address that was checked (a second lookup, DNS rebinding, changes
+nothing), only the ports in ``webhook_ports`` (80 and 443) may be named, and no redirect is
+followed (a 3xx answer is a failed delivery).
+
 Deliveries wait in a Redis sorted set scored by when they are due; a thread in each worker
 process (not the work horse, so a long design never delays them) sends the due ones and puts
 a failed one back with the next back-off, up to the last. Mitsuba-free.
@@ -16,15 +22,15 @@ from __future__ import annotations
 import base64
 import hashlib
 import hmac
+import http.client
 import ipaddress
 import json
 import logging
 import secrets
 import socket
+import ssl
 import threading
 import time
-import urllib.error
-import urllib.request
 import uuid
 from typing import Any
 from urllib.parse import urlsplit
@@ -47,8 +53,11 @@ def sign(secret: str, msg_id: str, timestamp: int, body: bytes) -> str:
     return "v1," + base64.b64encode(hmac.new(key, content, hashlib.sha256).digest()).decode()
 
 
-def check_url(url: str, allow_private: bool) -> str:
-    """Return ``url`` if it may be called back; raise ValueError saying why not."""
+DEFAULT_PORTS = (80, 443)
+
+
+def _port(url: str) -> tuple[str, str, int]:
+    """(scheme, host, port) of a callback URL; raises ValueError for one that is not."""
     if len(url) > 2000:
         raise ValueError("callback_url is longer than 2000 characters")
     parts = urlsplit(url)
@@ -56,18 +65,65 @@ def check_url(url: str, allow_private: bool) -> str:
         raise ValueError("callback_url must be an http:// or https:// URL with a host")
     if parts.username or parts.password:
         raise ValueError("callback_url must not carry a user name or password")
+    try:
+        port = parts.port or (443 if parts.scheme == "https" else 80)
+    except ValueError:
+        raise ValueError("callback_url has an invalid port") from None
+    return parts.scheme, parts.hostname, port
+
+
+def resolve(host: str, port: int, allow_private: bool) -> str:
+    """The address to connect to: the host's first address, after every address it has
+    was checked to be public (unless ``allow_private``); raises ValueError."""
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except (OSError, UnicodeError):
+        raise ValueError(f"callback_url: the host {host!r} cannot be resolved") from None
+    addresses = [str(info[4][0]) for info in infos]
+    if not addresses:
+        raise ValueError(f"callback_url: the host {host!r} has no address")
     if not allow_private:
-        try:
-            infos = socket.getaddrinfo(parts.hostname, parts.port or 443, type=socket.SOCK_STREAM)
-        except (OSError, UnicodeError):
-            raise ValueError(f"callback_url: the host {parts.hostname!r} cannot be resolved"
-                             ) from None
-        for info in infos:
-            ip = ipaddress.ip_address(info[4][0])
+        for a in addresses:
+            ip = ipaddress.ip_address(a.split("%")[0])
             if not ip.is_global:
                 raise ValueError("callback_url must reach a public address (this service "
                                  "does not call private or loopback networks)")
+    return addresses[0]
+
+
+def check_url(url: str, allow_private: bool,
+              ports: tuple[int, ...] | None = DEFAULT_PORTS) -> str:
+    """Return ``url`` if it may be called back; raise ValueError saying why not. ``ports``:
+    the ports it may name (empty or None: any)."""
+    _, host, port = _port(url)
+    if ports and port not in ports:
+        raise ValueError(f"callback_url may use port {' or '.join(map(str, ports))} only, "
+                         f"not {port}")
+    resolve(host, port, allow_private)
     return url
+
+
+class _PinnedHTTP(http.client.HTTPConnection):
+    """An HTTP connection to ``ip``, whatever the host name resolves to now."""
+
+    def __init__(self, host: str, port: int, ip: str, timeout: float) -> None:
+        super().__init__(host, port, timeout=timeout)
+        self.ip = ip
+
+    def connect(self) -> None:
+        self.sock = socket.create_connection((self.ip, self.port), self.timeout)
+
+
+class _PinnedHTTPS(http.client.HTTPSConnection):
+    """HTTPS to ``ip``, the certificate checked against the host name (SNI included)."""
+
+    def __init__(self, host: str, port: int, ip: str, timeout: float) -> None:
+        super().__init__(host, port, timeout=timeout, context=ssl.create_default_context())
+        self.ip = ip
+
+    def connect(self) -> None:
+        sock = socket.create_connection((self.ip, self.port), self.timeout)
+        self.sock = self._context.wrap_socket(sock, server_hostname=self.host)
 
 
 def schedule(conn: Any, url: str, secret: str, event: dict[str, Any]) -> str:
@@ -82,22 +138,44 @@ def schedule(conn: Any, url: str, secret: str, event: dict[str, Any]) -> str:
     return msg_id
 
 
-def _post(url: str, secret: str, msg_id: str, body: bytes, timeout_s: float) -> int:
+def _post(url: str, secret: str, msg_id: str, body: bytes, timeout_s: float,
+          allow_private: bool, ports: tuple[int, ...] | None) -> int:
+    """POST once to the checked address; the answer's status (a redirect is not followed)."""
+    scheme, host, port = _port(url)
+    if ports and port not in ports:
+        raise ValueError(f"callback_url may use port {' or '.join(map(str, ports))} only")
+    ip = resolve(host, port, allow_private)  # one lookup: the address checked is the one used
+    parts = urlsplit(url)
+    path = (parts.path or "/") + (f"?{parts.query}" if parts.query else "")
+    conn = (_PinnedHTTPS if scheme == "https" else _PinnedHTTP)(host, port, ip, timeout_s)
     ts = int(time.time())
-    req = urllib.request.Request(url, data=body, method="POST", headers={
-        "content-type": "application/json", "user-agent": "edible-caustics-webhooks",
-        "webhook-id": msg_id, "webhook-timestamp": str(ts),
-        "webhook-signature": sign(secret, msg_id, ts, body)})
     try:
-        with urllib.request.urlopen(req, timeout=timeout_s) as r:
-            return r.status
-    except urllib.error.HTTPError as exc:
-        return exc.code
+        conn.request("POST", path, body=body, headers={
+            "content-type": "application/json", "user-agent": "edible-caustics-webhooks",
+            "webhook-id": msg_id, "webhook-timestamp": str(ts),
+            "webhook-signature": sign(secret, msg_id, ts, body)})
+        resp = conn.getresponse()
+        resp.read(65536)
+        return resp.status
+    finally:
+        conn.close()
+
+
+def _where(url: str) -> str:
+    """A callback URL for the log: scheme, host and port (its path and query may carry the
+    receiver's own secrets)."""
+    parts = urlsplit(url)
+    return f"{parts.scheme}://{parts.netloc.rpartition('@')[2]}"
 
 
 def deliver_due(conn: Any, backoff_s: tuple[float, ...], timeout_s: float,
-                allow_private: bool) -> int:
-    """Send every due message once; returns how many were sent successfully."""
+                allow_private: bool, ports: tuple[int, ...] | None = None) -> int:
+    """Send every due message once; returns how many were sent successfully. ``ports``:
+    None takes the settings' ``webhook_ports``."""
+    if ports is None:
+        from app.core.config import get_settings
+
+        ports = get_settings().webhook_ports
     sent = 0
     for raw in conn.zrangebyscore(DUE_KEY, "-inf", time.time(), start=0, num=20):
         msg_id = raw.decode() if isinstance(raw, bytes) else raw
@@ -108,11 +186,11 @@ def deliver_due(conn: Any, backoff_s: tuple[float, ...], timeout_s: float,
             continue
         rec = json.loads(text)
         try:
-            check_url(rec["url"], allow_private)
-            code = _post(rec["url"], rec["secret"], msg_id, rec["body"].encode(), timeout_s)
+            code = _post(rec["url"], rec["secret"], msg_id, rec["body"].encode(), timeout_s,
+                         allow_private, ports)
             ok = 200 <= code < 300
-            why = f"HTTP {code}"
-        except (OSError, ValueError) as exc:
+            why = f"HTTP {code}" + (" (a redirect, not followed)" if 300 <= code < 400 else "")
+        except (OSError, ValueError, http.client.HTTPException) as exc:
             ok, why = False, str(exc)
         if ok:
             conn.delete(BODY_KEY.format(msg_id))
@@ -120,11 +198,12 @@ def deliver_due(conn: Any, backoff_s: tuple[float, ...], timeout_s: float,
             continue
         attempt = int(rec["attempt"])
         if attempt >= len(backoff_s):
-            log.warning("webhook %s to %s failed for good (%s)", msg_id, rec["url"], why)
+            log.warning("webhook %s to %s failed for good (%s)", msg_id, _where(rec["url"]),
+                        why)
             conn.delete(BODY_KEY.format(msg_id))
             continue
         rec["attempt"] = attempt + 1
-        log.info("webhook %s to %s failed (%s); retrying in %g s", msg_id, rec["url"], why,
+        log.info("webhook %s to %s failed (%s); retrying in %g s", msg_id, _where(rec["url"]), why,
                  backoff_s[attempt])
         conn.set(BODY_KEY.format(msg_id), json.dumps(rec), ex=MSG_TTL_S)
         conn.zadd(DUE_KEY, {msg_id: time.time() + backoff_s[attempt]})

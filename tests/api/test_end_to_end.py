@@ -47,8 +47,9 @@ def test_draft_design_end_to_end(client, start_worker, settings, redis_conn, mon
 
     receiver = Receiver()
     monkeypatch.setenv("EDIBLE_CAUSTICS_WEBHOOK_ALLOW_PRIVATE", "true")
+    monkeypatch.setenv("EDIBLE_CAUSTICS_WEBHOOK_PORTS", "[]")  # the receiver's random port
     client.app.dependency_overrides[get_settings] = lambda: settings.model_copy(
-        update={"webhook_allow_private": True})
+        update={"webhook_allow_private": True, "webhook_ports": ()})
     r = client.post("/api/jobs", data={**DRAFT, "callback_url": receiver.url},
                     files={"image": ("ring.png", target_png(), "image/png")})
     assert r.status_code == 202, r.text

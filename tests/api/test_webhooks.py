@@ -64,6 +64,7 @@ def test_webhook_signed_and_retried(client, settings, start_worker, monkeypatch,
     from app.core.config import get_settings
 
     monkeypatch.setenv("EDIBLE_CAUSTICS_WEBHOOK_ALLOW_PRIVATE", "true")
+    monkeypatch.setenv("EDIBLE_CAUSTICS_WEBHOOK_PORTS", "[]")  # the receiver's random port
     monkeypatch.setenv("EDIBLE_CAUSTICS_WEBHOOK_BACKOFF_S", "[1.0, 2.0]")
     files = {"image": ("t.png", target_png(), "image/png")}
     # a shared service refuses callbacks into its own network
@@ -71,7 +72,7 @@ def test_webhook_signed_and_retried(client, settings, start_worker, monkeypatch,
                     files=files)
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "callback_url"]
     client.app.dependency_overrides[get_settings] = lambda: settings.model_copy(
-        update={"webhook_allow_private": True})
+        update={"webhook_allow_private": True, "webhook_ports": ()})
     r = client.post("/api/jobs", data={"preset": "draft", "callback_url": receiver.url},
                     files=files)
     assert r.status_code == 202, r.text

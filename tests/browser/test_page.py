@@ -84,12 +84,14 @@ def test_upload_watch_and_download(server, browser, tmp_path, settings):
         "     document.getElementById('result-state').textContent])"
         "(document.getElementById('dl-mold'))"), 240, "the mold link while the checks run")
     href, status_text, state_text = early
-    assert "/files/mold.stl?token=ect_" in href  # links carry the job's token
+    # links are signed for the one file: no token in them
+    assert "/files/mold.stl?exp=" in href and "&sig=" in href and "ect_" not in href
     assert "Done" not in status_text and "still running" in state_text
     job_id = href.split("/")[3]
-    token = href.split("token=")[1]
+    token = browser.eval("JSON.parse(localStorage.getItem('edible-caustics:jobs'))[0].token")
     # the service agrees: not yet succeeded, the mold final and served
-    info = browser.eval(f"fetch('/api/jobs/{job_id}?token={token}').then(r => r.json())")
+    info = browser.eval(f"fetch('/api/jobs/{job_id}', {{headers: {{Authorization: "
+                        f"'Bearer {token}'}}}}).then(r => r.json())")
     assert info["status"] == "running", info
     assert {"mold.stl", "jelly.stl", "recipe.md"} <= set(info["final_files"]), info
     assert "result.json" not in info["final_files"]
@@ -177,7 +179,7 @@ def test_upload_watch_and_download(server, browser, tmp_path, settings):
     for key, name in (("master", "master.stl"), ("pour_box", "pour_box.stl"),
                       ("printer_config", "prusaslicer.ini")):
         href = browser.eval(f"document.getElementById('dl-{key}').getAttribute('href')")
-        assert f"/files/{name}?token=" in href
+        assert f"/files/{name}?exp=" in href and "ect_" not in href
         assert browser.eval(f"fetch('{href}').then(r => r.status)") == 200
     assert browser.eval("window.__csp || []") == []
     browser.screenshot(SCREENSHOT.with_name(SCREENSHOT.stem + "-print.png"))
@@ -187,3 +189,9 @@ def test_upload_watch_and_download(server, browser, tmp_path, settings):
         "JSON.parse(localStorage.getItem('edible-caustics:jobs')).length") == 0, 10,
         "the job to be forgotten")
     assert not (storage / job_id).exists()
+    # the service's log (uvicorn's access log included) holds none of the job's secrets,
+    # though it logged every request the page and its links made
+    log = (tmp_path / "uvicorn-0.log").read_text(errors="replace")
+    assert f"GET /api/jobs/{job_id}/files/mold.stl?exp=" in log
+    assert f"GET /api/jobs/{job_id}/preview.png?exp=" in log
+    assert token not in log and "token=" not in log and "ect_" not in log, log[-2000:]

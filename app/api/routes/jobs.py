@@ -464,7 +464,7 @@ def _admit(settings: Settings, storage: JobStorage, redis: Any, queue: Any, call
         from worker.webhooks import check_url
 
         try:
-            check_url(callback_url, settings.webhook_allow_private)
+            check_url(callback_url, settings.webhook_allow_private, settings.webhook_ports)
         except ValueError as exc:
             raise RequestValidationError([error("callback_url", str(exc))]) from None
     if data is None:
@@ -486,8 +486,10 @@ def _admit(settings: Settings, storage: JobStorage, redis: Any, queue: Any, call
     if not decoders.acquire(timeout=DECODE_WAIT_S):
         raise _refuse(503, "busy", "The service is busy reading other uploads; try again "
                       "shortly", settings.retry_after_s)
-    try:  # load_target refuses a picture by its declared size before it decodes it
-        try:
+    try:
+        # a place may have gone while this upload waited: look again, cheaply, first
+        _check_room(settings, redis, queue, caller)
+        try:  # load_target refuses a picture by its declared size before it decodes it
             target = load_target(data, min_px=settings.min_image_px,
                                  max_px=settings.max_image_px)
         except TargetImageError as exc:
