@@ -31,4 +31,5 @@ def test_worker_on_its_own_queue_records_where_it_ran(client, settings, tmp_path
             proc.kill()
     assert info["status"] == "succeeded", info
     ran = info["ran_on"]
-    assert ran["queue"] == "test-gpu" and ran["variant"] == "llvm_ad_rgb" and ran["host"]
+    assert ran["queue"] == "test-gpu" and ran["variant"] == "llvm_ad_rgb"
+    assert "host" not in ran  # no host names to clients

@@ -131,7 +131,7 @@ def test_two_workers_design_over_s3(s3, s3_settings, s3_client, s3_workers, tmp_
         info = wait_for(lambda j=job_id, a=auth: _ended(client, j, a), 300, 0.5,
                         what="the design to end")
         assert info["status"] == "succeeded", info
-        assert info["ran_on"]["queue"] == "test-s3" and info["ran_on"]["host"]
+        assert info["ran_on"]["queue"] == "test-s3" and "host" not in info["ran_on"]
         assert info["ran_on"]["variant"] == "llvm_ad_rgb"
         assert "mold.stl" in info["links"]["files"]
 
