@@ -89,13 +89,19 @@ def main() -> None:
     ap.add_argument("--forms", nargs="*", default=list(FORMS), choices=list(FORMS))
     ap.add_argument("--picture", default=str(ROOT / "examples" / "heart.png"))
     ap.add_argument("--out", default=None, help="write the rows as JSON here")
+    ap.add_argument("--measured", default=None, help="take the measured figures from this "
+                    "earlier --out file (estimates only: after a change of the model)")
     a = ap.parse_args()
     picture = Path(a.picture).resolve()
+    earlier = ({r["form"]: r["measured"] for r in json.loads(Path(a.measured).read_text())}
+               if a.measured else {})
     rows = []
     with tempfile.TemporaryDirectory(prefix="admission-") as tmp:
         for name in a.forms:
+            if earlier and name not in earlier:
+                continue
             est = estimate(FORMS[name], picture)
-            got = measure(FORMS[name], picture, Path(tmp))
+            got = earlier.get(name) or measure(FORMS[name], picture, Path(tmp))
             row = {"form": name, "fields": FORMS[name], "estimate": est, "measured": got,
                    "ratio": {k: round(got[k] / est[k], 3) if est[k] else None
                              for k in ("seconds", "memory_gb", "stored_mb")}}
@@ -105,6 +111,14 @@ def main() -> None:
                   f"{got['memory_gb']:5.2f} GB ({row['ratio']['memory_gb']})  stored "
                   f"{est['stored_mb']:7.1f} / {got['stored_mb']:7.1f} MB "
                   f"({row['ratio']['stored_mb']})", flush=True)
+    ref = next((r for r in rows if r["form"] == "standard"), None)
+    if ref is not None and ref["ratio"]["seconds"]:
+        # a loaded machine runs every stage slower alike: time ratios over standard's
+        k = ref["ratio"]["seconds"]
+        print(f"time ratios over standard's ({k}), i.e. on this machine's speed now:")
+        for r in rows:
+            r["ratio"]["seconds_over_standard"] = round(r["ratio"]["seconds"] / k, 3)
+            print(f"  {r['form']:20s} {r['ratio']['seconds_over_standard']}")
     if a.out:
         Path(a.out).write_text(json.dumps(rows, indent=1))
 

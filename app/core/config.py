@@ -82,8 +82,8 @@ class Settings(BaseSettings):
     key_max_stored_mb: float = Field(
         50_000.0, gt=0, description="Storage quota of one API key, likewise.")
     decode_concurrency: int = Field(
-        2, ge=1, le=64, description="Uploads decoded and planned at once per API process "
-        "(each may take a few hundred MB for a 4096 x 4096 picture).")
+        1, ge=1, le=64, description="Uploads decoded and planned at once per API process "
+        "(a 4096 x 4096 RGBA picture takes about 600 MB: benchmarks/refusals.py).")
     trusted_proxies: tuple[str, ...] = Field(
         (), description="Addresses or CIDR blocks of reverse proxies whose X-Forwarded-For "
         "is believed (JSON list); empty: a client is the address that connected.")

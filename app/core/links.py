@@ -60,15 +60,19 @@ def _mac(key: bytes, *parts: str) -> str:
     return base64.urlsafe_b64encode(digest).decode().rstrip("=")
 
 
+PREVIEW = "preview"  # the name a link to the preview route is signed for
+
+
 def signed(settings: Settings, job_id: str, name: str, now: float | None = None) -> str:
-    """The path and query of a link to ``name`` of job ``job_id``, good for
-    ``download_url_expires_s`` (the expiry is rounded up to the minute, so a page polling
-    every second gets the same link, and its browser's cache works)."""
+    """The path and query of a link to file ``name`` of job ``job_id`` (``PREVIEW``: the
+    preview route), good for ``download_url_expires_s`` (the expiry is rounded up to the
+    minute, so a page polling every second gets the same link, and its browser's cache
+    works)."""
     now = time.time() if now is None else now
     exp = (int(now + settings.download_url_expires_s) // 60 + 1) * 60
     sig = _mac(server_key(settings), "file", job_id, name, str(exp))
     base = f"/api/jobs/{job_id}"
-    path = f"{base}/preview.png" if name == "preview.png" else f"{base}/files/{name}"
+    path = f"{base}/preview.png" if name == PREVIEW else f"{base}/files/{name}"
     return f"{path}?exp={exp}&sig={sig}"
 
 

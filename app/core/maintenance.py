@@ -1,7 +1,8 @@
-"""The API's background chores, in one daemon thread per process: RQ's started-job registry
-clean-up (a job whose worker died without a word is re-queued or failed; done here every few
-seconds rather than on every status poll) and the reaper (ended jobs older than the retention
-period are deleted with their files)."""
+"""The API's background chores, in one daemon thread per process: the owners' job index
+built once per Redis (``store.build_owner_index``), RQ's started-job registry clean-up (a job
+whose worker died without a word is re-queued or failed; done here every few seconds rather
+than on every status poll) and the reaper (ended jobs older than the retention period are
+deleted with their files)."""
 
 from __future__ import annotations
 
@@ -31,10 +32,21 @@ class Maintenance(threading.Thread):
         from app.api.deps import _redis_for
 
         last_cleanup = last_reap = float("-inf")
+        indexed = False
         while True:
             s = self.settings()
             redis = _redis_for(s.effective_redis_url)
             now = time.monotonic()
+            if not indexed:
+                try:
+                    n = store.build_owner_index(redis, storage_for(s))
+                    indexed = True
+                    if n:
+                        log.info("indexed %d stored job(s) under their owners", n)
+                except RedisError as exc:
+                    log.debug("owner index not built yet: %s", exc)
+                except Exception as exc:  # noqa: BLE001 - disk or S3 trouble: next round
+                    log.warning("owner index: %s", exc)
             if now - last_cleanup >= CLEANUP_EVERY_S:
                 last_cleanup = now
                 try:

@@ -260,6 +260,27 @@ def owner_jobs(redis: Redis, storage: JobStorage, owner: str, offset: int, limit
             unindex_job(redis, owner, i)
 
 
+INDEX_BUILT = "edible-caustics:owner-index:built"
+
+
+def build_owner_index(redis: Redis, storage: JobStorage) -> int:
+    """Put every stored job in its owner's index, once per Redis (for jobs made before the
+    index existed, or after Redis lost it); returns how many were indexed (0: it was
+    built already). Adding a job twice changes nothing, so a job admitted meanwhile is
+    safe."""
+    if redis.exists(INDEX_BUILT):
+        return 0
+    n = 0
+    for job_id in storage.job_ids():
+        p = PARAMS.get(storage, job_id) if valid_job_id(job_id) else None
+        if p and p.get("owner"):
+            kept = int((p.get("estimate") or {}).get("stored_bytes") or 0)
+            index_job(redis, p["owner"], job_id, float(p.get("created_at") or 0.0), kept)
+            n += 1
+    redis.set(INDEX_BUILT, time.time())
+    return n
+
+
 def owner_stored_bytes(redis: Redis, owner: str) -> int:
     """The estimated stored bytes of the owner's jobs still kept."""
     return sum(int(v) for v in redis.hvals(OWNER_BYTES.format(owner)))

@@ -15,12 +15,13 @@ from .eta import stage_estimates
 from .optimize import level_resolutions
 from .plan import Plan
 
+PROCESS_S = 2.0  # the work horse's Python, numpy and Mitsuba imports, before the stages
 CHECKPOINT_BYTES_PER_CELL = 8.0  # checkpoint.npz: the heightmap as float64
 CHECKPOINT_S_PER_BYTE = 2.0e-9  # written through a temporary file and a rename (~500 MB/s)
 # the files a job keeps (worker/engine/files.py): STLs of the jelly, mold and master (about
 # 100 bytes a vertex each), heightmap.npy / .png and checkpoint.npz (13 bytes a cell), the
 # pictures and reports (a few MB)
-STORED_BASE = 3.0e6
+STORED_BASE = 1.0e6
 STORED_PER_VERTEX = 300.0
 STORED_PER_CELL = 13.0
 
@@ -35,7 +36,7 @@ class Cost:
 
 def estimate(p: Plan) -> Cost:
     prm = p.params
-    stages = stage_estimates(p)
+    stages = {"process": PROCESS_S, **stage_estimates(p)}
     ny, nx = level_resolutions(p.shape, prm)[-1]
     cells = float(ny * nx)
     writes = prm.iterations // prm.checkpoint_every + 1

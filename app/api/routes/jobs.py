@@ -13,6 +13,7 @@ uploads are decoded and planned at once; then the design's estimated cost
 from __future__ import annotations
 
 import base64
+import contextlib
 import hashlib
 import hmac
 import json
@@ -74,7 +75,7 @@ def _links(job_id: str, storage: JobStorage | None = None,
     if settings is None:
         return JobLinks(self=base, preview=f"{base}/preview.png", cancel=f"{base}/cancel",
                         files={n: f"{base}/files/{n}" for n in names})
-    return JobLinks(self=base, preview=links.signed(settings, job_id, "preview.png"),
+    return JobLinks(self=base, preview=links.signed(settings, job_id, links.PREVIEW),
                     cancel=f"{base}/cancel",
                     files={n: links.signed(settings, job_id, n) for n in names})
 
@@ -84,7 +85,7 @@ def _signed_info(info: dict[str, Any], settings: Settings) -> dict[str, Any]:
     job_id = info["id"]
     files = info.get("links", {}).get("files", {})
     signed = JobLinks(self=f"/api/jobs/{job_id}", cancel=f"/api/jobs/{job_id}/cancel",
-                      preview=links.signed(settings, job_id, "preview.png"),
+                      preview=links.signed(settings, job_id, links.PREVIEW),
                       files={n: links.signed(settings, job_id, n) for n in files})
     return {**info, "links": signed.model_dump()}
 
@@ -547,7 +548,8 @@ def _admit(settings: Settings, storage: JobStorage, redis: Any, queue: Any, call
             if caller.key is None:
                 redis.sadd(ANON_ACTIVE, job_id)
         except BaseException:
-            store.unindex_job(redis, owner, job_id)
+            with contextlib.suppress(Exception):  # Redis may be what failed
+                store.unindex_job(redis, owner, job_id)
             store.remove_job(None, storage, job_id)  # nothing stays of a job not queued
             raise
     SUBMITTED.inc()
@@ -603,7 +605,7 @@ async def get_job(job_id: str, response: Response, settings: SettingsDep, redis:
 def get_preview(job_id: str, request: Request, settings: SettingsDep, caller: CallerDep,
                 storage: StorageDep, exp: SignedExp = None, sig: SignedSig = None
                 ) -> Response:
-    _owned_or_signed(settings, storage, caller, job_id, "preview.png", exp, sig)
+    _owned_or_signed(settings, storage, caller, job_id, links.PREVIEW, exp, sig)
     for name in ("caustic.png", "preview.png"):
         obj = storage.open(job_id, name)
         if obj is not None:
