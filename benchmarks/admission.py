@@ -68,7 +68,11 @@ def measure(form: dict[str, str], picture: Path, work: Path) -> dict[str, float]
     cmd = [sys.executable, "-m", "worker.cli", "design", str(picture), "--out", str(out),
            "--quiet"]
     for k, v in form.items():
-        cmd += [f"--{k.replace('_', '-')}", v]
+        flag = f"--{k.replace('_', '-')}"
+        if v in ("true", "false"):  # a boolean: --flag / --no-flag
+            cmd.append(flag if v == "true" else f"--no-{flag[2:]}")
+        else:
+            cmd += [flag, v]
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _, status, usage = os.wait4(proc.pid, 0)
@@ -98,14 +102,14 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory(prefix="admission-") as tmp:
         for name in a.forms:
-            if earlier and name not in earlier:
-                continue
             est = estimate(FORMS[name], picture)
             got = earlier.get(name) or measure(FORMS[name], picture, Path(tmp))
             row = {"form": name, "fields": FORMS[name], "estimate": est, "measured": got,
                    "ratio": {k: round(got[k] / est[k], 3) if est[k] else None
                              for k in ("seconds", "memory_gb", "stored_mb")}}
             rows.append(row)
+            if a.out:  # as it goes: a long run keeps what it measured
+                Path(a.out).write_text(json.dumps(rows, indent=1))
             print(f"{name:20s} time {est['seconds']:8.1f} s est / {got['seconds']:8.1f} s "
                   f"({row['ratio']['seconds']})  memory {est['memory_gb']:5.2f} / "
                   f"{got['memory_gb']:5.2f} GB ({row['ratio']['memory_gb']})  stored "

@@ -300,6 +300,39 @@ def _over_limits(settings: Settings, params: Any, cost: Any) -> list[str]:
     return out
 
 
+def _check_cost(settings: Settings, caller: Any, params: Any, cost: Any) -> None:
+    """422 naming each limit open to everyone that the cost passes (keys allowed large
+    budgets have none)."""
+    if caller.key is not None and caller.key.large:
+        return
+    over = _over_limits(settings, params, cost)
+    if over:
+        REFUSED.labels("cost").inc()
+        raise RequestValidationError([error("params", m) for m in over])
+
+
+def _stand_in(data: bytes) -> Any:
+    """A flat picture of the upload's declared aspect, read from its header alone (None if
+    the header cannot be read: the decode then says what is wrong): the cost depends on the
+    picture's aspect only, not on its pixels."""
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    try:
+        with Image.open(io.BytesIO(data)) as img:
+            w, h = img.size
+    except Exception:  # noqa: BLE001 - any unreadable header: load_target explains
+        return None
+    if w < 1 or h < 1:
+        return None
+    long_side = 256
+    shape = ((max(8, round(long_side * h / w)), long_side) if w >= h
+             else (long_side, max(8, round(long_side * w / h))))
+    return np.full(shape, 0.5)
+
+
 def _storage_quota(settings: Settings, caller: Any) -> float:
     return (settings.key_max_stored_mb if caller.key is not None
             else settings.anonymous_max_owner_stored_mb) * 1e6
@@ -483,6 +516,17 @@ def _admit(settings: Settings, storage: JobStorage, redis: Any, queue: Any, call
     from worker.engine.cost import estimate
     from worker.engine.plan import plan
 
+    # The cost from the picture's declared size (its header: nothing decoded yet); a form
+    # beyond the limits open to everyone is refused before the picture is decoded.
+    stand_in = _stand_in(data)
+    cost = None
+    if stand_in is not None:
+        try:
+            cost = estimate(plan(stand_in, params))
+        except ValueError as exc:
+            raise RequestValidationError([error("params", str(exc))]) from None
+        _check_cost(settings, caller, params, cost)
+
     decoders = _decoders(settings.decode_concurrency)
     if not decoders.acquire(timeout=DECODE_WAIT_S):
         raise _refuse(503, "busy", "The service is busy reading other uploads; try again "
@@ -501,15 +545,12 @@ def _admit(settings: Settings, storage: JobStorage, redis: Any, queue: Any, call
         except ValueError as exc:
             raise RequestValidationError([error("params", str(exc))]) from None
         del target
-        cost = estimate(planned)
+        if cost is None:
+            cost = estimate(planned)
         del planned
     finally:
         decoders.release()
-    if not (caller.key is not None and caller.key.large):
-        over = _over_limits(settings, params, cost)
-        if over:
-            REFUSED.labels("cost").inc()
-            raise RequestValidationError([error("params", m) for m in over])
+    _check_cost(settings, caller, params, cost)
 
     owner = caller.owner
     with redis.lock(f"edible-caustics:admit:{owner}", timeout=10, blocking_timeout=5):
