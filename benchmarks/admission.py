@@ -84,7 +84,8 @@ def measure(form: dict[str, str], picture: Path, work: Path) -> dict[str, float]
     result = json.loads((out / "result.json").read_text()) if (out / "result.json").is_file() \
         else {}
     shutil.rmtree(out, ignore_errors=True)
-    return {"seconds": wall, "memory_gb": usage.ru_maxrss * 1024 / 1e9,
+    return {"seconds": wall, "cpu_s": usage.ru_utime + usage.ru_stime,
+            "memory_gb": usage.ru_maxrss * 1024 / 1e9,
             "stored_mb": stored / 1e6, "stages": result.get("seconds", {})}
 
 
@@ -110,8 +111,9 @@ def main() -> None:
             rows.append(row)
             if a.out:  # as it goes: a long run keeps what it measured
                 Path(a.out).write_text(json.dumps(rows, indent=1))
+            cpu = f", cpu {got['cpu_s']:.1f} s" if "cpu_s" in got else ""
             print(f"{name:20s} time {est['seconds']:8.1f} s est / {got['seconds']:8.1f} s "
-                  f"({row['ratio']['seconds']})  memory {est['memory_gb']:5.2f} / "
+                  f"({row['ratio']['seconds']}{cpu})  memory {est['memory_gb']:5.2f} / "
                   f"{got['memory_gb']:5.2f} GB ({row['ratio']['memory_gb']})  stored "
                   f"{est['stored_mb']:7.1f} / {got['stored_mb']:7.1f} MB "
                   f"({row['ratio']['stored_mb']})", flush=True)

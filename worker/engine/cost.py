@@ -20,10 +20,11 @@ CHECKPOINT_BYTES_PER_CELL = 8.0  # checkpoint.npz: the heightmap as float64
 CHECKPOINT_S_PER_BYTE = 2.0e-9  # written through a temporary file and a rename (~500 MB/s)
 # the files a job keeps (worker/engine/files.py): STLs of the jelly, mold and master (about
 # 100 bytes a vertex each), heightmap.npy / .png and checkpoint.npz (13 bytes a cell), the
-# pictures and reports (a few MB)
-STORED_BASE = 1.0e6
+# caustic pictures and caustic.npy (10 bytes a pixel of the render), reports
+STORED_BASE = 0.3e6
 STORED_PER_VERTEX = 300.0
 STORED_PER_CELL = 13.0
+STORED_PER_PIXEL = 10.0
 
 
 @dataclass(frozen=True)
@@ -41,6 +42,7 @@ def estimate(p: Plan) -> Cost:
     cells = float(ny * nx)
     writes = prm.iterations // prm.checkpoint_every + 1
     stages["checkpoints"] = writes * cells * CHECKPOINT_BYTES_PER_CELL * CHECKPOINT_S_PER_BYTE
-    stored = STORED_BASE + STORED_PER_VERTEX * prm.mesh_res**2 + STORED_PER_CELL * cells
+    stored = (STORED_BASE + STORED_PER_VERTEX * prm.mesh_res**2 + STORED_PER_CELL * cells
+              + STORED_PER_PIXEL * p.image_hw[0] * p.image_hw[1])
     return Cost(seconds=sum(stages.values()), memory_bytes=prm.budget["memory_gb"] * 1e9,
                 stored_bytes=stored, stages=stages)

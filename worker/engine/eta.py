@@ -22,8 +22,9 @@ OT_S_PER_CELL = 4.6e-5  # the optimal-transport solve, per cell of its grid (at 
 OPT_S_PER_RAY = 2.4e-8  # one ray of one coarse iteration (forward and backward, frozen)
 OPT_LAST_LEVEL_RAY_FACTOR = 2.0  # the last level's rays: the printed grid and the facets, traced
 OPT_S_PER_ITERATION = 2.7e-3  # an iteration's fixed part (kernel launches, Adam, Python)
-OPT_S_PER_CELL = 1.15e-7  # one heightmap cell of one iteration (Adam, bounds, smoothing):
-# a 2048^2 heightmap, 0.52 s an iteration (benchmarks/admission.py, big-heightmap)
+OPT_S_PER_CELL = 6.0e-8  # one heightmap cell of one iteration (Adam, bounds, smoothing):
+# a 2048^2 heightmap, 0.52 s an iteration on a machine running standard at 0.47x its idle
+# speed (benchmarks/results-security: big-heightmap against standard in the same run)
 GRID_MODEL_S = 0.3  # the printed grid's build (cached on disk, built beside the OT start)
 EXPORT_S_PER_VERTEX = 7.5e-6  # jelly, mold, master, pour box and their files, per mesh vertex
 EXPORT_VERTICES = 512**2  # ... at standard's mesh; beyond it the export grows faster,
