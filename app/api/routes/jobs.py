@@ -277,9 +277,11 @@ def _over_limits(settings: Settings, params: Any, cost: Any) -> list[str]:
         fits = math.floor((limit_s - (cost.seconds - loop)) / per_it) if per_it > 0 else 0
         hint = (f"iterations {fits} fits with the rest unchanged" if fits >= 1 else
                 "use a smaller heightmap_res, render_res, spp or mesh_res")
-        out.append(f"the design would take about {cost.seconds / 60:.0f} min, more than the "
-                   f"time limit open to everyone ({limit_s / 60:g} min): {hint}, or use an "
-                   "API key allowed large budgets")
+        took = (f"{cost.seconds / 3600:.1f} h" if cost.seconds >= 7200
+                else f"{cost.seconds / 60:.0f} min")
+        out.append(f"the design would take about {took}, more than the time limit open to "
+                   f"everyone ({limit_s / 60:g} min): {hint}, or use an API key allowed "
+                   "large budgets")
     limit_b = settings.standard_max_memory_gb * 1e9
     if cost.memory_bytes > limit_b:
         m = math.isqrt(max(0, int((limit_b - params.MEM_BASE) / params.MEM_PER_VERTEX)))
