@@ -5,9 +5,10 @@
   site cannot submit or cancel jobs through a visitor's browser. Clients that are not
   browsers send neither header and are not affected.
 - Every answer carries ``X-Content-Type-Options: nosniff``, ``Referrer-Policy: no-referrer``
-  (job links carry ``?token=``) and a CSP whose ``frame-ancestors 'none'`` forbids framing;
-  the page's CSP allows only its own scripts (and the hash of its one inline import map);
-  ``path_csp`` gives other pages theirs (/docs and /redoc: ``app.api.docs``).
+  (a signed link must not leak to another site) and a CSP whose ``frame-ancestors 'none'``
+  forbids framing; the page's CSP allows only its own scripts (and the hash of its one
+  inline import map); ``path_csp`` gives other pages theirs (/docs and /redoc:
+  ``app.api.docs``).
 """
 
 from __future__ import annotations
