@@ -4,7 +4,9 @@ was admitted as a 5-minute job and ran for 12 h). Mitsuba-free, as the API that 
 
 from __future__ import annotations
 
+import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +15,7 @@ from worker.engine.cost import estimate
 from worker.engine.params import DesignParams
 from worker.engine.plan import plan
 
+ROOT = Path(__file__).resolve().parents[2]
 TARGET = np.pad(np.ones((48, 48)), 8) * 0.9 + 0.05
 
 
@@ -61,4 +64,15 @@ def test_the_issues_attack_forms_are_costed_as_they_ran():
 
 
 def test_estimate_needs_no_mitsuba():
-    assert not any(m.startswith(("mitsuba", "drjit")) for m in sys.modules)
+    """The API estimates with it and never imports Mitsuba: a fresh process shows it (this
+    one may have imported Mitsuba for other tests)."""
+    code = ("import sys, numpy as np\n"
+            "from worker.engine.cost import estimate\n"
+            "from worker.engine.params import DesignParams\n"
+            "from worker.engine.plan import plan\n"
+            "estimate(plan(np.full((64, 64), 0.5), DesignParams.from_preset('standard')))\n"
+            "print(sorted(m for m in sys.modules if m.startswith(('mitsuba', 'drjit'))))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
