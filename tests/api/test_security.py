@@ -339,3 +339,37 @@ def test_webhook_ports_and_pinned_address(monkeypatch):
         webhooks._post("http://hooks.example/x", webhooks.new_secret(), "msg_1", b"{}", 5.0,
                        False, (80, 443))
     assert lookups == ["hooks.example"] and seen == [("93.184.215.14", 80)]
+
+
+# --- deployment defaults --------------------------------------------------------------------
+def test_metrics_need_their_key(live_api, settings):
+    """Before: /metrics was open to anyone."""
+    base = live_api(EDIBLE_CAUSTICS_METRICS_KEY="m" * 32)
+    with _client(base) as c:
+        assert c.get("/metrics").status_code == 404
+        assert c.get("/metrics", headers=bearer("x" * 32)).status_code == 404
+        r = c.get("/metrics", headers=bearer("m" * 32))
+        assert r.status_code == 200 and "edible_caustics" in r.text
+
+
+def test_compose_secrets_made_once_and_env_wins(tmp_path):
+    import subprocess
+    import sys
+
+    from tests.conftest import ROOT
+
+    out = tmp_path / "env"
+    env = {"PATH": "/usr/bin:/bin", "PYTHONPATH": str(ROOT), "REDIS_PASSWORD": "from-dot-env"}
+    run = [sys.executable, "-m", "app.core.secrets_env", str(out)]
+    assert subprocess.run(run, env=env, timeout=60).returncode == 0
+    first = out.read_text()
+    assert "export REDIS_PASSWORD=from-dot-env" in first
+    values = [line.split("=", 1)[1] for line in first.splitlines()]
+    assert len(values) == 7 and len(set(values)) == 7
+    assert all(len(v) >= 32 for v in values[1:] if v != "from-dot-env")
+    assert subprocess.run(run, env={**env, "REDIS_PASSWORD": "other"}, timeout=60
+                          ).returncode == 0
+    assert out.read_text() == first  # made on first start only
+    compose = (ROOT / "docker-compose.yml").read_text()
+    assert "change-me" not in compose and "--requirepass" in compose
+    assert '"Read:edible-caustics"' in compose
