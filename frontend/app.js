@@ -303,8 +303,12 @@ function drawLoss() {
   g.stroke();
 }
 
-function fmtCorr(block) {
-  return block && block.correlation != null ? ` · correlation ${Number(block.correlation).toFixed(2)}` : "";
+// A figure (result.json's convention: the render blurred 1 px) and beside it what a perfect
+// caustic of the picture scores (fidelity.ceiling).
+function fmtCorr(block, ceiling) {
+  if (!(block && block.correlation != null)) return "";
+  const perfect = ceiling && ceiling.correlation != null ? ` (a perfect caustic: ${Number(ceiling.correlation).toFixed(2)})` : "";
+  return ` · correlation ${Number(block.correlation).toFixed(2)}${perfect}`;
 }
 
 function showImage(imgId, url, figure) {
@@ -411,8 +415,10 @@ function showLamp(figures) {
   const sizes = figures.tolerance && figures.tolerance.lamp_sizes;
   $("lamp-sizes").hidden = !(sizes && sizes.length);
   if (sizes && sizes.length) {
+    const ceil = figures.tolerance.ceiling;
+    const perfect = ceil && ceil.correlation != null ? ` (a perfect caustic: ${Number(ceil.correlation).toFixed(2)})` : "";
     $("lamp-sizes").textContent = "Lamp size and the picture (correlation with yours): " + sizes.map((r) =>
-      `${r.diameter_mm ? `${r.diameter_mm} mm` : "a point"} ${Number(r.correlation).toFixed(2)}`).join(" · ") + ".";
+      `${r.diameter_mm ? `${r.diameter_mm} mm` : "a point"} ${Number(r.correlation).toFixed(2)}`).join(" · ") + perfect + ".";
   }
 }
 
@@ -437,12 +443,13 @@ function showExtras(final, figures, named) {
   $("printed").hidden = !(final["caustic.png"] || haveRaw);
   if (!$("printed").hidden) {
     setImg("designed-img", "caustic.png");
-    $("designed-cap").textContent = `As designed${fmtCorr(figures.fidelity)}`;
+    const ceil = figures.fidelity && figures.fidelity.ceiling;
+    $("designed-cap").textContent = `As designed${fmtCorr(figures.fidelity, ceil)}`;
     $("raw-fig").hidden = $("finished-fig").hidden = !(printed || haveRaw);
     setImg("raw-img", "caustic_raw.png");
-    $("raw-cap").textContent = `As printed (raw)${fmtCorr(printed && printed.raw)}`;
+    $("raw-cap").textContent = `As printed (raw)${fmtCorr(printed && printed.raw, ceil)}`;
     setImg("finished-img", "caustic_finished.png");
-    $("finished-cap").textContent = `As printed and finished${fmtCorr(printed && printed.finished)}`;
+    $("finished-cap").textContent = `As printed and finished${fmtCorr(printed && printed.finished, ceil)}`;
   }
   showLamp(figures);
   const tol = figures.tolerance;

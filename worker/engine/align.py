@@ -21,7 +21,7 @@ import numpy as np
 from scipy import fft as sp_fft
 from scipy import optimize
 
-from .metrics import fidelity, pearson
+from .metrics import fidelity, judged, pearson
 
 MAX_SCALE_CHANGE = 0.25  # the search keeps 0.75 <= scale <= 1.25
 MAX_SHIFT_FRACTION = 0.25  # and the shift within a quarter of the extent
@@ -118,8 +118,9 @@ def align(image: np.ndarray, target: np.ndarray, extent_mm: tuple[float, float])
 def aligned_figures(image: np.ndarray, target: np.ndarray, extent_mm: tuple[float, float]
                     ) -> dict[str, object]:
     """SSIM and correlation against ``target`` after ``align``, with the shift (mm, x y)
-    and the scale it took: the keys of each tolerance case in result.json."""
-    al = align(image, target, extent_mm)
+    and the scale it took: the keys of each tolerance case in result.json. The render is
+    judged as every reported figure is (``metrics.judged``: blurred 1 px, then aligned)."""
+    al = align(judged(image), target, extent_mm)
     f = fidelity(al.image, np.asarray(target, np.float64))
     return {"ssim": round(f["ssim"], 4), "correlation": round(f["correlation"], 4),
             "shift_mm": [round(al.shift_mm[0], 2), round(al.shift_mm[1], 2)],

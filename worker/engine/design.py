@@ -24,7 +24,7 @@ from . import images
 from .auto import line_art_share, resolved_crease, resolved_haze_weight, resolved_smoothing
 from .eta import Clock, optimise_part, stage_estimates
 from .files import FILES, atomic_write
-from .metrics import fidelity, pearson, stray_light
+from .metrics import JUDGE_BLUR_PX, ceiling, judged_figures, pearson, stray_light
 from .optimize import Cancelled, State, Step, level_resolutions, optimize
 from .params import DesignParams
 from .plan import MIN_LEVEL_RENDER, PRINTER_BED_MM, Plan, _image_hw, plan
@@ -325,30 +325,51 @@ class Exported:
 
 def _export(run: _Run, opt: Optimised) -> Exported:
     """jelly.stl, mold.stl, the print files (master, pour box, slicer profile) and recipe.md
-    (scaled to the jelly's volume), all final after this stage. jelly.stl and mold.stl are
-    read back once, as a slicer reads them, for their report and the checks."""
+    (scaled to the jelly's volume), all final after this stage. The jelly is built from the
+    optimised heightmap made printable first (``walls.printable_top``: no valley or ridge
+    narrower than the printer's ``min_feature_mm``; heightmap.npy stays the optimiser's), so
+    the verification renders what is printed. jelly.stl and mold.stl are read back once, as a
+    slicer reads them, for their report and the checks; the mold's wall thickness
+    (``walls.wall_thickness``) must reach that width at its 1st percentile, or the design
+    stops with a ValueError before mold.stl is offered."""
     from .mesh import build_jelly_mesh, mesh_report_arrays, read_stl, write_stl
     from .mold import build_mold
     from .printers import get_printer
     from .recipe import lamp_guidance, recipe, recipe_markdown
     from .route import write_print_files
+    from .walls import printable_top, wall_thickness
 
     p, prm = run.p, run.p.params
-    jelly = build_jelly_mesh(p.shape, opt.state.heightmap, prm.mesh_res)
+    profile = get_printer(prm.printer)
+    # no valley or ridge narrower than the printer makes (the mold's fins, the master's ribs)
+    repair = printable_top(p.shape, opt.state.heightmap, profile.min_feature_mm)
+    jelly = build_jelly_mesh(p.shape, repair.heightmap, prm.mesh_res)
 
     def mold() -> dict[str, Any]:
         own = jelly.copy(include_cache=False)  # trimesh's lazy caches are not thread-safe
         write_stl(build_mold(own, wall_mm=prm.mold_wall_mm, bed_mm=PRINTER_BED_MM),
                   run.path("mold"))
-        return mesh_report_arrays(*read_stl(run.path("mold")))
+        v, f = read_stl(run.path("mold"))
+        info = mesh_report_arrays(v, f)
+        if profile.min_feature_mm > 0:  # the mold as the slicer reads it, checked
+            walls = wall_thickness(v, f, profile.min_feature_mm)
+            info.update(walls.block(), top_repair_mm=round(repair.changed_mm, 3),
+                        top_repair_fraction=round(repair.changed_fraction, 4))
+            if walls.p1_mm < profile.min_feature_mm:
+                run.path("mold").unlink(missing_ok=True)
+                raise ValueError(
+                    f"the mold has walls under {profile.min_feature_mm:g} mm, the narrowest "
+                    f"{profile.name} prints (1st percentile {walls.p1_mm:.2f} mm) even after "
+                    "the top's repair; use a taller jelly, a smaller max displacement or a "
+                    "finer printer")
+        return info
 
     write_stl(jelly, run.path("jelly"))  # checks that it is a closed solid first
     # the mold, the print files and the jelly's read-back are independent and mostly numpy
     # and manifold3d, which let go of the GIL: three threads keep both cores busy
     with ThreadPoolExecutor(2, thread_name_prefix="export") as pool:
         mold_done = pool.submit(mold)
-        route_done = pool.submit(write_print_files, jelly, p.shape, get_printer(prm.printer),
-                                 run.out)
+        route_done = pool.submit(write_print_files, jelly, p.shape, profile, run.out)
         vertices, faces = read_stl(run.path("jelly"))
         jelly_info = mesh_report_arrays(vertices, faces)
         mold_info, route = mold_done.result(), route_done.result()
@@ -399,14 +420,11 @@ def _verify(run: _Run, exported: Exported) -> Verified:
     np.save(run.path("caustic_npy"), caustic.astype(np.float32))
     images.save_caustic_png(caustic, run.path("preview"))
     run.made_final("caustic", "caustic_npy")
-    fid = fidelity(caustic, p.target)
-    fid_blur = fidelity(caustic, p.target, blur_px=1.0)
     incident = float(render.incident_flux)
-    run.figures["fidelity"] = {
-        "ssim": round(fid["ssim"], 4),
-        "correlation": round(fid["correlation"], 4),
-        "ssim_blur1px": round(fid_blur["ssim"], 4),
-        "correlation_blur1px": round(fid_blur["correlation"], 4),
+    run.figures["fidelity"] = {  # metrics' convention: the render blurred 1 px
+        **judged_figures(caustic, p.target),
+        "ceiling": ceiling(p.target),
+        "blur_px": JUDGE_BLUR_PX,
         "fraction_in_extent": round(render.flux_in_extent / incident, 4) if incident else 0,
         "fraction_on_plate": round(render.flux_on_plate / incident, 4) if incident else 0,
         "stray_light": round(stray_light(caustic, p.target), 4)
@@ -456,8 +474,7 @@ def _tolerance(run: _Run, verified: Verified) -> dict[str, Any]:
     prm = run.p.params
     from .recipe import lamp_guidance
 
-    tol = tolerance(verified.scene, run.p, verified.caustic, max(4, prm.verify_spp // 4),
-                    seed=prm.seed + 3)
+    tol = tolerance(verified.scene, run.p, verified.caustic, prm.verify_spp, seed=prm.seed + 3)
     run.figures["tolerance"] = tol
     run.figures["lamp_guidance"] = lamp_guidance(  # recipe.md's, with the measured figures
         prm.light_height_mm, float(verified.scene.hi[2]), prm.ior, prm.lamp_diameter_mm, tol)
@@ -506,7 +523,7 @@ def _result(run: _Run, start: Start, opt: Optimised, exported: Exported, verifie
             "vs_printed_finished": round(pearson(internal, printed.finished), 4)
             if printed is not None else None,
             "optimizer_sees": opt.sees,
-            "optimizer_fidelity": {k: round(v, 4) for k, v in fidelity(internal, p.target).items()},
+            "optimizer_fidelity": judged_figures(internal, p.target),
         },
         "heightmap_range_mm": list(heights),
         "jelly": exported.jelly,

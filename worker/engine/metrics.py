@@ -1,4 +1,12 @@
-"""Fidelity of a caustic against its target (numpy and scikit-image only)."""
+"""Fidelity of a caustic against its target (numpy and scikit-image only).
+
+The convention of every figure the product reports (result.json's ``fidelity``, ``printed``
+and ``tolerance`` blocks, the page, recipe.md's lamp guidance): the render is blurred by a
+Gaussian of ``JUDGE_BLUR_PX`` (1 px) and then scored against the unblurred target
+(``judged_figures``), from a render of as many rays as the verification's (``verify_spp``;
+64 a pixel in the standard preset: within 0.03 of a 4M-ray render, benchmarks/figures_check.py).
+Beside each, ``ceiling``: what a perfect caustic, the target itself, scores so judged.
+"""
 
 from __future__ import annotations
 
@@ -46,6 +54,29 @@ def fidelity(caustic: np.ndarray, target: np.ndarray, blur_px: float = 0.0) -> d
         raise ValueError(f"caustic {caustic.shape} and target {target.shape} differ in size")
     c = ndimage.gaussian_filter(caustic, blur_px) if blur_px > 0 else caustic
     return {"ssim": ssim(c, target), "correlation": pearson(c, target)}
+
+
+JUDGE_BLUR_PX = 1.0  # the Gaussian (sigma, px) every reported figure blurs the render by
+
+
+def judged(image: np.ndarray) -> np.ndarray:
+    """The render as the product's figures see it: blurred by ``JUDGE_BLUR_PX`` (it looks
+    past the ray noise of a Monte Carlo render, as a diner's eye does)."""
+    return ndimage.gaussian_filter(np.asarray(image, np.float64), JUDGE_BLUR_PX)
+
+
+def judged_figures(caustic: np.ndarray, target: np.ndarray) -> dict[str, float]:
+    """SSIM and correlation (to 4 places) of ``judged(caustic)`` against ``target``: the
+    figures result.json reports."""
+    f = fidelity(judged(caustic), target)
+    return {"ssim": round(f["ssim"], 4), "correlation": round(f["correlation"], 4)}
+
+
+def ceiling(target: np.ndarray) -> dict[str, float]:
+    """What a perfect caustic of ``target`` scores under ``judged_figures``: the target
+    itself blurred as the render is. No render can do better on average; sharp line art
+    loses most to the blur, a photograph's soft tones little."""
+    return judged_figures(target, target)
 
 
 def stroke_distance(target: np.ndarray) -> np.ndarray:

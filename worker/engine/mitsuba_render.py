@@ -256,8 +256,16 @@ class _Tracer:
         d = mi.Vector3f(sin_t * c, sin_t * s, -cos_t)
         if not self.is_disk:
             return mi.Ray3f(mi.Point3f(self.lx, self.ly, self.light_z), d)
-        rho = self.lamp_radius * dr.sqrt(self._rand(idx, seed, 100))
-        sa, ca = dr.sincos(2.0 * math.pi * self._rand(idx, seed, 101))
+        # the disk's points: the R2 sequence in the rays' index, randomly shifted per seed
+        # (a Kronecker lattice: neighbouring directions, the rays of one pixel, take points
+        # spread over the whole disk, not independent ones)
+        # in 32-bit fixed point (the product wraps modulo 2^32: the fraction, exactly)
+        one = 2.0 ** -32
+        r1 = mi.Float(idx * mi.UInt32(_R2[0])) * one + self._rand(idx * 0, seed, 100)
+        r2 = mi.Float(idx * mi.UInt32(_R2[1])) * one + self._rand(idx * 0, seed, 101)
+        r1, r2 = r1 - dr.floor(r1), r2 - dr.floor(r2)
+        rho = self.lamp_radius * dr.sqrt(r1)
+        sa, ca = dr.sincos(2.0 * math.pi * r2)
         return mi.Ray3f(mi.Point3f(self.lx + rho * ca, self.ly + rho * sa, self.light_z), d)
 
     def _loop(self, img: Any, si: Any, idx: Any, active: Any, seed: int, w: Any,
@@ -300,6 +308,10 @@ class _Tracer:
         out = dr.while_loop((si, active, landed, depth, ray), cond, body,
                             labels=("si", "active", "landed", "depth", "ray"))
         return out[2]
+
+
+# the R2 sequence's steps 1/g and 1/g^2 (g^3 = g + 1), times 2^32
+_R2 = (round(0.7548776662466927 * 2**32), round(0.5698402909980532 * 2**32))
 
 
 def _side(n_rays: int) -> int:

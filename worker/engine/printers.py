@@ -67,6 +67,11 @@ class PrinterProfile(BaseModel):
     xy_mm: float = Field(ge=0.0, le=1.0, description="Nozzle width (FDM) or pixel (resin).")
     material: str
     finish: Finish
+    min_feature_mm: float = Field(
+        ge=0.0, le=5.0, description="The narrowest rib, fin or valley the printer makes "
+        "whole: the jelly's top keeps none narrower (``walls.printable_top``), so neither its "
+        "mold nor its master has a wall under it. About five nozzle widths for FDM (a 0.4 mm "
+        "nozzle lays no wall under about 1 mm and tears a fin from the silicone).")
     standing: bool = Field(
         description="The master prints standing (build axis x), so its optical top is made "
         "of layer walls: box shapes and the half-cylinder on their x = -w/2 end face; the "
@@ -114,24 +119,25 @@ _WIPE = Finish(
 PRINTERS: dict[str, PrinterProfile] = {p.name: p for p in (
     PrinterProfile(
         name="fdm-0.1", technology="fdm", layer_mm=0.1, xy_mm=0.4, material="PLA or PETG",
-        finish=_COAT, standing=True,
+        min_feature_mm=2.0, finish=_COAT, standing=True,
         summary="Home FDM printer, 0.4 mm nozzle, 0.1 mm layers, one levelling coat: "
         "the best jelly from a home FDM printer."),
     PrinterProfile(
         name="fdm-0.2", technology="fdm", layer_mm=0.2, xy_mm=0.4, material="PLA or PETG",
-        finish=_COAT_THICK, standing=True,
+        min_feature_mm=2.0, finish=_COAT_THICK, standing=True,
         summary="Home FDM printer at its usual 0.2 mm layers, two levelling coats; "
         "half the print time of fdm-0.1."),
     PrinterProfile(
         name="resin-0.05", technology="resin", layer_mm=0.05, xy_mm=0.05,
-        material="standard photopolymer resin", finish=_WIPE, standing=False,
+        material="standard photopolymer resin", min_feature_mm=0.5, finish=_WIPE, standing=False,
         summary="MSLA resin printer, 0.05 mm layers, upright, a resin wipe."),
     PrinterProfile(
         name="resin-0.025", technology="resin", layer_mm=0.025, xy_mm=0.035,
-        material="standard photopolymer resin", finish=_WIPE, standing=False,
+        material="standard photopolymer resin", min_feature_mm=0.5, finish=_WIPE, standing=False,
         summary="MSLA resin printer, 0.025 mm layers, upright, a resin wipe."),
     PrinterProfile(
         name="ideal", technology="ideal", layer_mm=0.0, xy_mm=0.0, material="-",
+        min_feature_mm=0.0,
         finish=Finish(kind="none", sigma_mm=0.0, how="None: the surface is exact."),
         standing=False,
         summary="A perfect surface, for comparison: the jelly exactly as designed."),

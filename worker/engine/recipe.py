@@ -193,9 +193,12 @@ def perfect_jelly_lamp_mm(target: np.ndarray, extent_mm: tuple[float, float],
                           keep: float = 0.9, max_mm: float = 50.0) -> float:
     """The largest lamp (mm, to 0.1) under which even a perfect jelly's picture keeps
     correlation ``keep`` with ``target``: the target blurred by a disk of the lamp's blur
-    (``lamp_blur_mm``) on the plate. ``target`` is (H, W) over ``extent_mm``; ``max_mm``
+    (``lamp_blur_mm``) on the plate, judged as every figure is (``metrics.judged``: blurred
+    1 px more). ``target`` is (H, W) over ``extent_mm``; ``max_mm``
     when even that lamp keeps it. An upper bound for a design made for a point: its own
     picture is not perfect (the tolerance report measures the real one)."""
+    from .metrics import judged  # scikit-image: not for the API's import of plan
+
     t = np.asarray(target, np.float64)
     h, w = t.shape
     px = 0.5 * (float(extent_mm[0]) / w + float(extent_mm[1]) / h)
@@ -207,10 +210,8 @@ def perfect_jelly_lamp_mm(target: np.ndarray, extent_mm: tuple[float, float],
 
     def corr(d_mm: float) -> float:
         r = 0.5 * lamp_blur_mm(d_mm, light_height_mm, jelly_height_mm, ior) / px
-        if r < 0.5:
-            return 1.0
-        disk = (rho <= r).astype(np.float64)
-        b = np.fft.irfft2(ft * np.fft.rfft2(disk / disk.sum()), s=shape)[:h, :w]
+        disk = (rho <= max(r, 0.0)).astype(np.float64)
+        b = judged(np.fft.irfft2(ft * np.fft.rfft2(disk / disk.sum()), s=shape)[:h, :w])
         a, c = t - t.mean(), b - b.mean()
         den = math.sqrt(float((a * a).sum() * (c * c).sum()))
         return float((a * c).sum() / den) if den > 0 else 1.0

@@ -19,13 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from .metrics import fidelity, pearson
+from .metrics import ceiling, judged, judged_figures, pearson
 from .plan import Plan
-
-
-def _figures(image: np.ndarray, target: np.ndarray) -> dict[str, float]:
-    f = fidelity(image, target)
-    return {"ssim": round(f["ssim"], 4), "correlation": round(f["correlation"], 4)}
 
 
 @dataclass
@@ -68,8 +63,8 @@ def verify_printed(vertices: np.ndarray, faces: np.ndarray, p: Plan, rays_per_pi
         raw = render()
         printed.move_vertices(top_surface(top, top.finished)[0])
         fin = render()
-    figures = {"grid_mm": GRID_MM, "raw": _figures(raw, p.target),
-               "finished": _figures(fin, p.target)}
+    figures = {"grid_mm": GRID_MM, "raw": judged_figures(raw, p.target),
+               "finished": judged_figures(fin, p.target)}
     return PrintedRenders(raw, fin, figures, time.perf_counter() - t0)
 
 
@@ -192,13 +187,14 @@ def tolerance(scene: Any, p: Plan, nominal: np.ndarray, rays_per_pixel: int,
         offset = (value if kind == "light_offset_mm" else 0.0, 0.0)
         img = render(light, offset, ior, lamp)
         cases.append({"case": name, **aligned_figures(img, p.target, p.extent_mm),
-                      "vs_designed": round(pearson(img, nominal), 4)})
+                      "vs_designed": round(pearson(judged(img), judged(nominal)), 4)})
     sizes = []
     for d in LAMP_SIZES_MM:  # the design's own lamp: its verification render (more rays)
         fig = nominal_fig if d == lamp else aligned_figures(
             render(prm.light_height_mm, (0.0, 0.0), prm.ior, d), p.target, p.extent_mm)
         sizes.append({"diameter_mm": d, **fig})
     smallest, largest = lamp_range_mm(sizes)
+    ceil = ceiling(p.target)
     worst = min(cases, key=lambda c: c["correlation"])
     lamp_words = f"a {lamp:g} mm lamp" if lamp > 0 else "a point lamp"
     if largest is None:
@@ -210,7 +206,8 @@ def tolerance(scene: Any, p: Plan, nominal: np.ndarray, rays_per_pixel: int,
         keep = f"lamps {span} keep correlation {KEEPS_CORRELATION:g}"
     summary = (
         f"Under {lamp_words} the picture correlates {nominal_fig['correlation']:.2f} with "
-        "the target. After the best whole-picture shift and scale: "
+        f"the target (a perfect caustic: {ceil['correlation']:.2f}). After the best "
+        "whole-picture shift and scale: "
         + "; ".join(f"{c['case']}: {c['correlation']:.2f} (moved "
                     f"{float(np.hypot(*c['shift_mm'])):.1f} mm, scaled {c['scale']:.3f})"
                     for c in cases)
@@ -218,6 +215,7 @@ def tolerance(scene: Any, p: Plan, nominal: np.ndarray, rays_per_pixel: int,
         + ", ".join(f"{r['diameter_mm']:g} mm: {r['correlation']:.2f}" for r in sizes)
         + f"; {keep} at {prm.light_height_mm:g} mm.")
     return {"summary": summary, "lamp_diameter_mm": lamp, "designed": nominal_fig,
+            "ceiling": ceil,
             "cases": cases, "lamp_sizes": sizes, "largest_lamp_mm": largest,
             "smallest_lamp_mm": smallest,
             "keeps_correlation": KEEPS_CORRELATION, "rays_per_pixel": rays_per_pixel}
