@@ -102,7 +102,9 @@ def test_smoothing_term_lowers_laplacian_energy():
 def finished(tmp_path_factory):
     out = tmp_path_factory.mktemp("design")
     events: list[Progress] = []
-    result = design(ring_target(), tiny(shape="hemisphere"), out, on_progress=events.append)
+    # the verification's rays per pixel as standard's: the reported figures' convention
+    result = design(ring_target(), tiny(shape="hemisphere", verify_spp=64), out,
+                    on_progress=events.append)
     return out, result, events
 
 
@@ -166,7 +168,7 @@ def test_caustic_of_the_exported_mesh_shows_the_target(finished):
     """The caustic that counts is jelly.stl's under full transport, not the optimiser's."""
     _, result, _ = finished
     assert result["fidelity"]["rendered_from"] == "jelly.stl"
-    assert result["fidelity"]["correlation_blur1px"] > 0.6, result["fidelity"]
+    assert result["fidelity"]["correlation"] > 0.6, result["fidelity"]
     assert result["optimizer_vs_mesh"]["correlation"] > 0.6, result["optimizer_vs_mesh"]
 
 
@@ -331,3 +333,58 @@ def test_haze_term_pulls_the_background_light_toward_the_strokes():
         img = judge.render(st.heightmap.astype(np.float32), sample_set=0).numpy()
         stray[w] = stray_light(img, p.target)
     assert stray[10.0] < 0.5 * stray[0.0], stray
+
+
+def _independent_render(out, lamp_mm: float = 0.0, rpp: int = 256):
+    """jelly.stl as read back, rendered with another seed and 4 times the design's rays."""
+    from worker.engine.mesh import read_stl
+    from worker.engine.mitsuba_render import render_mesh_caustic
+
+    p = plan(ring_target(), tiny(shape="hemisphere"))
+    v, f = read_stl(out / "jelly.stl")
+    img = render_mesh_caustic(v, f, p.params.light_height_mm, p.params.ior, p.extent_mm,
+                              p.image_hw, rpp, seed=90210, lamp_diameter_mm=lamp_mm).image
+    return np.asarray(img, np.float64), p
+
+
+def test_the_reported_figures_agree_with_an_independent_render(finished):
+    """fidelity's figures (metrics' convention: blurred 1 px) lie within 0.03 of jelly.stl's
+    picture by 4 times the rays and another seed, judged the same way by scipy's Gaussian;
+    the ceiling is the target's own under that blur; the 3 mm lamp's tolerance row lies
+    within 0.03 of an independent render under a 3 mm disk, aligned."""
+    from scipy import ndimage
+
+    from worker.engine.align import aligned_figures
+    from worker.engine.metrics import fidelity
+
+    out, result, _ = finished
+    img, p = _independent_render(out)
+    ref = fidelity(ndimage.gaussian_filter(img, 1.0), p.target)
+    fid = result["fidelity"]
+    assert abs(fid["correlation"] - ref["correlation"]) < 0.03, (fid, ref)
+    assert abs(fid["ssim"] - ref["ssim"]) < 0.03, (fid, ref)
+    perfect = fidelity(ndimage.gaussian_filter(p.target, 1.0), p.target)
+    assert fid["ceiling"]["ssim"] == pytest.approx(perfect["ssim"], abs=1e-4)
+    assert fid["ceiling"]["correlation"] == pytest.approx(perfect["correlation"], abs=1e-4)
+    assert fid["ssim"] < fid["ceiling"]["ssim"]
+    row = next(r for r in result["tolerance"]["lamp_sizes"] if r["diameter_mm"] == 3.0)
+    disk, _ = _independent_render(out, lamp_mm=3.0)
+    want = aligned_figures(disk, p.target, p.extent_mm)
+    assert abs(row["correlation"] - want["correlation"]) < 0.03, (row, want)
+    assert abs(row["ssim"] - want["ssim"]) < 0.03, (row, want)
+    assert result["tolerance"]["ceiling"] == fid["ceiling"]
+
+
+def test_result_reports_the_molds_own_walls(finished):
+    """result.json's mold block carries mold.stl's wall thickness (walls.wall_thickness, as
+    the file reads back), at least the default printer's 2 mm at its 1st percentile."""
+    from worker.engine.mesh import read_stl
+    from worker.engine.walls import wall_thickness
+
+    out, result, _ = finished
+    mold = result["mold"]
+    assert mold["min_feature_mm"] == 2.0 and mold["wall_mm_p1"] >= 2.0, mold
+    again = wall_thickness(*read_stl(out / "mold.stl"), 2.0, seed=7)
+    assert mold["wall_mm_p1"] == pytest.approx(again.p1_mm, rel=0.05)
+    assert mold["thin_fraction"] == pytest.approx(again.thin_fraction, abs=2e-3)
+    assert 0.0 <= mold["top_repair_mm"] and 0.0 <= mold["top_repair_fraction"] <= 1.0

@@ -7,12 +7,15 @@ solid to the first surface it meets. A fin or a thin rib shows as rays that cros
 a nozzle can print has (nearly) none under its minimum feature width.
 
 ``printable_top`` repairs the heightmap: the jelly's top ``P = S + fade h`` (``shapes``) is
-closed and opened by a ball of the printer's minimum feature width (grey-scale morphology
-with a non-flat, ball-shaped structuring element, ``scipy.ndimage``). The closing fills every
-valley of the top that the ball cannot enter from above: the mold's material is then a union
-of such balls, so a ray along any of its inward normals crosses at least the ball's diameter,
-and the mold has no fin thinner than that. The opening does the same for the jelly's (and the
-printed master's) ridges. A top whose curvature nowhere exceeds the ball's is unchanged.
+closed and opened by a flat disk of the printer's minimum feature width (grey-scale
+morphology, ``scipy.ndimage``). The closing fills every valley of the top that the disk
+cannot enter from above with a level floor: the mold's material over the top is then a union
+of upright cylinders of that diameter, so a ray along any of its inward normals crosses at
+least the diameter, and the mold has no fin thinner than that. The opening does the same for
+the jelly's (and the printed master's) ridges. A slope, a dome and a bowl wider than the
+disk are unchanged, and so is every dip or bump the disk would change by less than
+``SHALLOW_MM``: the fine relief of a photograph's caustic is of that kind, and a full repair
+costs it its picture (benchmarks/results-figures).
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from scipy import ndimage
 from .shapes import Shape
 
 WALL_SAMPLES = 20000  # surface points of the wall-thickness analysis
+SHALLOW_MM = 0.2  # a valley or ridge the disk fills or cuts by less is kept (no fin)
 
 
 @dataclass(frozen=True)
@@ -75,29 +79,40 @@ def wall_thickness(vertices: np.ndarray, faces: np.ndarray, limit_mm: float,
                  thin / dist.size, thin, int(dist.size), float(limit_mm))
 
 
-def _ball(radius_px: tuple[float, float], radius_mm: float) -> tuple[np.ndarray, np.ndarray]:
-    """The footprint (bool) and heights (mm, 0 at the centre, falling to -r at the rim) of
-    a ball of ``radius_mm`` on a grid of ``radius_px`` (rows, columns) per radius."""
+def _disk(radius_px: tuple[float, float]) -> np.ndarray:
+    """The footprint (bool) of a disk of ``radius_px`` (rows, columns) grid steps."""
     ry, rx = int(np.ceil(radius_px[0])), int(np.ceil(radius_px[1]))
     yy, xx = np.mgrid[-ry:ry + 1, -rx:rx + 1]
-    rho2 = (yy / radius_px[0]) ** 2 + (xx / radius_px[1]) ** 2
-    inside = rho2 <= 1.0
-    cap = radius_mm * (np.sqrt(np.clip(1.0 - rho2, 0.0, 1.0)) - 1.0)
-    return inside, np.where(inside, cap, 0.0)
+    return (yy / radius_px[0]) ** 2 + (xx / radius_px[1]) ** 2 <= 1.0
 
 
-def ball_close_open(z: np.ndarray, spacing_mm: tuple[float, float], width_mm: float
-                    ) -> np.ndarray:
+def _past_shallow(change: np.ndarray, shallow_mm: float) -> np.ndarray:
+    """The part of a morphological change (>= 0, mm) kept: none where it is under
+    ``shallow_mm``, all of it from twice that, a smoothstep between."""
+    if shallow_mm <= 0:
+        return change
+    t = np.clip(change / shallow_mm - 1.0, 0.0, 1.0)
+    return change * t * t * (3.0 - 2.0 * t)
+
+
+def close_open(z: np.ndarray, spacing_mm: tuple[float, float], width_mm: float,
+                    shallow_mm: float = SHALLOW_MM) -> np.ndarray:
     """A heightfield ``z`` (ny, nx) mm on a grid of ``spacing_mm`` (dy, dx), closed then
-    opened by a ball of diameter ``width_mm`` (rolled over it from above, then from below).
-    ``width_mm`` 0 returns ``z``."""
+    opened by a flat disk of diameter ``width_mm``, where the disk's fill or cut is deeper
+    than ``shallow_mm`` (``_past_shallow``): a dip or bump of a few tenths of a millimetre
+    is no fin (a layer or two of the print), and it is a photograph's fine detail, so it
+    stays. ``width_mm`` 0 returns ``z``. (A ball instead of the flat disk rounds the filled
+    floors, which spread their light over the picture as haze: the ring's SSIM 0.87 -> 0.80
+    against 0.82 with the disk.)"""
     z = np.asarray(z, np.float64)
     if width_mm <= 0:
         return z
     r = width_mm / 2.0
-    fp, cap = _ball((r / spacing_mm[0], r / spacing_mm[1]), r)
-    closed = ndimage.grey_closing(z, footprint=fp, structure=cap, mode="nearest")
-    return ndimage.grey_opening(closed, footprint=fp, structure=cap, mode="nearest")
+    fp = _disk((r / spacing_mm[0], r / spacing_mm[1]))
+    closed = ndimage.grey_closing(z, footprint=fp, mode="nearest")
+    z = z + _past_shallow(closed - z, shallow_mm)
+    opened = ndimage.grey_opening(z, footprint=fp, mode="nearest")
+    return z - _past_shallow(z - opened, shallow_mm)
 
 
 @dataclass(frozen=True)
@@ -110,7 +125,7 @@ class Repair:
 def printable_top(shape: Shape, heightmap: np.ndarray, width_mm: float) -> Repair:
     """The heightmap whose top (``S + fade h``, footprint nodes only; the plate z = 0 around
     it, where the mold's top face and the plate lie) has no valley or ridge narrower than a
-    ball of ``width_mm`` (``ball_close_open``). Where the fade is under 5 % (the rim, where
+    disk of ``width_mm`` (``close_open``). Where the fade is under 5 % (the rim, where
     the top is the shape's own) the heightmap is kept."""
     h = np.asarray(heightmap, np.float64)
     ny, nx = h.shape
@@ -121,7 +136,7 @@ def printable_top(shape: Shape, heightmap: np.ndarray, width_mm: float) -> Repai
     top = np.where(inside, z0 + fade * h, 0.0)
     dy = 2.0 * shape.half_extents[1] / max(1, ny - 1)
     dx = 2.0 * shape.half_extents[0] / max(1, nx - 1)
-    fixed = ball_close_open(top, (dy, dx), width_mm)
+    fixed = close_open(top, (dy, dx), width_mm)
     ok = fade >= 0.05
     out = h.copy()
     out[ok] = h[ok] + (fixed[ok] - top[ok]) / fade[ok]
