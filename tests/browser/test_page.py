@@ -159,6 +159,7 @@ def test_upload_watch_and_download(server, browser, tmp_path, settings):
                "layer_origin_mm": -52.0, "finish": {"kind": "levelling-coat", "sigma_mm": 0.1}},
         printed={"raw": {"ssim": 0.2, "correlation": 0.61},
                  "finished": {"ssim": 0.4, "correlation": 0.87}},
+        fidelity={**result["fidelity"], "ceiling": {"ssim": 0.9, "correlation": 0.97}},
         tolerance={"summary": "holds within 0.05 correlation for +-2 mm of lamp height",
                    "cases": [{"case": "lamp +2 mm", "correlation": 0.9, "ssim": 0.5}]},
         files={**result.get("files", {}), "master": "master.stl", "pour_box": "pour_box.stl",
@@ -173,6 +174,8 @@ def test_upload_watch_and_download(server, browser, tmp_path, settings):
         "(document.getElementById('dessert-img'))"), 20, "the dessert picture")
     text = browser.eval("document.getElementById('result').textContent")
     assert "correlation 0.61" in text and "correlation 0.87" in text
+    # beside each figure, what a perfect caustic of the picture scores (fidelity.ceiling)
+    assert "correlation 0.87 (a perfect caustic: 0.97)" in text
     assert "holds within 0.05" in text and "fdm-0.1" in text and "levelling-coat" in text
     for key, name in (("master", "master.stl"), ("pour_box", "pour_box.stl"),
                       ("printer_config", "prusaslicer.ini")):

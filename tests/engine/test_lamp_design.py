@@ -49,8 +49,12 @@ def test_result_records_the_lamp_and_judges_the_picture_under_it(lamp_design):
     args = (prm.light_height_mm, p.extent_mm, p.image_hw, prm.verify_spp)
     under = scene.render(*args, seed=prm.seed + 1, lamp_diameter_mm=10.0).image
     point = scene.render(*args, seed=prm.seed + 1).image
-    # the design's verification is that render under the 10 mm lamp (the same rays) ...
-    assert result["fidelity"]["correlation"] == pytest.approx(pearson(under, p.target), abs=2e-3)
+    # the design's verification is that render under the 10 mm lamp (the same rays), judged
+    # as every figure is (blurred 1 px) ...
+    from scipy import ndimage
+
+    assert result["fidelity"]["correlation"] == pytest.approx(
+        pearson(ndimage.gaussian_filter(under, 1.0), p.target), abs=2e-3)
     # ... and not the point lamp's: the verification's picture (caustic.npy) is that render,
     # which differs from the point lamp's (their correlations may differ by little)
     caustic = np.load(out / "caustic.npy")

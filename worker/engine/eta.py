@@ -66,7 +66,7 @@ def stage_estimates(p: Plan) -> dict[str, float]:
     from .verify import LAMP_SIZES_MM, TOLERANCE_CASES
 
     renders = len(TOLERANCE_CASES) + len(LAMP_SIZES_MM) - (prm.lamp_diameter_mm in LAMP_SIZES_MM)
-    est["tolerance"] = renders * render(max(4, prm.verify_spp // 4))
+    est["tolerance"] = renders * render(prm.verify_spp)  # as many rays as the verification
     return est
 
 
