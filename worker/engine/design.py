@@ -474,11 +474,21 @@ def _tolerance(run: _Run, verified: Verified) -> dict[str, Any]:
     prm = run.p.params
     from .recipe import lamp_guidance
 
-    tol = tolerance(verified.scene, run.p, verified.caustic, prm.verify_spp, seed=prm.seed + 3)
+    tol = tolerance(verified.scene, run.p, verified.caustic, tolerance_rays_per_pixel(run.p),
+                    seed=prm.seed + 3)
     run.figures["tolerance"] = tol
     run.figures["lamp_guidance"] = lamp_guidance(  # recipe.md's, with the measured figures
         prm.light_height_mm, float(verified.scene.hi[2]), prm.ior, prm.lamp_diameter_mm, tol)
     return tol
+
+
+def tolerance_rays_per_pixel(p: Plan) -> int:
+    """The tolerance renders' rays per pixel: ``verify_spp`` for every pixel of the square
+    of the picture's long side (4.2 M rays in the standard preset, whatever the picture's
+    shape). A disk lamp's SSIM converges slowly: a 256 x 170 photograph's at 2.8 M rays
+    read 0.07 under a 4.2 M-ray render's (benchmarks/results-figures)."""
+    h, w = p.image_hw
+    return max(1, math.ceil(p.params.verify_spp * max(h, w) ** 2 / (h * w)))
 
 
 def _result(run: _Run, start: Start, opt: Optimised, exported: Exported, verified: Verified,

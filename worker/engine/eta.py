@@ -66,7 +66,8 @@ def stage_estimates(p: Plan) -> dict[str, float]:
     from .verify import LAMP_SIZES_MM, TOLERANCE_CASES
 
     renders = len(TOLERANCE_CASES) + len(LAMP_SIZES_MM) - (prm.lamp_diameter_mm in LAMP_SIZES_MM)
-    est["tolerance"] = renders * render(prm.verify_spp)  # as many rays as the verification
+    # design.tolerance_rays_per_pixel: verify_spp over the square of the long side
+    est["tolerance"] = renders * render(prm.verify_spp, float(max(p.image_hw)) ** 2)
     return est
 
 
