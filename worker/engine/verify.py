@@ -166,8 +166,13 @@ def tolerance(scene: Any, p: Plan, nominal: np.ndarray, rays_per_pixel: int,
     its verification render); ``largest_lamp_mm`` and ``smallest_lamp_mm``: the range of
     lamps that keep correlation ``KEEPS_CORRELATION`` at the design's height
     (``lamp_range_mm``); ``vs_designed``: a case's plain correlation with the picture as
-    designed. ``scene`` is the exported jelly's ``mitsuba_render.MeshScene`` (built once for
-    all the renders), ``nominal`` its picture as designed."""
+    designed; ``ceiling``: what a perfect caustic scores (``metrics.ceiling``). Every figure
+    follows ``metrics``' convention (blurred 1 px), and ``rays_per_pixel`` should give as
+    many rays as a judge's render (``design.tolerance_rays_per_pixel``): a photograph's
+    picture under a disk lamp at a quarter of the verification's rays reads 0.1 low
+    (benchmarks/results-figures). ``scene`` is the exported jelly's
+    ``mitsuba_render.MeshScene`` (built once for all the renders), ``nominal`` its picture
+    as designed."""
     from .align import aligned_figures
 
     prm = p.params
