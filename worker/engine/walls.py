@@ -14,8 +14,9 @@ of upright cylinders of that diameter, so a ray along any of its inward normals 
 least the diameter, and the mold has no fin thinner than that. The opening does the same for
 the jelly's (and the printed master's) ridges. A slope, a dome and a bowl wider than the
 disk are unchanged, and so is every dip or bump the disk would change by less than
-``SHALLOW_MM``: the fine relief of a photograph's caustic is of that kind, and a full repair
-costs it its picture (benchmarks/results-figures).
+``SHALLOW_MM`` (so a fin's last ``SHALLOW_MM`` may stay: a layer or two, a stub, not a
+blade): the fine relief of a photograph's caustic is of that kind, and a full repair costs
+it its picture (benchmarks/results-figures).
 """
 
 from __future__ import annotations
