@@ -2,8 +2,9 @@
 
 ``wall_thickness`` is the standard wall-thickness analysis of a closed mesh: from points
 sampled evenly over the surface, a ray cast inward along the inverted face normal (trimesh's
-ray engine: Embree through embreex when installed, else its own triangle tree) measures the
-solid to the first surface it meets. A fin or a thin rib shows as rays that cross it; a part
+ray engine on Intel's Embree through embreex, a runtime dependency: trimesh's own engine
+needs rtree, which the project does not install) measures the solid to the first surface it
+meets. A fin or a thin rib shows as rays that cross it; a part
 a nozzle can print has (nearly) none under its minimum feature width.
 
 ``printable_top`` repairs the heightmap: the jelly's top ``P = S + fade h`` (``shapes``) is
