@@ -434,6 +434,14 @@ function showExtras(final, figures, named) {
   };
   $("dessert").hidden = !final["dessert.png"];
   setImg("dessert-img", "dessert.png");
+  $("plate").hidden = !final["plate.png"];
+  setImg("plate-img", "plate.png");
+  const pl = figures.plate;
+  if (pl && pl.in_picture != null) {
+    $("plate-cap").textContent = `The whole plate under the jelly: ${Math.round(100 * pl.in_picture)} % ` +
+      `of the light lands in the picture; the brightest light beside it is ` +
+      `${Math.round(100 * pl.around_peak)} % of the picture's lit level`;
+  }
   const pr = figures.print;
   $("print-info").hidden = !pr;
   if (pr) {

@@ -91,6 +91,20 @@ def test_whole_plate_design_sends_more_light_into_the_picture(tmp_path):
         assert res["plate_weight"] == (auto.resolved_plate_weight(None, ring()) if whole
                                        else 0.0)
     assert shares[True] > shares[False] + 0.05, shares
+    # the product's whole-plate figure against an independent render of its jelly.stl over
+    # the same window (another seed, four times the rays)
+    from worker.engine.mesh import read_stl
+    from worker.engine.mitsuba_render import render_mesh_caustic
+
+    p = plan(ring(), DesignParams.from_preset("draft", whole_plate=True, **base))
+    win = p.plate
+    judge = render_mesh_caustic(*read_stl(tmp_path / "True" / "jelly.stl"),
+                                p.params.light_height_mm, p.params.ior, win.extent_mm,
+                                win.image_hw, 4 * 32 * win.picture_pixels / np.prod(win.image_hw),
+                                seed=1234)
+    independent = plate.plate_figures(judge.image, p.target, win, judge.flux_on_plate)
+    assert res["plate"]["in_picture"] == pytest.approx(independent["in_picture"], abs=0.03)
+    assert res["plate"]["around_peak"] == pytest.approx(independent["around_peak"], abs=0.05)
 
 
 def test_a_photograph_fills_a_box_shape_and_line_art_keeps_its_margin():

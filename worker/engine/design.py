@@ -36,7 +36,7 @@ from .metrics import JUDGE_BLUR_PX, ceiling, judged_figures, pearson, stray_ligh
 from .optimize import Cancelled, State, Step, View, level_resolutions, optimize
 from .params import DesignParams
 from .plan import MIN_LEVEL_RENDER, PRINTER_BED_MM, Plan, _image_hw, plan
-from .plate import window
+from .plate import plate_figures, window
 from .printers import changes_top
 from .shapes import resample_heightmap
 
@@ -427,19 +427,24 @@ def _verify(run: _Run, exported: Exported) -> Verified:
     # under a point lamp these light paths are the dessert's light pass too (its lamp is one)
     also = (plate_texture(exported.vertices) if prm.dessert_px and prm.lamp_diameter_mm == 0
             else None)
-    render = scene.render(prm.light_height_mm, p.extent_mm, p.image_hw, prm.verify_spp,
+    win = p.plate  # the whole plate, with the picture's rays (verify_spp per its pixel)
+    render = scene.render(prm.light_height_mm, win.extent_mm, win.image_hw,
+                          prm.verify_spp * win.picture_pixels / np.prod(win.image_hw),
                           seed=prm.seed + 1, lamp_diameter_mm=prm.lamp_diameter_mm, also=also)
-    caustic = np.asarray(render.image, np.float64)
+    plate_image = np.asarray(render.image, np.float64)
+    caustic = win.crop(plate_image)
     images.save_caustic_png(caustic, run.path("caustic"))
     np.save(run.path("caustic_npy"), caustic.astype(np.float32))
     images.save_caustic_png(caustic, run.path("preview"))
-    run.made_final("caustic", "caustic_npy")
+    images.save_caustic_png(plate_image, run.path("plate"))
+    run.made_final("caustic", "caustic_npy", "plate")
+    run.figures["plate"] = plate_figures(plate_image, p.target, win, render.flux_on_plate)
     incident = float(render.incident_flux)
     run.figures["fidelity"] = {  # metrics' convention: the render blurred 1 px
         **judged_figures(caustic, p.target),
         "ceiling": ceiling(p.target),
         "blur_px": JUDGE_BLUR_PX,
-        "fraction_in_extent": round(render.flux_in_extent / incident, 4) if incident else 0,
+        "fraction_in_extent": round(float(caustic.sum()) / incident, 4) if incident else 0,
         "fraction_on_plate": round(render.flux_on_plate / incident, 4) if incident else 0,
         "stray_light": round(stray_light(caustic, p.target), 4)
         if line_art_share(p.target) >= 0.5 else None,
@@ -540,6 +545,7 @@ def _result(run: _Run, start: Start, opt: Optimised, exported: Exported, verifie
         "final_loss": state.losses[-1][1] if state.losses else None,
         "final_image_loss": state.losses[-1][2] if state.losses else None,
         "fidelity": run.figures["fidelity"],
+        "plate": run.figures["plate"],
         "print": p.print_block,
         "printed": printed.figures if printed is not None else None,
         "tolerance": tol,

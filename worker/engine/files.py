@@ -22,6 +22,7 @@ _FILES: dict[str, tuple[str, str]] = {
     "heightmap_npy": ("heightmap.npy", "application/octet-stream"),
     "caustic": ("caustic.png", "image/png"),
     "caustic_npy": ("caustic.npy", "application/octet-stream"),
+    "plate": ("plate.png", "image/png"),
     "caustic_raw": ("caustic_raw.png", "image/png"),
     "caustic_finished": ("caustic_finished.png", "image/png"),
     "dessert": ("dessert.png", "image/png"),

@@ -400,7 +400,7 @@ class MeshScene:
         # the cone from the lamp's centre that covers the box seen from any point of its disk
         grow = np.array([radius, radius, 0.0])
         cos_max = _cone_cos(self.lo - off - grow, self.hi - off + grow, float(light_height_mm))
-        n_rays = int(rays_per_pixel) * H * W
+        n_rays = max(1, round(float(rays_per_pixel) * H * W))  # a fraction: a larger image
         img = dr.zeros(mi.Float, H * W)
         second = None
         if also is not None:

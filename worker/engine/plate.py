@@ -104,3 +104,27 @@ def round_extent(shape: Shape) -> tuple[float, float] | None:
         return None
     d = 2.0 * ROUND_FILL * shape.radius_mm
     return d, d
+
+
+def plate_figures(image: np.ndarray, target: np.ndarray, win: Window,
+                  flux_on_plate: float) -> dict[str, object]:
+    """Where a render of the plate window (``image``, flux per pixel) puts the light:
+    ``in_picture``, the share of all the light landing on the plate that lands on the
+    picture; ``around_peak``, the 99th percentile of the light per pixel beside the picture
+    (blurred 1 px, as every reported figure is) over the picture's lit level (its mean where
+    the target is brighter than half its white); and the window's size."""
+    from .metrics import JUDGE_BLUR_PX, judged
+
+    img = judged(np.asarray(image, np.float64))
+    t = np.asarray(target, np.float64)
+    lit = win.crop(img)[t > 0.5 * float(t.max())]
+    level = float(lit.mean()) if lit.size else 0.0
+    beside = img[win.outside()]
+    return {
+        "in_picture": round(float(win.crop(image).sum()) / flux_on_plate, 4)
+        if flux_on_plate > 0 else 0.0,
+        "around_peak": round(float(np.percentile(beside, 99)) / level, 4)
+        if level > 0 and beside.size else 0.0,
+        "window_mm": [round(v, 2) for v in win.extent_mm],
+        "blur_px": JUDGE_BLUR_PX,
+    }
