@@ -112,6 +112,7 @@ class JobList(BaseModel):
 class Health(BaseModel):
     status: Literal["ok", "degraded"]
     redis: Literal["ok", "unreachable"]
+    storage: Literal["ok", "unreachable"] = "ok"
     workers: int
     queue: str
     queued: int

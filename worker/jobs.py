@@ -47,9 +47,10 @@ DURATION_BUCKETS_S = (10, 30, 60, 120, 300, 600, 1800, 3600, 7200)
 
 # What a stopped worker looks like to a user (RQ's own message names waitpid and signals).
 WORKER_DIED = (
-    "The worker running this design stopped unexpectedly (killed or out of memory); "
-    "submit it again, or use a smaller preset"
+    "The worker running this design stopped unexpectedly (killed or out of memory) on every "
+    "attempt the service allows; submit it again, or use a smaller preset"
 )
+OWNER_FILE = ".owner"  # in a scratch folder: "<host> <pid>" of the work horse designing there
 
 
 def cancel_key(job_id: str) -> str:
@@ -122,17 +123,22 @@ def record_end(conn: Any, storage: Any, job_id: str, stored: dict[str, Any], sta
 
 class _CancelWatcher(threading.Thread):
     """Polls the cancel flag (and, every ``exists_every`` polls, the job's params.json in the
-    storage: a deleted job stops too), and ends the work horse when its worker process has
-    died (the job is then re-queued for another worker). Once the flag is set, the
+    storage: a deleted job stops too), and ends the work horse, leaving its scratch folder
+    empty, when its worker process has died or the job was handed to another worker (its
+    registry entry expired while this worker could not beat): one design runs a job at a
+    time. Once the flag is set, the
     design's own check gets ``CANCEL_GRACE_S``; if the work horse is still busy then (in a
     long render, the mesh export, the OT start), the watcher records the job as cancelled
     and asks this job's RQ worker to stop it (``send_stop_job_command``: the job ends
     STOPPED, never re-queued)."""
 
     def __init__(self, job: Any, storage: Any, job_id: str, on_hard_stop: Any,
-                 interval_s: float = 0.5, exists_every: int = 1):
+                 interval_s: float = 0.5, exists_every: int = 1, scratch: Path | None = None,
+                 owner_every: int = 4):
         super().__init__(name="cancel-watcher", daemon=True)
         self.job, self.storage, self.job_id = job, storage, job_id
+        self.scratch, self.owner_every = scratch, owner_every
+        self.worker_name = getattr(job, "worker_name", None)
         self.on_hard_stop = on_hard_stop
         self.interval_s, self.exists_every, self.polls = interval_s, exists_every, 0
         self.requested = threading.Event()
@@ -153,6 +159,27 @@ class _CancelWatcher(threading.Thread):
         except RedisError:
             return False  # Redis down: keep designing
 
+    def taken_over(self) -> bool:
+        """RQ's record says another worker runs this job now (or it was re-queued)."""
+        from redis.exceptions import RedisError
+
+        if not self.worker_name:
+            return False
+        try:
+            state, worker = self.job.connection.hmget(self.job.key, "status", "worker_name")
+        except RedisError:
+            return False
+        state = state.decode() if state else None
+        worker = worker.decode() if worker else None
+        return (state in ("queued", "scheduled") or
+                (state == "started" and worker not in (None, self.worker_name)))
+
+    def _leave(self, why: str, code: int) -> None:
+        log.warning("job %s: %s; stopping its design here", self.job_id, why)
+        if self.scratch is not None:
+            shutil.rmtree(self.scratch, ignore_errors=True)
+        os._exit(code)
+
     def run(self) -> None:
         parent = os.getppid()
         while not self.done.wait(self.interval_s):
@@ -161,8 +188,11 @@ class _CancelWatcher(threading.Thread):
                 # The worker that forked us is gone (killed with its machine's share of
                 # processes, say): its job is re-queued for another worker, so this horse
                 # must not go on designing it beside that one.
-                log.warning("job %s: the worker process died; stopping its design", self.job_id)
-                os._exit(1)
+                self._leave("the worker process died", 1)
+            if self.polls % self.owner_every == 0 and self.taken_over():
+                # exit 0: our worker (alive but slow to beat) must not count this as a
+                # failure of the job that another worker now runs
+                self._leave("another worker has taken this job over", 0)
             if self.flagged(storage_too=self.polls % self.exists_every == 0):
                 self.requested.set()
                 break
@@ -204,11 +234,14 @@ def run_design(job_ref: str) -> dict[str, Any]:
     from rq import get_current_job
 
     from app.core.config import get_settings
-    from app.core.storage import storage_for
+    from app.core.storage import Patient, storage_for
     from worker.uploads import Uploader
 
     settings = get_settings()
-    storage = storage_for(settings)
+    raw_storage = storage_for(settings)
+    # Every call of the job's own waits out a storage outage (within the patience); the
+    # watcher and the progress reports use the store as it is and carry on without it.
+    storage: Any = Patient(raw_storage, settings.storage_patience_s)
     job_id = Path(job_ref).name
     job = get_current_job()
     meta: dict[str, Any] = job.meta if job is not None else {}
@@ -259,10 +292,12 @@ def run_design(job_ref: str) -> dict[str, Any]:
             status = {"status": state, "error": error, "finished_at": time.time(),
                       "attempt": attempt, "ran_on": ran_on, **extra}
             if not storage.exists(job_id, PARAMS_FILE):  # deleted meanwhile: leave no trace
+                uploader.stop()
+                storage.delete_job(job_id)  # what the uploader sent after the API deleted
                 if job is not None and not recorded:
                     recorded.append(state)
-                    record_end(job.connection, storage, job_id, stored, "cancelled", None,
-                               None)
+                    record_end(job.connection, raw_storage, job_id, stored, "cancelled",
+                               None, None)
                 return status
             if state != "succeeded":
                 old = storage.get_json(job_id, STATUS_FILE) or {}
@@ -278,9 +313,19 @@ def run_design(job_ref: str) -> dict[str, Any]:
             return status
 
     scratch = settings.effective_scratch_dir / job_id
-    uploader = Uploader(storage, job_id, scratch, extra=(CHECKPOINT_FILE,))
-    watcher = (_CancelWatcher(job, storage, job_id, lambda: finish("cancelled"),
-                              exists_every=1 if storage.kind == "local" else 6)
+    uploader = Uploader(raw_storage, job_id, scratch, extra=(CHECKPOINT_FILE,),
+                        patience_s=settings.storage_patience_s)
+
+    def hard_stop() -> None:
+        """Cancelled while busy: record it, and leave nothing behind before the horse is
+        stopped (the checkpoint, the scratch folder)."""
+        uploader.stop()
+        finish("cancelled")
+        discard(True)
+
+    watcher = (_CancelWatcher(job, raw_storage, job_id, hard_stop,
+                              exists_every=1 if storage.kind == "local" else 6,
+                              scratch=scratch)
                if job else None)
 
     def should_cancel() -> bool:
@@ -344,6 +389,7 @@ def run_design(job_ref: str) -> dict[str, Any]:
         meta["ran_on"] = ran_on
         (scratch / CHECKPOINT_FILE).unlink(missing_ok=True)  # only a stopped design resumes
         uploader.finish()  # every file is stored before the job counts as succeeded
+        # (waiting up to the patience for a store that is down)
     except BaseException as exc:
         # Not retried: RQ's Retry is meant for a work horse that died, not for an error.
         if job is not None:
@@ -352,6 +398,9 @@ def run_design(job_ref: str) -> dict[str, Any]:
             message = _one_line(exc)  # CheckFailed: names the files that are still good
         elif type(exc).__name__ == "JobTimeoutException":
             message = "The design took longer than the time limit; use a smaller preset"
+        elif type(exc).__name__ == "StorageUnavailable":
+            message = (f"The job storage stayed unreachable for more than "
+                       f"{settings.storage_patience_s:g} s; submit the design again")
         else:
             message = f"Internal error in the design worker ({type(exc).__name__}); see its log"
         log.exception("job %s failed: %s", job_id, message)
@@ -380,6 +429,41 @@ def run_design(job_ref: str) -> dict[str, Any]:
 STALE_SCRATCH_S = 24 * 3600
 
 
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:  # a zombie is dead too
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return True
+
+
+def sweep_scratch(root: Path, keep: Path | None = None) -> list[str]:
+    """Remove the scratch folders under ``root`` whose work horse (``OWNER_FILE``: this host,
+    a pid) is gone: left by a horse or worker that was killed. Folders of other hosts (a
+    shared disk) and of live horses stay. Returns the removed folders' names."""
+    host, gone = socket.gethostname(), []
+    try:
+        entries = list(root.iterdir())
+    except OSError:
+        return gone
+    for d in entries:
+        if d == keep or not d.is_dir():
+            continue
+        try:
+            owner_host, pid = (d / OWNER_FILE).read_text().split()
+        except (OSError, ValueError):
+            continue  # no marker: the day-old rule (_prepare_scratch) takes it
+        if owner_host == host and not _pid_alive(int(pid)):
+            shutil.rmtree(d, ignore_errors=True)
+            gone.append(d.name)
+    return gone
+
+
 def _prepare_scratch(settings: Any, storage: Any, job_id: str, scratch: Path) -> None:
     """Fill ``scratch`` with the job's inputs: the uploaded image and, when the storage has
     one, the checkpoint of an earlier attempt (it wins over a local leftover). Refuses (a
@@ -396,7 +480,9 @@ def _prepare_scratch(settings: Any, storage: Any, job_id: str, scratch: Path) ->
             pass
     if shutil.disk_usage(root).free < settings.min_free_bytes:
         raise ValueError("The design worker's scratch disk is nearly full; try again later")
+    sweep_scratch(root, keep=scratch)
     scratch.mkdir(exist_ok=True)
+    (scratch / OWNER_FILE).write_text(f"{socket.gethostname()} {os.getpid()}")
     name = upload_name(storage.names(job_id))
     if name is None or not storage.fetch(job_id, name, scratch / name):
         raise ValueError("The job's uploaded image is missing; submit it again")

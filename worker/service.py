@@ -229,11 +229,20 @@ def _prompt_worker_class() -> type:
     outage = (RedisConnectionError, RedisTimeoutError)
 
     class PromptWorker(Worker):
-        """RQ's worker, with two changes.
+        """RQ's worker, with these changes.
 
         Its command channel is polled every second rather than every 60 s: stopping (burst
         end, SIGTERM, a stop-job command) goes through that thread, and RQ's 60 s made a
         finished burst worker linger for up to a minute.
+
+        It beats every ``job_monitoring_interval`` (EDIBLE_CAUSTICS_WORKER_HEARTBEAT_S, 5 s)
+        busy or idle, and writes that interval into its hash (``beat_s``, which /api/health
+        reads): run_worker sets ``worker_ttl`` so that the idle dequeue wakes once a beat
+        (RQ's default wakes every 405 s, and the health route missed idle workers). A job's
+        entry in the started registry lives three beats (RQ adds a fixed 60 s): when a
+        worker dies, its job is abandoned within 15 s, and the registry's clean-up (RQ's
+        own, run by every idle worker once a beat and by the API every 2 s) retries it
+        (``Retry``) on another worker, which resumes from the stored checkpoint.
 
         It rides through a Redis outage: heartbeats that fail are skipped (the horse keeps
         designing), and the horse's final report waits for Redis to come back instead of
@@ -246,9 +255,10 @@ def _prompt_worker_class() -> type:
             self.pubsub_thread = self.pubsub.run_in_thread(
                 sleep_time=1.0, daemon=True, exception_handler=self._pubsub_exception_handler)
 
+        def serialize(self) -> dict:
+            return {**super().serialize(), "beat_s": self.job_monitoring_interval}
+
         def get_heartbeat_ttl(self, job, working_time=0.0):  # type: ignore[override]
-            # RQ adds a fixed 60 s; here twice the beat, so that with a short beat
-            # (EDIBLE_CAUSTICS_WORKER_HEARTBEAT_S) a dead worker's job is re-queued soon.
             beat = self.job_monitoring_interval
             if job.timeout and job.timeout > 0:
                 beat = min(job.timeout - working_time, beat)
@@ -325,13 +335,22 @@ def run_worker(burst: bool = False, queues: list[str] | None = None,
     settings = get_settings()
     if variant:
         os.environ["EDIBLE_CAUSTICS_VARIANT"] = variant  # the horse's init_mitsuba reads it
+    from worker.jobs import sweep_scratch
+
+    gone = sweep_scratch(settings.effective_scratch_dir)  # left by a killed horse or worker
+    if gone:
+        log.info("removed %d scratch folder(s) of dead work horses", len(gone))
     _wait_for_redis_up(settings.effective_redis_url)
     conn = Redis.from_url(settings.effective_redis_url, socket_connect_timeout=5,
                           socket_timeout=30, health_check_interval=30)
     names = queues or [settings.queue_name]
     qs = [Queue(n, connection=conn, default_timeout=settings.job_timeout_s) for n in names]
+    beat = settings.worker_heartbeat_s
+    # worker_ttl - 15 is RQ's idle dequeue timeout: the idle loop beats (and runs the
+    # registries' clean-up, maintenance_interval) once a beat.
     worker = _PromptWorker(qs, connection=conn, default_result_ttl=settings.redis_ttl_s,
-                           job_monitoring_interval=settings.worker_heartbeat_s)
+                           job_monitoring_interval=beat, worker_ttl=beat + 15,
+                           maintenance_interval=beat)
     hooks = (settings.webhook_backoff_s, settings.webhook_timeout_s,
              settings.webhook_allow_private)
     sender = Sender(conn, *hooks)

@@ -1,5 +1,5 @@
-"""Error answers: Redis outages become 503 with Retry-After (never 500), and 422 bodies are
-always JSON (FastAPI's shape, with non-finite inputs such as NaN written as text)."""
+"""Error answers: Redis and job-storage outages become 503 with Retry-After (never 500), and
+422 bodies are always JSON (FastAPI's shape, with non-finite inputs such as NaN written as text)."""
 
 from __future__ import annotations
 
@@ -15,9 +15,13 @@ from redis.exceptions import RedisError
 from rq.exceptions import NoSuchJobError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from app.core.storage import StorageUnavailable
+
 log = logging.getLogger("edible_caustics.api")
 REDIS_DOWN = "The job store (Redis) is unreachable; try again shortly"
 REDIS_RETRY_AFTER_S = 5
+STORAGE_DOWN = "The job storage is unreachable; try again shortly"
+STORAGE_RETRY_AFTER_S = 5
 
 
 def _safe(value: Any) -> Any:
@@ -47,6 +51,12 @@ async def _redis_down(_request: Request, exc: Exception) -> JSONResponse:
     log.warning("Redis unreachable: %s", exc)
     return JSONResponse({"detail": REDIS_DOWN}, status_code=503,
                         headers={"Retry-After": str(REDIS_RETRY_AFTER_S)})
+
+
+async def _storage_down(_request: Request, exc: Exception) -> JSONResponse:
+    log.warning("job storage unreachable: %s", exc)
+    return JSONResponse({"detail": STORAGE_DOWN}, status_code=503,
+                        headers={"Retry-After": str(STORAGE_RETRY_AFTER_S)})
 
 
 async def _job_vanished(_request: Request, _exc: Exception) -> JSONResponse:
@@ -80,4 +90,5 @@ def install(app: FastAPI) -> None:
     app.add_exception_handler(StarletteHTTPException, _allow_all_methods(app))
     app.add_exception_handler(RequestValidationError, _invalid)  # type: ignore[arg-type]
     app.add_exception_handler(RedisError, _redis_down)
+    app.add_exception_handler(StorageUnavailable, _storage_down)
     app.add_exception_handler(NoSuchJobError, _job_vanished)

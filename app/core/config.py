@@ -42,9 +42,13 @@ class Settings(BaseSettings):
     s3_public_url: str | None = Field(None, description="The S3 endpoint as browsers reach "
                                       "it, for presigned URLs (default: AWS_ENDPOINT_URL).")
     download_url_expires_s: int = Field(900, ge=10, le=7 * 24 * 3600)
-    worker_heartbeat_s: int = Field(30, ge=1, le=600, description="A worker beats this often; "
-                                    "a job whose worker stops beating for twice as long "
-                                    "again is re-queued.")
+    worker_heartbeat_s: int = Field(5, ge=1, le=600, description="A worker beats this often "
+                                    "(busy or idle); a job whose worker stops beating for "
+                                    "three beats is re-queued, and the worker stops counting "
+                                    "as live.")
+    storage_patience_s: float = Field(600.0, ge=0, description="How long a worker waits for "
+                                      "an unreachable job storage (retrying with backoff) "
+                                      "before the call fails.")
     queue_name: str = Field("designs", min_length=1)
     job_timeout_s: int = Field(2 * 3600, ge=10, description="A design is stopped after this.")
     retention_days: float = Field(7.0, gt=0, le=3650, description="Ended jobs and their files "
@@ -54,7 +58,7 @@ class Settings(BaseSettings):
     worker_nice: int = Field(10, ge=0, le=19, description="`serve` runs its design worker at "
                              "this CPU niceness, so status polls stay quick while it designs.")
     kill_retries: int = Field(
-        1, ge=0, le=10, description="How often a job whose worker died is re-queued (it "
+        2, ge=0, le=10, description="How often a job whose worker died is re-queued (it "
         "resumes from its checkpoint) before it is marked failed.",
     )
     max_upload_bytes: int = Field(20 * 1024 * 1024, ge=1024)

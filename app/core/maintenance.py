@@ -15,7 +15,7 @@ from app.core.config import Settings
 from app.core.storage import storage_for
 
 log = logging.getLogger("edible_caustics.maintenance")
-CLEANUP_EVERY_S = 10.0
+CLEANUP_EVERY_S = 2.0  # RQ's abandoned-job clean-up: one ZRANGEBYSCORE when none is
 
 
 class Maintenance(threading.Thread):

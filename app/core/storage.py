@@ -12,23 +12,33 @@ gzipped, as ``<name>.gz`` (in S3 with ``Content-Encoding: gzip``), and served as
 clients that accept gzip (``compressed`` says which): a standard design's three 26 MB STLs
 take 43-47 % of that. ``get`` and ``fetch`` always give the plain bytes. The API and the worker both
 use this module; it never imports Mitsuba, and boto3 only when S3 is configured.
+
+An unreachable store (connection refused or timed out, a 5xx or throttling answer, a bucket
+that is not there) raises ``StorageUnavailable`` from every method, never botocore's own
+errors: the API answers it with 503 and Retry-After (``app.api.errors``), and a worker waits
+for the store with ``Patient`` (retries with backoff within a deadline).
 """
 
 from __future__ import annotations
 
+import functools
 import gzip
 import json
+import logging
 import os
 import shutil
 import threading
+import time
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 from urllib.parse import quote
 
 from worker.engine.files import atomic_write
+
+log = logging.getLogger(__name__)
 
 GZ = ".gz"
 # Stored gzipped: everything but the formats that are compressed already (PNG) and the small
@@ -84,6 +94,46 @@ class Stored:
     def close(self) -> None:
         if self._body is not None:
             self._body.close()
+
+
+class StorageUnavailable(RuntimeError):
+    """The job storage cannot be reached now (an outage, not a missing file): try again."""
+
+
+# S3 error codes that mean "the service, not the request": retry later.
+_UNAVAILABLE_CODES = {"InternalError", "ServiceUnavailable", "SlowDown", "RequestTimeout",
+                      "RequestTimeTooSkewed", "NoSuchBucket", "503", "500", "502", "504"}
+
+
+def _outage(exc: BaseException) -> bool:
+    """Whether a botocore / connection error means the store is unreachable (or failing)."""
+    try:
+        from botocore.exceptions import BotoCoreError, ClientError
+    except ImportError:  # no boto3: no S3 either
+        return isinstance(exc, (ConnectionError, TimeoutError))
+    if isinstance(exc, ClientError):
+        err = getattr(exc, "response", {}) or {}
+        code = str(err.get("Error", {}).get("Code", ""))
+        http = int(err.get("ResponseMetadata", {}).get("HTTPStatusCode") or 0)
+        return http >= 500 or code in _UNAVAILABLE_CODES
+    return isinstance(exc, (BotoCoreError, ConnectionError, TimeoutError))
+
+
+def _translated(method: Callable) -> Callable:
+    """Make ``method`` raise ``StorageUnavailable`` for an outage (see ``_outage``)."""
+
+    @functools.wraps(method)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return method(*args, **kwargs)
+        except StorageUnavailable:
+            raise
+        except Exception as exc:
+            if _outage(exc):
+                raise StorageUnavailable(f"{type(exc).__name__}: {exc}") from exc
+            raise
+
+    return wrapper
 
 
 class JobStorage:
@@ -160,6 +210,9 @@ class JobStorage:
             ) -> str | None:
         """A presigned URL a browser can fetch the file from, None where there is none."""
         return None
+
+    def ping(self) -> None:
+        """Raise ``StorageUnavailable`` unless the store answers now (one cheap request)."""
 
     def where(self, job_id: str) -> str:
         """The job's prefix, for result files and logs."""
@@ -258,6 +311,10 @@ class LocalStorage(JobStorage):
         except OSError:
             return 0
 
+    def ping(self) -> None:
+        if not os.access(self.root if self.root.exists() else self.root.parent, os.W_OK):
+            raise StorageUnavailable(f"{self.root} is not writable")
+
     def free_bytes(self) -> int | None:
         self.root.mkdir(parents=True, exist_ok=True)
         return shutil.disk_usage(self.root).free
@@ -285,7 +342,9 @@ def _s3_client(endpoint_url: str | None = None) -> Any:
             import boto3
             from botocore.config import Config
 
-            cfg = Config(connect_timeout=5, read_timeout=60, retries={"max_attempts": 5,
+            # Two quick tries: during an outage the API answers 503 in a second or two
+            # rather than holding its threads, and a worker's ``Patient`` does the waiting.
+            cfg = Config(connect_timeout=2, read_timeout=30, retries={"max_attempts": 2,
                          "mode": "standard"}, max_pool_connections=32,
                          signature_version="s3v4")
             client = boto3.session.Session().client("s3", endpoint_url=endpoint_url,
@@ -321,7 +380,7 @@ class S3Storage(JobStorage):
     @staticmethod
     def _missing(exc: Exception) -> bool:
         code = str(getattr(exc, "response", {}).get("Error", {}).get("Code", ""))
-        return code in ("NoSuchKey", "404", "NotFound", "NoSuchBucket")
+        return code in ("NoSuchKey", "404", "NotFound")
 
     def _get_object(self, job_id: str, name: str) -> Any | None:
         from botocore.exceptions import ClientError
@@ -333,6 +392,7 @@ class S3Storage(JobStorage):
                 return None
             raise
 
+    @_translated
     def get(self, job_id: str, name: str) -> bytes | None:
         obj = self._get_object(job_id, name)
         if obj is None:
@@ -340,6 +400,7 @@ class S3Storage(JobStorage):
         raw = obj["Body"].read()
         return gzip.decompress(raw) if compressed(name) else raw
 
+    @_translated
     def put(self, job_id: str, name: str, data: bytes, media_type: str | None = None) -> int:
         gz = compressed(name)
         raw = gzip.compress(data, GZIP_LEVEL, mtime=0) if gz else data
@@ -350,6 +411,7 @@ class S3Storage(JobStorage):
                                **extra)
         return len(raw)
 
+    @_translated
     def open(self, job_id: str, name: str) -> Stored | None:
         obj = self._get_object(job_id, name)
         if obj is None:
@@ -367,6 +429,7 @@ class S3Storage(JobStorage):
         return [o for page in self._list(base) for o in page.get("Contents", [])
                 if "/" not in o["Key"][len(base):]]
 
+    @_translated
     def names(self, job_id: str) -> set[str]:
         base = self._base(job_id)
         out = set()
@@ -375,6 +438,7 @@ class S3Storage(JobStorage):
             out.add(n[:-len(GZ)] if n.endswith(GZ) else n)
         return out
 
+    @_translated
     def exists(self, job_id: str, name: str) -> bool:
         from botocore.exceptions import ClientError
 
@@ -386,15 +450,18 @@ class S3Storage(JobStorage):
                 return False
             raise
 
+    @_translated
     def delete(self, job_id: str, name: str) -> None:
         self.client.delete_object(Bucket=self.bucket, Key=self._key(job_id, name))
 
+    @_translated
     def delete_job(self, job_id: str) -> None:
         keys = [{"Key": o["Key"]} for o in self._objects(job_id)]
         for i in range(0, len(keys), 1000):
             self.client.delete_objects(Bucket=self.bucket,
                                        Delete={"Objects": keys[i:i + 1000], "Quiet": True})
 
+    @_translated
     def job_ids(self) -> list[str]:
         base = f"{self.prefix}/" if self.prefix else ""
         ids = []
@@ -403,13 +470,25 @@ class S3Storage(JobStorage):
                 ids.append(cp["Prefix"][len(base):].rstrip("/"))
         return ids
 
+    @_translated
     def modified(self, job_id: str) -> float | None:
         times = [o["LastModified"].timestamp() for o in self._objects(job_id)]
         return max(times) if times else None
 
+    @_translated
     def stored_bytes(self, job_id: str) -> int:
         return sum(int(o["Size"]) for o in self._objects(job_id))
 
+    @_translated
+    def ping(self) -> None:
+        from botocore.exceptions import ClientError
+
+        try:
+            self.client.head_bucket(Bucket=self.bucket)
+        except ClientError as exc:  # no such bucket, no access: unusable all the same
+            raise StorageUnavailable(f"bucket {self.bucket}: {exc}") from exc
+
+    @_translated
     def url(self, job_id: str, name: str, filename: str | None, media_type: str
             ) -> str | None:
         params: dict[str, str] = {"Bucket": self.bucket, "Key": self._key(job_id, name),
@@ -429,6 +508,37 @@ class S3Storage(JobStorage):
     @property
     def location(self) -> str:
         return f"s3://{self.bucket}/{self.prefix}"
+
+
+class Patient:
+    """A storage that waits out outages: each call is retried on ``StorageUnavailable``
+    with backoff (0.5 s, doubling to 10 s) until ``patience_s`` has passed, then the last
+    ``StorageUnavailable`` is raised. What a worker uses, so a design rides through a store
+    that is down for a while; the API answers 503 instead of waiting."""
+
+    def __init__(self, inner: JobStorage, patience_s: float) -> None:
+        self.inner, self.patience_s = inner, patience_s
+
+    def __getattr__(self, name: str) -> Any:
+        attr = getattr(self.inner, name)
+        if not callable(attr):
+            return attr
+
+        @functools.wraps(attr)
+        def call(*args: Any, **kwargs: Any) -> Any:
+            deadline, delay = time.monotonic() + self.patience_s, 0.5
+            while True:
+                try:
+                    return attr(*args, **kwargs)
+                except StorageUnavailable as exc:
+                    if time.monotonic() + delay > deadline:
+                        raise
+                    log.warning("storage unavailable (%s: %s); retrying in %g s", name, exc,
+                                delay)
+                    time.sleep(delay)
+                    delay = min(2 * delay, 10.0)
+
+        return call
 
 
 def parse_s3_url(url: str) -> tuple[str, str]:

@@ -1,34 +1,72 @@
-"""Liveness of the service: Redis, workers, queue."""
+"""Liveness of the service: Redis, the job storage, live workers, the queue.
+
+A worker counts while its last heartbeat is recent: RQ's workers (``worker.service``) beat
+every ``EDIBLE_CAUSTICS_WORKER_HEARTBEAT_S`` whether busy or idle and write that interval
+into their hash (``beat_s``), so a worker counts for three of its own beats and a few
+seconds more after its last one. An idle live worker therefore counts, and a SIGKILLed one
+stops counting within about 20 s (its Redis key itself lingers for a minute or more).
+"""
 
 from __future__ import annotations
 
-from datetime import datetime, timedelta, timezone
+from datetime import datetime, timezone
 
 from fastapi import APIRouter, Response, status
 from redis.exceptions import RedisError
 from rq import Worker
 
-from app.api.deps import QueueDep, RedisDep
+from app.api.deps import QueueDep, RedisDep, SettingsDep, StorageDep
+from app.core.storage import StorageUnavailable
 from app.models import Health
 
 router = APIRouter(prefix="/api", tags=["health"])
-LIVE_HEARTBEAT_S = 120  # RQ workers beat at least every job_monitoring_interval (30 s)
+BEATS = 3  # missed beats before a worker stops counting (as before its job is re-queued)
+SLACK_S = 5.0
 
 
-@router.get("/health", response_model=Health, summary="Redis ping, live workers, queue length")
-def health(redis: RedisDep, queue: QueueDep, response: Response) -> Health:
+def live_workers(redis, queue, default_beat_s: float) -> int:
+    """Workers of ``queue`` whose last heartbeat is within three of their beats (+ slack)."""
+    now = datetime.now(timezone.utc)
+    workers = [w for w in Worker.all(queue=queue) if w.last_heartbeat is not None]
+    if not workers:
+        return 0
+    with redis.pipeline() as pipe:
+        for w in workers:
+            pipe.hget(w.key, "beat_s")
+        beats = pipe.execute()
+    count = 0
+    for w, beat in zip(workers, beats):
+        try:
+            beat_s = float(beat) if beat else default_beat_s
+        except ValueError:
+            beat_s = default_beat_s
+        age = (now - w.last_heartbeat.replace(tzinfo=timezone.utc)).total_seconds()
+        if age < BEATS * beat_s + SLACK_S and w.get_state() != "suspended":
+            count += 1
+    return count
+
+
+@router.get("/health", response_model=Health,
+            summary="Redis ping, job storage, live workers, queue length",
+            description="503 while Redis or the job storage is unreachable (each named "
+            "`unreachable`); `degraded` with 200 while no worker is live.")
+def health(redis: RedisDep, queue: QueueDep, storage: StorageDep, settings: SettingsDep,
+           response: Response) -> Health:
+    try:
+        storage.ping()
+        store_state = "ok"
+    except (StorageUnavailable, OSError):
+        store_state = "unreachable"
     try:
         redis.ping()
-        # A SIGKILLed worker's key lingers for minutes: count only recent heartbeats.
-        now = datetime.now(timezone.utc)
-        workers = sum(1 for w in Worker.all(queue=queue)
-                      if w.last_heartbeat is not None and w.get_state() != "suspended"
-                      and now - w.last_heartbeat.replace(tzinfo=timezone.utc)
-                      < timedelta(seconds=LIVE_HEARTBEAT_S))
-        return Health(status="ok" if workers else "degraded", redis="ok", workers=workers,
-                      queue=queue.name, queued=queue.count,
-                      running=queue.started_job_registry.count)
+        workers = live_workers(redis, queue, settings.worker_heartbeat_s)
+        redis_state, queued, running = "ok", queue.count, queue.started_job_registry.count
     except (RedisError, OSError):
+        redis_state, workers, queued, running = "unreachable", 0, 0, 0
+    ok = redis_state == "ok" and store_state == "ok"
+    if not ok:
         response.status_code = status.HTTP_503_SERVICE_UNAVAILABLE
-        return Health(status="degraded", redis="unreachable", workers=0, queue=queue.name,
-                      queued=0, running=0)
+        response.headers["Retry-After"] = "5"
+    return Health(status="ok" if ok and workers else "degraded", redis=redis_state,
+                  storage=store_state, workers=workers, queue=queue.name, queued=queued,
+                  running=running)
