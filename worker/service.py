@@ -337,6 +337,11 @@ def run_worker(burst: bool = False, queues: list[str] | None = None,
         os.environ["EDIBLE_CAUSTICS_VARIANT"] = variant  # the horse's init_mitsuba reads it
     from worker.jobs import sweep_scratch
 
+    # Designs are batch work: below the API's priority on a shared machine, so status
+    # polls stay quick (serve's worker is niced already; this only ever lowers priority).
+    if settings.worker_nice and os.getpriority(os.PRIO_PROCESS, 0) < settings.worker_nice:
+        os.setpriority(os.PRIO_PROCESS, 0, settings.worker_nice)
+
     gone = sweep_scratch(settings.effective_scratch_dir)  # left by a killed horse or worker
     if gone:
         log.info("removed %d scratch folder(s) of dead work horses", len(gone))

@@ -55,8 +55,9 @@ class Settings(BaseSettings):
                                   "are deleted this long after they end (the reaper).")
     reap_interval_s: float = Field(3600.0, ge=0.2, description="How often the API's reaper "
                                    "looks for expired jobs.")
-    worker_nice: int = Field(10, ge=0, le=19, description="`serve` runs its design worker at "
-                             "this CPU niceness, so status polls stay quick while it designs.")
+    worker_nice: int = Field(10, ge=0, le=19, description="A design worker runs at this CPU "
+                             "niceness (at least), so status polls stay quick while it "
+                             "designs.")
     kill_retries: int = Field(
         2, ge=0, le=10, description="How often a job whose worker died is re-queued (it "
         "resumes from its checkpoint) before it is marked failed.",
