@@ -104,6 +104,7 @@ class Soak:
         self.health: list[tuple[float, int, dict]] = []
         self.windows: list[dict] = []
         self.stop = threading.Event()
+        self.extra = 0  # drafts sent beyond --jobs so that each fault meets a running job
         self.lock = threading.Lock()
 
     # ---- the set-up ---------------------------------------------------------------------
@@ -149,6 +150,8 @@ class Soak:
 
         image = target_png()
         headers = {"Authorization": f"Bearer {self.key}"}
+
+        self._submit_one = lambda i: one(i)
 
         def one(i: int) -> None:
             for _ in range(20):
@@ -251,8 +254,19 @@ class Soak:
     def inject(self, fault: str) -> dict:
         from tests.api.cluster import alive
 
-        target = self._wait(lambda: [(j, m) for j, m in self._running()
-                                     if self._worker_of(m["pid"])], 600, "a running job")
+        def running():
+            return [(j, m) for j, m in self._running() if self._worker_of(m["pid"])]
+
+        target = None
+        for _ in range(20):
+            try:
+                target = self._wait(running, 30, "a running job")
+                break
+            except RuntimeError:  # every job has ended: one more draft to fault
+                self._submit_one(len(self.jobs))
+                self.extra += 1
+        if target is None:
+            raise RuntimeError("no job ran for the fault")
         job_id, meta = self.rng.choice(target)
         horse = meta["pid"]
         name = self._worker_of(horse)
@@ -303,8 +317,10 @@ class Soak:
         self.rng.shuffle(order)
         self.order = order
         for fault in order:
-            time.sleep(self.rng.uniform(2.0, 8.0))  # the moment: a few seconds on
-            self.windows.append(self.inject(fault))
+            time.sleep(self.rng.uniform(1.0, 5.0))  # the moment: a few seconds on
+            w = self.inject(fault)
+            self.windows.append(w)
+            sys.stderr.write(f"{self.now():7.1f} s  {json.dumps(w)}\n")
 
     # ---- the run ------------------------------------------------------------------------
     def run(self) -> dict:
@@ -325,9 +341,9 @@ class Soak:
             return all((r["last"] or {}).get("status") in ENDED for r in self.jobs.values())
 
         self._wait(all_ended, self.args.timeout_s, "every job to end")
+        faults.join(timeout=900)
+        self._wait(all_ended, 600, "every job to end")
         ended_at = self.now()
-        faults.join(timeout=600)
-        self._wait(all_ended, 300, "every job to end")
         self.stop.set()
         for t in threads:
             t.join(timeout=30)
@@ -383,7 +399,8 @@ class Soak:
                 for k in ("redis", "storage") if h.get(k) == "unreachable"})
         span = max(1e-9, ended_at - started)
         return {
-            "jobs": self.args.jobs, "clients": self.args.clients, "seed": self.args.seed,
+            "jobs": self.args.jobs, "extra_jobs": self.extra, "clients": self.args.clients,
+            "seed": self.args.seed,
             "order": self.order, "cpus": os.cpu_count(),
             "load_at_end": round(os.getloadavg()[0], 1),
             "wall_s": round(span, 1), "jobs_per_min": round(60 * len(self.jobs) / span, 2),

@@ -235,13 +235,16 @@ def _prompt_worker_class() -> type:
         end, SIGTERM, a stop-job command) goes through that thread, and RQ's 60 s made a
         finished burst worker linger for up to a minute.
 
+        After each job, and in its idle maintenance, it removes the scratch folders of work
+        horses that are gone (``worker.jobs.sweep_scratch``).
+
         It beats every ``job_monitoring_interval`` (EDIBLE_CAUSTICS_WORKER_HEARTBEAT_S, 5 s)
         busy or idle, and writes that interval into its hash (``beat_s``, which /api/health
         reads): run_worker sets ``worker_ttl`` so that the idle dequeue wakes once a beat
         (RQ's default wakes every 405 s, and the health route missed idle workers). A job's
         entry in the started registry lives three beats (RQ adds a fixed 60 s): when a
         worker dies, its job is abandoned within 15 s, and the registry's clean-up (RQ's
-        own, run by every idle worker once a beat and by the API every 2 s) retries it
+        own, run by the API every 2 s and by idle workers every three beats) retries it
         (``Retry``) on another worker, which resumes from the stored checkpoint.
 
         It rides through a Redis outage: heartbeats that fail are skipped (the horse keeps
@@ -257,6 +260,28 @@ def _prompt_worker_class() -> type:
 
         def serialize(self) -> dict:
             return {**super().serialize(), "beat_s": self.job_monitoring_interval}
+
+        def _sweep(self) -> None:
+            from worker.jobs import sweep_scratch
+
+            try:
+                gone = sweep_scratch(get_settings().effective_scratch_dir)
+            except OSError as exc:
+                self.log.warning("scratch sweep failed: %s", exc)
+                return
+            if gone:
+                self.log.info("removed the scratch folder(s) of dead work horses: %s",
+                              ", ".join(gone))
+
+        def execute_job(self, job, queue):  # type: ignore[override]
+            try:
+                return super().execute_job(job, queue)
+            finally:  # a horse that was killed left its folder: nothing of a job stays
+                self._sweep()
+
+        def run_maintenance_tasks(self):  # type: ignore[override]
+            super().run_maintenance_tasks()
+            self._sweep()
 
         def get_heartbeat_ttl(self, job, working_time=0.0):  # type: ignore[override]
             beat = self.job_monitoring_interval
@@ -351,11 +376,11 @@ def run_worker(burst: bool = False, queues: list[str] | None = None,
     names = queues or [settings.queue_name]
     qs = [Queue(n, connection=conn, default_timeout=settings.job_timeout_s) for n in names]
     beat = settings.worker_heartbeat_s
-    # worker_ttl - 15 is RQ's idle dequeue timeout: the idle loop beats (and runs the
-    # registries' clean-up, maintenance_interval) once a beat.
+    # worker_ttl - 15 is RQ's idle dequeue timeout: the idle loop beats once a beat and runs
+    # the registries' clean-up every third (the API's maintenance thread does it every 2 s).
     worker = _PromptWorker(qs, connection=conn, default_result_ttl=settings.redis_ttl_s,
                            job_monitoring_interval=beat, worker_ttl=beat + 15,
-                           maintenance_interval=beat)
+                           maintenance_interval=3 * beat)
     hooks = (settings.webhook_backoff_s, settings.webhook_timeout_s,
              settings.webhook_allow_private)
     sender = Sender(conn, *hooks)

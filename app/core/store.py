@@ -125,15 +125,20 @@ def _light_state(redis: Redis, job_id: str) -> tuple[str | None, dict[str, Any]]
 def describe(redis: Redis, queue: Queue, storage: JobStorage, job_id: str,
              links: dict[str, Any]) -> dict[str, Any]:
     """Everything GET /api/jobs/{id} answers, as a dict for ``JobInfo``. One or two Redis
-    round trips and two small file reads; no registry clean-up (the API's maintenance thread
-    does that every few seconds, not every poll)."""
-    status_file = storage.get_json(job_id, STATUS_FILE)
+    round trips; status.json is read only when Redis does not say the job is live (queued,
+    or running without an end in its meta); no registry clean-up (the API's maintenance
+    thread does that every few seconds, not every poll)."""
+    rq_status, meta = _light_state(redis, job_id)
+    live = (rq_status in (JobStatus.QUEUED, JobStatus.SCHEDULED, JobStatus.DEFERRED,
+                          JobStatus.STARTED) and meta.get("state") not in ENDED)
+    status_file = None if live else storage.get_json(job_id, STATUS_FILE)
     params = stored(storage, job_id)
     info: dict[str, Any] = {"id": job_id, "params": params.get("params"),
                             "created_at": params.get("created_at"), "links": links,
                             "callback_url": params.get("callback_url")}
     ended = status_file is not None and status_file.get("status") in ENDED
-    rq_status, meta = _light_state(redis, job_id)
+    if ended:
+        NAMES.drop(storage, job_id)  # its final files: a fresh listing
 
     if ended:
         # The worker's own account wins once the job has ended (also while Redis, or the
@@ -193,7 +198,11 @@ class StatusCache:
             return None
         with self.lock:
             hit = self.items.get(job_id)
-        return hit[1] if hit is not None and time.monotonic() - hit[0] < ttl_s else None
+        if hit is None:
+            return None
+        if hit[1].get("finished_at"):  # ended, by its status.json: the answer stays
+            ttl_s = max(ttl_s, ENDED_CACHE_S)
+        return hit[1] if time.monotonic() - hit[0] < ttl_s else None
 
     def put(self, job_id: str, info: dict[str, Any]) -> None:
         with self.lock:
@@ -208,10 +217,42 @@ class StatusCache:
 
 
 STATUS = StatusCache()
+ENDED_CACHE_S = 5.0  # an ended job's status (dropped at once by this API's cancel / delete)
+NAMES_CACHE_S = 1.0  # a job's stored file names, for the links of a status poll
+
+
+class _NamesCache:
+    """A job's stored file names for ``NAMES_CACHE_S`` (one listing of the bucket a second
+    per job, not one per poll)."""
+
+    def __init__(self, size: int = 4096) -> None:
+        self.size, self.lock = size, threading.Lock()
+        self.items: OrderedDict[str, tuple[float, set[str]]] = OrderedDict()
+
+    def get(self, storage: JobStorage, job_id: str) -> set[str]:
+        key = storage.where(job_id)
+        with self.lock:
+            hit = self.items.get(key)
+        if hit is not None and time.monotonic() - hit[0] < NAMES_CACHE_S:
+            return hit[1]
+        names = storage.names(job_id)
+        with self.lock:
+            self.items[key] = (time.monotonic(), names)
+            self.items.move_to_end(key)
+            while len(self.items) > self.size:
+                self.items.popitem(last=False)
+        return names
+
+    def drop(self, storage: JobStorage, job_id: str) -> None:
+        with self.lock:
+            self.items.pop(storage.where(job_id), None)
+
+
+NAMES = _NamesCache()
 
 
 def existing_files(storage: JobStorage, job_id: str) -> list[str]:
-    present = storage.names(job_id)
+    present = NAMES.get(storage, job_id)
     return [name for name in FILES if name in present]
 
 
@@ -237,6 +278,7 @@ def remove_job(redis: Redis | None, storage: JobStorage, job_id: str) -> None:
     """Delete a job's files (and its RQ record when given a connection)."""
     PARAMS.forget(storage, job_id)
     STATUS.drop(job_id)
+    NAMES.drop(storage, job_id)
     # params.json first: the job stops being a job (and a running design's watcher stops)
     storage.delete(job_id, PARAMS_FILE)
     storage.delete_job(job_id)

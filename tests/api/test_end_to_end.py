@@ -118,8 +118,9 @@ def test_cancel_running_job(client, start_worker):
 
 
 def test_killed_work_horse_is_requeued_then_fails(client, start_worker, settings):
-    """SIGKILL the work horse twice: the first time RQ's Retry re-queues the job (it resumes
-    from its checkpoint), the second time it ends as failed with a plain reason."""
+    """SIGKILL the work horse on every attempt: each time but the last RQ's Retry re-queues
+    the job (it resumes from its checkpoint), the last time it ends as failed with a plain
+    reason."""
     from rq.job import Job
 
     job_id = _submit(client, iterations="5000")
@@ -128,7 +129,9 @@ def test_killed_work_horse_is_requeued_then_fails(client, start_worker, settings
 
     conn = Redis.from_url(settings.effective_redis_url)
     pids = []
-    for attempt in (1, 2):
+    last = settings.kill_retries + 1
+    assert last >= 2
+    for attempt in range(1, last + 1):
         def horse(attempt=attempt):
             meta = Job.fetch(job_id, connection=conn).meta
             ok = meta.get("attempt") == attempt and meta.get("stage") == "optimize"
@@ -137,14 +140,14 @@ def test_killed_work_horse_is_requeued_then_fails(client, start_worker, settings
         pid = wait_for(horse, 120, what=f"attempt {attempt} to optimise")
         pids.append(pid)
         os.kill(pid, signal.SIGKILL)
-        if attempt == 1:
-            info = wait_for(lambda: _status(client, job_id)["attempt"] == 2 and
+        if attempt < last:
+            info = wait_for(lambda a=attempt: _status(client, job_id)["attempt"] == a + 1 and
                             _status(client, job_id), 60, what="the job to be re-queued")
             assert info["status"] in ("queued", "running")
     info = wait_for(lambda: _ended(client, job_id), 60, what="the job to fail")
     assert info["status"] == "failed"
     assert "stopped unexpectedly" in info["error"] and "Traceback" not in info["error"]
-    assert pids[0] != pids[1]
+    assert len(set(pids)) == last
     time.sleep(0.5)
     assert _status(client, job_id)["status"] == "failed"
 

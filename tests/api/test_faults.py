@@ -181,3 +181,28 @@ def test_killed_worker_job_resumes_on_the_other(cluster):
     assert (result["resumed_from_iteration"] or 0) >= 10, result["resumed_from_iteration"]
     assert c.workers[other].poll() is None
     _deleted_leaves_nothing(c, base, job_id, auth)
+
+
+def test_job_that_fails_every_attempt_says_why(tmp_path, redis_conn):
+    """With no retries allowed, a worker SIGKILLed mid-design fails its job within three
+    beats and a clean-up, with the reason a user can act on (not 'running' forever)."""
+    from redis import Redis
+    from rq.job import Job
+
+    from worker.jobs import WORKER_DIED
+
+    c = Cluster(tmp_path, TEST_REDIS_URL, extra_env={"EDIBLE_CAUSTICS_KILL_RETRIES": "0",
+                                                     "EDIBLE_CAUSTICS_STATUS_CACHE_S": "0"})
+    c.start_s3()
+    try:
+        base = c.start_api()
+        c.start_worker("a")
+        job_id, auth = _submit(base, iterations="1500", checkpoint_every="10")
+        wait_for(lambda: _has_checkpoint(c, job_id), 240, 0.3, what="the first checkpoint")
+        horse = Job.fetch(job_id, connection=Redis.from_url(TEST_REDIS_URL)).meta["pid"]
+        c.kill_worker("a", horse)
+        info = wait_for(lambda: _ended(base, job_id, auth), 60, 0.5, what="the job to fail")
+        assert info["status"] == "failed" and info["error"] == WORKER_DIED, info
+        assert info["attempt"] == 1
+    finally:
+        c.stop()

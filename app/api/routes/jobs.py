@@ -363,7 +363,8 @@ def _admit(settings: Settings, storage: JobStorage, redis: Any, queue: Any, call
                 "worker.jobs.run_design", job_id, job_id=job_id,
                 job_timeout=settings.job_timeout_s, result_ttl=settings.redis_ttl_s,
                 failure_ttl=settings.redis_ttl_s, ttl=settings.redis_ttl_s,
-                retry=Retry(max=settings.kill_retries) if settings.kill_retries else None,
+                retry=(Retry(max=settings.kill_retries, enqueue_at_front=True)
+                       if settings.kill_retries else None),  # a killed job goes on first
                 meta={"kill_retries": settings.kill_retries}, description=f"design {job_id}",
             )
             redis.sadd(active_key(owner), job_id)
@@ -410,9 +411,12 @@ async def get_job(job_id: str, response: Response, settings: SettingsDep, redis:
     response.headers["Cache-Control"] = "no-store"
     info = store.STATUS.get(job_id, settings.status_cache_s)
     if info is None:
-        info = await run_in_threadpool(
-            lambda: store.describe(redis, queue, storage, job_id,
-                                   _links(job_id, storage).model_dump()))
+        def answer() -> dict[str, Any]:
+            info = store.describe(redis, queue, storage, job_id, {})
+            info["links"] = _links(job_id, storage).model_dump()  # after: an ended job's
+            return info                                          # files, freshly listed
+
+        info = await run_in_threadpool(answer)
         store.STATUS.put(job_id, info)
     return JobInfo(**info)
 
