@@ -10,7 +10,11 @@ when it ends, so a finished job is still listed after Redis has forgotten it.
 
 Redis is a convenience to a running design, not a lifeline: progress writes and the cancel
 check are best-effort, so a design rides through a Redis outage and ``status.json`` tells
-how it ended. A watcher thread stops a cancelled design within seconds at any stage, also
+how it ended. An unreachable job storage is waited out the same way: the job's own storage
+calls retry with backoff (``app.core.storage.Patient``, ``EDIBLE_CAUSTICS_STORAGE_PATIENCE_S``)
+and the uploads are sent again once the store is back. Nothing of a job stays in a scratch
+folder: a design that ends removes its own, and a worker sweeps those of dead work horses
+(``sweep_scratch``). A watcher thread stops a cancelled design within seconds at any stage, also
 inside a long render that never returns to the iteration loop.
 
 This module imports nothing heavy at import time: the engine (and with it Mitsuba / Dr.Jit,

@@ -241,7 +241,7 @@ def _prompt_worker_class() -> type:
         It beats every ``job_monitoring_interval`` (EDIBLE_CAUSTICS_WORKER_HEARTBEAT_S, 5 s)
         busy or idle, and writes that interval into its hash (``beat_s``, which /api/health
         reads): run_worker sets ``worker_ttl`` so that the idle dequeue wakes once a beat
-        (RQ's default wakes every 405 s, and the health route missed idle workers). A job's
+        (RQ's default wakes every 405 s, far longer than health's window). A job's
         entry in the started registry lives three beats (RQ adds a fixed 60 s): when a
         worker dies, its job is abandoned within 15 s, and the registry's clean-up (RQ's
         own, run by the API every 2 s and by idle workers every three beats) retries it

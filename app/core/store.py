@@ -20,7 +20,7 @@ from rq import Queue
 from rq.exceptions import NoSuchJobError
 from rq.job import Job, JobStatus
 
-from app.core.storage import JobStorage
+from app.core.storage import JobStorage, StorageUnavailable
 from worker.engine.files import MEDIA_TYPES
 from worker.jobs import PARAMS_FILE, STATUS_FILE, WORKER_DIED, cancel_key
 
@@ -219,11 +219,13 @@ class StatusCache:
 STATUS = StatusCache()
 ENDED_CACHE_S = 5.0  # an ended job's status (dropped at once by this API's cancel / delete)
 NAMES_CACHE_S = 1.0  # a job's stored file names, for the links of a status poll
+NAMES_STALE_S = 120.0  # ... and while the store is unreachable, the last listing this old
 
 
 class _NamesCache:
     """A job's stored file names for ``NAMES_CACHE_S`` (one listing of the bucket a second
-    per job, not one per poll)."""
+    per job, not one per poll); while the store is unreachable, the last listing (up to
+    ``NAMES_STALE_S`` old), so a running job's poll still answers from Redis."""
 
     def __init__(self, size: int = 4096) -> None:
         self.size, self.lock = size, threading.Lock()
@@ -235,7 +237,12 @@ class _NamesCache:
             hit = self.items.get(key)
         if hit is not None and time.monotonic() - hit[0] < NAMES_CACHE_S:
             return hit[1]
-        names = storage.names(job_id)
+        try:
+            names = storage.names(job_id)
+        except StorageUnavailable:
+            if hit is not None and time.monotonic() - hit[0] < NAMES_STALE_S:
+                return hit[1]  # the store is down: the files listed a moment ago
+            raise
         with self.lock:
             self.items[key] = (time.monotonic(), names)
             self.items.move_to_end(key)

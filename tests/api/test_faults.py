@@ -2,7 +2,8 @@
 uvicorn and two worker processes, each worker with its own storage and scratch folder.
 
 - The store SIGKILLed while a design runs: every answer meanwhile is 503 with Retry-After
-  (never a 500, never a reset connection), /api/health names the storage as down and still
+  (never a 500, never a reset connection) but a running job's status poll, which Redis
+  answers (200), /api/health names the storage as down and still
   counts both workers (one of them idle), and once the store is back the design ends
   succeeded in its first attempt, its files downloadable.
 - A worker SIGKILLed with its work horse in the middle of a design: the job is abandoned
@@ -101,14 +102,20 @@ def test_store_outage_mid_design(cluster):
         }
         for what, r in answers.items():
             codes.setdefault(what, set()).add(r.status_code)
+            if what == "status" and r.status_code == 200:
+                # a running job's poll is answered from Redis and the files listed before
+                assert r.json()["status"] == "running", r.json()
+                continue
             assert r.status_code == 503, (what, r.status_code, r.text)
             assert int(r.headers["retry-after"]) > 0, (what, r.headers)
+            assert "unreachable" in r.text, r.text
         h = answers["health"].json()
         assert h["storage"] == "unreachable" and h["redis"] == "ok", h
         # the busy worker and the idle one both count while the store is down
         assert h["workers"] == 2, h
         time.sleep(0.5)
-    assert answers["status"].json() == {
+    assert codes["status"] <= {200, 503}, codes
+    assert answers["file"].json() == {
         "detail": "The job storage is unreachable; try again shortly"}
 
     c.start_s3()
