@@ -97,7 +97,8 @@ class Soak:
         self.rng = random.Random(args.seed)
         self.tmp = Path(tempfile.mkdtemp(prefix="ec-soak-"))
         self.redis = Redis(self.tmp / "redis", free_port())
-        self.c = Cluster(self.tmp, self.redis.url)
+        self.c = Cluster(self.tmp, self.redis.url, extra_env={
+            "EDIBLE_CAUSTICS_WORKER_NICE": str(args.worker_nice)})
         self.t0 = time.monotonic()
         self.jobs: dict[str, dict] = {}  # id -> {"auth":..., "states": [...], ...}
         self.polls: list[tuple[float, float, int, str]] = []  # (t, ms, code, what)
@@ -400,7 +401,7 @@ class Soak:
         span = max(1e-9, ended_at - started)
         return {
             "jobs": self.args.jobs, "extra_jobs": self.extra, "clients": self.args.clients,
-            "seed": self.args.seed,
+            "seed": self.args.seed, "worker_nice": self.args.worker_nice,
             "order": self.order, "cpus": os.cpu_count(),
             "load_at_end": round(os.getloadavg()[0], 1),
             "wall_s": round(span, 1), "jobs_per_min": round(60 * len(self.jobs) / span, 2),
@@ -436,6 +437,8 @@ def main() -> int:
     ap.add_argument("--poll-interval", type=float, default=0.3,
                     help="each client's pause between polls (8 clients: ~27/s)")
     ap.add_argument("--seed", type=int, default=26)
+    ap.add_argument("--worker-nice", type=int, default=10, help="the workers' CPU niceness "
+                    "(EDIBLE_CAUSTICS_WORKER_NICE)")
     ap.add_argument("--timeout-s", type=float, default=3600)
     ap.add_argument("--out", type=Path)
     ap.add_argument("--keep", action="store_true", help="keep the temporary folder (logs)")
