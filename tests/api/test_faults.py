@@ -12,6 +12,8 @@ uvicorn and two worker processes, each worker with its own storage and scratch f
   the dead worker; a restarted worker sweeps the dead horse's scratch folder.
 - After each job is deleted, none of its keys is in the bucket and no byte of it in any
   worker's scratch folder.
+- With no retries left, a killed worker's job fails with a reason that says so.
+- Health counts a worker idle for many beats, and drops a SIGKILLed one within three.
 """
 
 from __future__ import annotations
@@ -213,3 +215,26 @@ def test_job_that_fails_every_attempt_says_why(tmp_path, redis_conn):
         assert info["attempt"] == 1
     finally:
         c.stop()
+
+
+def test_health_counts_an_idle_worker_and_drops_a_dead_one(client, start_worker, monkeypatch):
+    """With a 1 s beat, a worker that has been idle for many beats still counts (RQ's own
+    idle loop beats only every 405 s, and a fixed 120 s window dropped idle workers); once
+    SIGKILLed it stops counting within three beats and the slack."""
+    import os
+    import signal
+
+    monkeypatch.setenv("EDIBLE_CAUSTICS_WORKER_HEARTBEAT_S", "1")
+    worker = start_worker(burst=False)
+    wait_for(lambda: client.get("/api/health").json()["workers"] == 1, 60, 0.25,
+             what="the worker to count")
+    seen = []
+    t_end = time.monotonic() + 3 * 1 + 5 + 6  # idle for longer than its window
+    while time.monotonic() < t_end:
+        seen.append(client.get("/api/health").json()["workers"])
+        time.sleep(0.5)
+    assert set(seen) == {1}, seen
+    os.killpg(worker.pid, signal.SIGKILL)
+    worker.wait(10)
+    wait_for(lambda: client.get("/api/health").json()["workers"] == 0, 30, 0.5,
+             what="the dead worker to stop counting")
