@@ -14,8 +14,8 @@ how it ended. An unreachable job storage is waited out the same way: the job's o
 calls retry with backoff (``app.core.storage.Patient``, ``EDIBLE_CAUSTICS_STORAGE_PATIENCE_S``)
 and the uploads are sent again once the store is back. Nothing of a job stays in a scratch
 folder: a design that ends removes its own, and a worker sweeps those of dead work horses
-(``sweep_scratch``). A watcher thread stops a cancelled design within seconds at any stage, also
-inside a long render that never returns to the iteration loop.
+(``sweep_scratch``). A watcher thread stops a cancelled design within seconds at any stage,
+also inside a long render that never returns to the iteration loop.
 
 This module imports nothing heavy at import time: the engine (and with it Mitsuba / Dr.Jit,
 whose thread pool does not survive ``fork``) is imported inside ``run_design``, in the work
@@ -130,11 +130,11 @@ class _CancelWatcher(threading.Thread):
     storage: a deleted job stops too), and ends the work horse, leaving its scratch folder
     empty, when its worker process has died or the job was handed to another worker (its
     registry entry expired while this worker could not beat): one design runs a job at a
-    time. Once the flag is set, the
-    design's own check gets ``CANCEL_GRACE_S``; if the work horse is still busy then (in a
-    long render, the mesh export, the OT start), the watcher records the job as cancelled
-    and asks this job's RQ worker to stop it (``send_stop_job_command``: the job ends
-    STOPPED, never re-queued)."""
+    time. Once the flag is set, the design's own check gets ``CANCEL_GRACE_S``; if the work
+    horse is still busy then (in a long render, the mesh export, the OT start), the watcher
+    records the job as cancelled, removes its checkpoint and scratch folder, and asks this
+    job's RQ worker to stop it (``send_stop_job_command``: the job ends STOPPED, never
+    re-queued)."""
 
     def __init__(self, job: Any, storage: Any, job_id: str, on_hard_stop: Any,
                  interval_s: float = 0.5, exists_every: int = 1, scratch: Path | None = None,
