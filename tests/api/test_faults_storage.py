@@ -79,13 +79,15 @@ def test_every_route_answers_503_while_the_store_is_down(dead_s3, api_key):
             client.get(f"/api/jobs/{JOB}/files/mold.stl", headers=auth),
             client.post(f"/api/jobs/{JOB}/cancel", headers=auth),
             client.delete(f"/api/jobs/{JOB}", headers=auth),
-            client.get("/api/jobs", headers=auth),
             client.post("/api/jobs", data={"preset": "draft"}, files=files, headers=auth),
         ]
         for r in answers:
             assert r.status_code == 503, (r.request.method, r.request.url, r.text)
             assert int(r.headers["retry-after"]) > 0
             assert r.json() == {"detail": "The job storage is unreachable; try again shortly"}
+        # a tenant's list reads its own index in Redis (issue 24): this one holds no job
+        listed = client.get("/api/jobs", headers=auth)
+        assert listed.status_code == 200 and listed.json()["jobs"] == [], listed.text
         h = client.get("/api/health")
         assert h.status_code == 503 and int(h.headers["retry-after"]) > 0
         assert h.json()["storage"] == "unreachable" and h.json()["redis"] == "ok", h.json()

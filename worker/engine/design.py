@@ -339,44 +339,78 @@ class Exported:
 
 def _export(run: _Run, opt: Optimised) -> Exported:
     """jelly.stl, mold.stl, the print files (master, pour box, slicer profile) and recipe.md
-    (scaled to the jelly's volume), all final after this stage. The jelly is built from the
-    optimised heightmap made printable first (``walls.printable_top``: no valley or ridge
-    narrower than the printer's ``min_feature_mm``; heightmap.npy stays the optimiser's), so
-    the verification renders what is printed. jelly.stl and mold.stl are read back once, as a
-    slicer reads them, for their report and the checks; the mold's wall thickness
-    (``walls.wall_thickness``) must reach that width at its 1st percentile, or the design
-    stops with a ValueError before mold.stl is offered."""
-    from .mesh import build_jelly_mesh, mesh_report_arrays, read_stl, write_stl
-    from .mold import build_mold
+    (scaled to the jelly's volume), all final after this stage. jelly.stl and mold.stl are
+    read back once, as a slicer reads them, for their report and the checks; the mold's wall
+    thickness (``walls.wall_thickness``) must reach the printer's ``min_feature_mm`` at its
+    1st percentile. Where it does not, the top is made printable (``walls.printable_top``: no
+    valley or ridge narrower than that width; heightmap.npy stays the optimiser's) and
+    everything is exported again, so the verification renders what is printed; where even
+    that mold is too thin the design stops with a ValueError before mold.stl is offered. A
+    top whose mold is printable is exported as optimised: the repair would also level a
+    photograph's fine relief."""
     from .printers import get_printer
-    from .recipe import lamp_guidance, recipe, recipe_markdown
-    from .route import write_print_files
-    from .walls import printable_top, wall_thickness
+    from .walls import printable_top
 
     p, prm = run.p, run.p.params
     profile = get_printer(prm.printer)
-    # no valley or ridge narrower than the printer makes (the mold's fins, the master's ribs)
-    repair = printable_top(p.shape, opt.state.heightmap, profile.min_feature_mm)
-    jelly = build_jelly_mesh(p.shape, repair.heightmap, prm.mesh_res)
+    out = _export_top(run, opt.state.heightmap, profile)
+    repair = None
+    if out.walls is not None and out.walls.p1_mm < profile.min_feature_mm:
+        repair = printable_top(p.shape, opt.state.heightmap, profile.min_feature_mm)
+        out = _export_top(run, repair.heightmap, profile)
+    mold_info = out.mold
+    if out.walls is not None:
+        mold_info.update(out.walls.block(),
+                         top_repair_mm=round(repair.changed_mm, 3) if repair else 0.0,
+                         top_repair_fraction=round(repair.changed_fraction, 4) if repair
+                         else 0.0)
+        if out.walls.p1_mm < profile.min_feature_mm:
+            run.path("mold").unlink(missing_ok=True)
+            raise ValueError(
+                f"the mold has walls under {profile.min_feature_mm:g} mm, the narrowest "
+                f"{profile.name} prints (1st percentile {out.walls.p1_mm:.2f} mm) even after "
+                "the top's repair; use a taller jelly, a smaller max displacement or a "
+                "finer printer")
+    from .recipe import lamp_guidance, recipe, recipe_markdown
 
-    def mold() -> dict[str, Any]:
+    rec = recipe(out.jelly["volume_ml"], ior=prm.ior)
+    lamp = lamp_guidance(prm.light_height_mm, out.jelly["bbox_mm"][2], prm.ior,
+                         prm.lamp_diameter_mm, target=p.target, extent_mm=p.extent_mm)
+    atomic_write(run.path("recipe"), recipe_markdown(
+        rec, silicone=out.route["silicone"], split_master="parts" in out.route["master"],
+        lamp=lamp))
+    run.made_final("jelly", "mold", "master", "pour_box", "printer_config", "recipe")
+    return Exported(out.vertices, out.faces, out.jelly, mold_info, out.route, rec)
+
+
+@dataclass
+class _TopFiles:
+    vertices: np.ndarray  # jelly.stl as read back
+    faces: np.ndarray
+    jelly: dict[str, Any]
+    mold: dict[str, Any]
+    route: dict[str, Any]
+    walls: Any  # walls.Walls of mold.stl, None for a printer without a minimum feature
+
+
+def _export_top(run: _Run, heightmap: np.ndarray, profile: Any) -> _TopFiles:
+    """jelly.stl of ``heightmap``, mold.stl and the print files, read back and measured."""
+    from .mesh import build_jelly_mesh, mesh_report_arrays, read_stl, write_stl
+    from .mold import build_mold
+    from .route import write_print_files
+    from .walls import wall_thickness
+
+    p, prm = run.p, run.p.params
+    jelly = build_jelly_mesh(p.shape, heightmap, prm.mesh_res)
+
+    def mold() -> tuple[dict[str, Any], Any]:
         own = jelly.copy(include_cache=False)  # trimesh's lazy caches are not thread-safe
         write_stl(build_mold(own, wall_mm=prm.mold_wall_mm, bed_mm=PRINTER_BED_MM),
                   run.path("mold"))
-        v, f = read_stl(run.path("mold"))
-        info = mesh_report_arrays(v, f)
-        if profile.min_feature_mm > 0:  # the mold as the slicer reads it, checked
-            walls = wall_thickness(v, f, profile.min_feature_mm)
-            info.update(walls.block(), top_repair_mm=round(repair.changed_mm, 3),
-                        top_repair_fraction=round(repair.changed_fraction, 4))
-            if walls.p1_mm < profile.min_feature_mm:
-                run.path("mold").unlink(missing_ok=True)
-                raise ValueError(
-                    f"the mold has walls under {profile.min_feature_mm:g} mm, the narrowest "
-                    f"{profile.name} prints (1st percentile {walls.p1_mm:.2f} mm) even after "
-                    "the top's repair; use a taller jelly, a smaller max displacement or a "
-                    "finer printer")
-        return info
+        v, f = read_stl(run.path("mold"))  # the mold as the slicer reads it, checked
+        walls = (wall_thickness(v, f, profile.min_feature_mm)
+                 if profile.min_feature_mm > 0 else None)
+        return mesh_report_arrays(v, f), walls
 
     write_stl(jelly, run.path("jelly"))  # checks that it is a closed solid first
     # the mold, the print files and the jelly's read-back are independent and mostly numpy
@@ -386,15 +420,9 @@ def _export(run: _Run, opt: Optimised) -> Exported:
         route_done = pool.submit(write_print_files, jelly, p.shape, profile, run.out)
         vertices, faces = read_stl(run.path("jelly"))
         jelly_info = mesh_report_arrays(vertices, faces)
-        mold_info, route = mold_done.result(), route_done.result()
+        (mold_info, walls), route = mold_done.result(), route_done.result()
     _trim_heap()
-    rec = recipe(jelly_info["volume_ml"], ior=prm.ior)
-    lamp = lamp_guidance(prm.light_height_mm, jelly_info["bbox_mm"][2], prm.ior,
-                         prm.lamp_diameter_mm, target=p.target, extent_mm=p.extent_mm)
-    atomic_write(run.path("recipe"), recipe_markdown(
-        rec, silicone=route["silicone"], split_master="parts" in route["master"], lamp=lamp))
-    run.made_final("jelly", "mold", "master", "pour_box", "printer_config", "recipe")
-    return Exported(vertices, faces, jelly_info, mold_info, route, rec)
+    return _TopFiles(vertices, faces, jelly_info, mold_info, route, walls)
 
 
 def _trim_heap() -> None:
