@@ -10,7 +10,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.routing import Match, Mount
 
 from app.api import docs, errors
-from app.api.routes import health, jobs, metrics, options
+from app.api.routes import health, jobs, metrics, options, tag
 from app.core.config import get_settings
 from app.core.maintenance import Maintenance
 from app.core.security import SecurityMiddleware
@@ -62,7 +62,7 @@ def create_app() -> FastAPI:
     errors.install(app)
     app.add_middleware(SecurityMiddleware, index_html=FRONTEND_DIR / "index.html",
                        path_csp=docs.install(app))
-    for module in (health, jobs, options, metrics):
+    for module in (health, jobs, options, metrics, tag):
         app.include_router(module.router)
     _optional_auth(app)
     if FRONTEND_DIR.is_dir():

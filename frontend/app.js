@@ -71,7 +71,7 @@ function showError(el, message) {
 }
 
 // ---- the form: made from /api/options, i.e. from the DesignParams model -----------------
-const FIXED = new Set(["shape", "size_mm", "preset", "printer"]);  // have their own controls
+const FIXED = new Set(["shape", "size_mm", "preset", "printer", "tag"]);  // have their own controls
 
 async function loadOptions() {
   try {
@@ -170,13 +170,59 @@ $("api-key").addEventListener("change", () => {
 $("image").addEventListener("change", () => {
   const f = $("image").files[0];
   const img = $("image-preview");
-  if (f) { img.src = URL.createObjectURL(f); img.hidden = false; } else { img.hidden = true; }
+  if (f) {
+    img.onload = () => previewTag();  // the picture's aspect sets the code's room beside it
+    img.src = URL.createObjectURL(f); img.hidden = false;
+  } else { img.hidden = true; previewTag(); }
 });
+
+// ---- the edible tag: its code previewed for this jelly before the design starts ----------
+let tagTimer = null;
+let tagRequest = 0;
+function previewTag() {
+  clearTimeout(tagTimer);
+  tagTimer = setTimeout(showTagPreview, 250);
+}
+async function showTagPreview() {
+  const text = $("tag").value;
+  const img = $("tag-preview"), info = $("tag-info");
+  const n = ++tagRequest;
+  if (!text) { img.hidden = true; info.hidden = true; info.classList.remove("error"); return; }
+  const q = new URLSearchParams({ text });
+  const form = new FormData($("job-form"));
+  for (const k of ["shape", "size_mm", "preset", "printer", "extent_mm", "lamp_diameter_mm",
+                   "light_height_mm", "render_res", "ior"]) {
+    const v = form.get(k);
+    if (v) q.set(k, v);
+  }
+  const pic = $("image-preview");
+  if ($("image").files[0] && pic.naturalWidth) q.set("picture_aspect", String(pic.naturalWidth / pic.naturalHeight));
+  let r;
+  try { r = await fetch(`/api/tag-preview?${q}`); } catch (e) { return; }
+  if (n !== tagRequest) return;  // a newer text is on its way
+  if (r.ok) {
+    const blob = await r.blob();
+    img.src = URL.createObjectURL(blob); img.hidden = false;
+    info.classList.remove("error");
+    info.textContent = `QR code version ${r.headers.get("X-Tag-Version")}, error correction ` +
+      `${r.headers.get("X-Tag-Error-Correction")}, modules ${Number(r.headers.get("X-Tag-Module-Mm")).toFixed(2)} mm ` +
+      `on a ${Number(r.headers.get("X-Tag-Side-Mm")).toFixed(0)} mm square of the plate.`;
+  } else {
+    let body = null;
+    try { body = await r.json(); } catch (e) { /* not JSON */ }
+    img.hidden = true;
+    info.classList.add("error");
+    info.textContent = describeError(body, r.status);
+  }
+  info.hidden = false;
+}
+$("tag").addEventListener("input", previewTag);
+$("job-form").addEventListener("change", (ev) => { if (ev.target.id !== "tag" && $("tag").value) previewTag(); });
 
 $("job-form").addEventListener("submit", async (ev) => {
   ev.preventDefault();
   showError($("form-error"), "");
-  if (!$("image").files[0]) { showError($("form-error"), "Choose a picture first."); return; }
+  if (!$("image").files[0] && !$("tag").value) { showError($("form-error"), "Choose a picture, write a tag's text, or both."); return; }
   const data = new FormData($("job-form"));
   for (const [k, v] of [...data.entries()]) if (v === "") data.delete(k);  // the preset decides
   $("submit").disabled = true;
@@ -205,7 +251,7 @@ function watch(id) {
   location.hash = `job=${id}`;
   $("job").hidden = false; $("result").hidden = true;
   $("job-id").textContent = id.slice(0, 8);
-  $("preview-img").hidden = true;
+  $("preview-img").hidden = true; $("tag-read-fig").hidden = true;
   $("target-img").src = "data:,";
   if ($("image").files[0]) $("target-img").src = URL.createObjectURL($("image").files[0]);
   showError($("job-error"), "");
@@ -416,6 +462,21 @@ function showLamp(figures) {
   }
 }
 
+// The edible tag's code as read back from the design's own renders (result.json's tag block):
+// the decoded text beside the caustic preview, or plainly that it did not read.
+const READ_WORDS = { exported: "as exported", printed_finished: "printed and finished" };
+function showTagRead(tag) {
+  const fig = $("tag-read-fig");
+  fig.hidden = !tag;
+  if (!tag) return;
+  fig.dataset.ok = String(Boolean(tag.ok));
+  const lines = Object.entries(tag.reads || {}).map(([k, r]) =>
+    `${READ_WORDS[k] || k}: ${r.text == null ? "nothing read" : `“${r.text}”`}${r.exact ? " ✓" : " ✗"}`);
+  $("tag-read").textContent = `${tag.ok ? "Reads" : "Does NOT read back exactly"}: “${tag.text}”\n` +
+    `QR version ${tag.version}, error correction ${tag.error_correction}, modules ${tag.module_mm} mm\n\n` +
+    lines.join("\n") + (tag.largest_lamp_read_mm != null ? `\nreads under lamps up to ${tag.largest_lamp_read_mm} mm` : "");
+}
+
 // The figures as they arrive (from the status while the checks run, result.json at the end):
 // the dessert, the printed caustics, the printer and its finish, the tolerance summary, the
 // Mitsuba variant that ran, and the print files.
@@ -445,6 +506,7 @@ function showExtras(final, figures, named) {
     $("finished-cap").textContent = `As printed and finished${fmtCorr(printed && printed.finished)}`;
   }
   showLamp(figures);
+  showTagRead(figures.tag);
   const tol = figures.tolerance;
   $("tolerance").hidden = !(tol && tol.summary);
   if (tol && tol.summary) $("tolerance").textContent = `Tolerance: ${tol.summary}`;

@@ -53,7 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="command", required=True)
 
     d = sub.add_parser("design", help="design a jelly for a target image")
-    d.add_argument("target", type=Path, help="grayscale target image (colour is converted)")
+    d.add_argument("target", type=Path, nargs="?", default=None,
+                   help="grayscale target image (colour is converted); may be left out with "
+                   "--tag, whose QR code is then the whole picture")
     d.add_argument("--out", type=Path, required=True, help="output folder")
     # One option per field of DesignParams (app/core/form.py reads them off the model).
     for spec in SPECS.values():
@@ -130,11 +132,15 @@ def cmd_design(args: argparse.Namespace) -> int:
     from worker.engine.design import Cancelled, Progress, design, plan
     from worker.engine.images import TargetImageError, load_target
     from worker.engine.params import DesignParams
+    from worker.engine.tag import design_target
 
     try:
-        target = load_target(args.target)
         overrides = {k: getattr(args, k) for k in SPECS if k != "preset"}
         params = DesignParams.from_preset(args.preset, **overrides)
+        if args.target is None and not params.tag:
+            raise ValueError("give a target image, a --tag TEXT, or both")
+        picture = load_target(args.target) if args.target is not None else None
+        target = design_target(picture, params)  # a tag too long for the jelly: refused
         plan(target, params)  # validate everything before touching the output folder
     except TargetImageError as exc:
         print(f"error: {args.target}: {exc}", file=sys.stderr)
@@ -189,12 +195,17 @@ def cmd_design(args: argparse.Namespace) -> int:
         if bar is not None:
             bar.close()
     fid = result["fidelity"]
+    tag = result.get("tag")
+    if tag is not None and not tag["ok"]:
+        print(tag["summary"], file=sys.stderr)
     print(json.dumps({
         "out": str(out), "seconds": result["seconds"]["total"],
         "seconds_per_iteration": result["seconds_per_iteration"],
         "ssim": fid["ssim"], "correlation": fid["correlation"],
         "fraction_in_extent": fid["fraction_in_extent"],
         "jelly_ml": result["jelly"]["volume_ml"], "mold": str(out / "mold.stl"),
+        **({"tag": {k: tag[k] for k in ("text", "version", "error_correction", "module_mm",
+                                         "ok", "summary")}} if tag is not None else {}),
     }, indent=2))
     return 0
 

@@ -327,7 +327,10 @@ def run_design(job_ref: str) -> dict[str, Any]:
         from worker.engine.params import DesignParams
 
         params = DesignParams.model_validate(stored["params"])
-        target = load_target(scratch / (upload_name(storage.names(job_id)) or UPLOAD_PREFIX))
+        from worker.engine.tag import design_target
+
+        name = upload_name(storage.names(job_id))  # none for a tag alone
+        target = design_target(load_target(scratch / name) if name else None, params)
         if should_cancel():
             uploader.stop()
             discard(True)
@@ -398,7 +401,10 @@ def _prepare_scratch(settings: Any, storage: Any, job_id: str, scratch: Path) ->
         raise ValueError("The design worker's scratch disk is nearly full; try again later")
     scratch.mkdir(exist_ok=True)
     name = upload_name(storage.names(job_id))
-    if name is None or not storage.fetch(job_id, name, scratch / name):
+    if name is None:  # a tag alone has no image (its params.json says so)
+        if not (storage.get_json(job_id, PARAMS_FILE) or {}).get("params", {}).get("tag"):
+            raise ValueError("The job's uploaded image is missing; submit it again")
+    elif not storage.fetch(job_id, name, scratch / name):
         raise ValueError("The job's uploaded image is missing; submit it again")
     if storage.fetch(job_id, CHECKPOINT_FILE, scratch / CHECKPOINT_FILE):
         log.info("job %s: resuming from the stored checkpoint", job_id)

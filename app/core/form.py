@@ -20,7 +20,7 @@ from pydantic import ValidationError
 from worker.engine.params import DesignParams
 
 # How a field is typed in a form or on a command line.
-Kind = Literal["number", "integer", "boolean", "choice", "dims"]
+Kind = Literal["number", "integer", "boolean", "choice", "dims", "text"]
 
 # Extra spellings the CLI has always accepted; the generated --field-name works too.
 CLI_ALIASES: dict[str, tuple[str, ...]] = {
@@ -46,6 +46,7 @@ class FieldSpec:
     maximum: float | None = None
     exclusive_minimum: bool = False
     counts: tuple[int, ...] = ()  # dims: how many numbers
+    max_length: int | None = None  # text: the most characters
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -64,6 +65,8 @@ class FieldSpec:
             d["maximum"] = self.maximum
         if self.counts:
             d["counts"] = list(self.counts)
+        if self.max_length is not None:
+            d["max_length"] = self.max_length
         return {**d, **self.extra}
 
     def json_schema(self) -> dict[str, Any]:
@@ -73,6 +76,8 @@ class FieldSpec:
             return {"type": "string", "enum": list(self.choices), "description": desc}
         if self.kind == "boolean":
             return {"type": "boolean", "description": desc}
+        if self.kind == "text":
+            return {"type": "string", "description": desc, "maxLength": self.max_length}
         if self.kind == "dims":
             return {"type": "string", "description": desc, "maxLength": 64,
                     "examples": ["104" if 1 in self.counts else "80x60"]}
@@ -98,8 +103,11 @@ def _spec(name: str, info: Any, default: Any) -> FieldSpec:
     desc = HINTS.get(name) or info.description or name.replace("_", " ")
     lo = hi = None
     excl = False
+    longest = None
     for m in info.metadata:
-        if isinstance(m, at.Ge):
+        if isinstance(m, at.MaxLen):
+            longest = m.max_length
+        elif isinstance(m, at.Ge):
             lo = m.ge
         elif isinstance(m, at.Gt):
             lo, excl = m.gt, True
@@ -112,6 +120,8 @@ def _spec(name: str, info: Any, default: Any) -> FieldSpec:
         return FieldSpec(name, "choice", desc, default, tuple(typing.get_args(ann)))
     if ann is bool:
         return FieldSpec(name, "boolean", desc, default)
+    if ann is str:
+        return FieldSpec(name, "text", desc, default, max_length=longest)
     if ann is int:
         return FieldSpec(name, "integer", desc, default, minimum=lo, maximum=hi,
                          exclusive_minimum=excl)
@@ -158,6 +168,11 @@ _FALSE = {"0", "false", "no", "off"}
 
 def parse_value(spec: FieldSpec, text: str) -> Any:
     """One field's text as its value; raises ValueError saying what is wrong."""
+    if spec.kind == "text":  # kept as given (a code's text is exact), only bounded
+        if spec.max_length is not None and len(text) > spec.max_length:
+            raise ValueError(f"is too long ({len(text)} characters; at most "
+                             f"{spec.max_length})")
+        return text
     text = text.strip()
     if len(text) > 64:
         raise ValueError("is too long")

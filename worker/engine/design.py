@@ -357,7 +357,8 @@ def _export(run: _Run, opt: Optimised) -> Exported:
     lamp = lamp_guidance(prm.light_height_mm, jelly_info["bbox_mm"][2], prm.ior,
                          prm.lamp_diameter_mm, target=p.target, extent_mm=p.extent_mm)
     atomic_write(run.path("recipe"), recipe_markdown(
-        rec, silicone=route["silicone"], split_master="parts" in route["master"], lamp=lamp))
+        rec, silicone=route["silicone"], split_master="parts" in route["master"], lamp=lamp)
+        + _tag_recipe(p, jelly_info["bbox_mm"][2]))
     run.made_final("jelly", "mold", "master", "pour_box", "printer_config", "recipe")
     return Exported(vertices, faces, jelly_info, mold_info, route, rec)
 
@@ -413,6 +414,7 @@ def _verify(run: _Run, exported: Exported) -> Verified:
         if line_art_share(p.target) >= 0.5 else None,
         "rendered_from": FILES["jelly"],
     }
+    _tag_read(run, "exported", caustic)
     return Verified(caustic, render, scene)
 
 
@@ -429,6 +431,7 @@ def _verify_printed(run: _Run, exported: Exported, verified: Verified) -> Any:
     images.save_caustic_png(printed.finished, run.path("caustic_finished"))
     run.made_final("caustic_raw", "caustic_finished")
     run.figures["printed"] = printed.figures
+    _tag_read(run, "printed_finished", printed.finished)
     return printed
 
 
@@ -457,7 +460,9 @@ def _tolerance(run: _Run, verified: Verified) -> dict[str, Any]:
     from .recipe import lamp_guidance
 
     tol = tolerance(verified.scene, run.p, verified.caustic, max(4, prm.verify_spp // 4),
-                    seed=prm.seed + 3)
+                    seed=prm.seed + 3,
+                    on_lamp=(lambda d, img: _tag_read(run, "lamp", img, lamp_mm=d))
+                    if prm.tag else None)
     run.figures["tolerance"] = tol
     run.figures["lamp_guidance"] = lamp_guidance(  # recipe.md's, with the measured figures
         prm.light_height_mm, float(verified.scene.hi[2]), prm.ior, prm.lamp_diameter_mm, tol)
@@ -515,7 +520,27 @@ def _result(run: _Run, start: Start, opt: Optimised, exported: Exported, verifie
         "lamp_guidance": run.figures["lamp_guidance"],
         "route": exported.route,
         "engine": {**run.figures["engine"], "python": platform.python_version()},
+        "tag": run.figures.get("tag"),
     }
+
+
+# --- an edible tag: its code read back from the checks' renders (tag.py) ------------------
+def _tag_recipe(p: Plan, jelly_height_mm: float) -> str:
+    """recipe.md's section on scanning the tag's code ('' without a tag)."""
+    if not p.params.tag:
+        return ""
+    from .tag import choose_code, scan_markdown
+
+    return scan_markdown(choose_code(p.params.tag, p.params, p.extent_mm), p.params,
+                         jelly_height_mm)
+
+
+def _tag_read(run: _Run, name: str, image: np.ndarray, lamp_mm: float | None = None) -> None:
+    """Add the read of one render to the ``tag`` figures, when the design has a tag."""
+    if run.p.params.tag:
+        from .tag import add_read
+
+        run.figures["tag"] = add_read(run.figures.get("tag"), run.p, name, image, lamp_mm)
 
 
 # --- the optimiser's views ----------------------------------------------------------------

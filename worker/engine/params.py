@@ -128,6 +128,14 @@ class DesignParams(BaseModel):
         "jelly on its plate under the lamp as a diner sees it (4:3); 0 skips it.",
     )
     mold_wall_mm: float = Field(4.0, ge=3.0, le=50.0)
+    # --- an edible tag (worker/engine/tag.py) ----------------------------------------------
+    tag: str | None = Field(
+        default=None, min_length=1, max_length=400, description="Text of a QR code to put "
+        "in the caustic (a URL, an allergen list's address, a short code): alone it is the "
+        "whole picture, with a picture it goes beside it. Its error correction, version and "
+        "module size are chosen for this jelly, printer and lamp; a text too long for it is "
+        "refused, naming the longest that fits. The design reads its own code back.",
+    )
     printer: PrinterName = Field(
         "fdm-0.1", description="Printer profile of the master (see printers.py): its layers "
         "and finish are modelled in the design's last level and in its verification.",

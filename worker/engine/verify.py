@@ -14,6 +14,7 @@ a lamp of another size (``tolerance``).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -161,7 +162,8 @@ def largest_lamp_mm(rows: list[dict[str, Any]], keep: float = KEEPS_CORRELATION
 
 
 def tolerance(scene: Any, p: Plan, nominal: np.ndarray, rays_per_pixel: int,
-              seed: int) -> dict[str, Any]:
+              seed: int, on_lamp: Callable[[float, np.ndarray], None] | None = None
+              ) -> dict[str, Any]:
     """How the exported jelly's picture holds up when the lamp or the jelly differ from the
     design, as a diner sees it: every figure is after the best whole-picture shift and scale
     (``align``), reported beside it (shift in mm, scale).
@@ -172,7 +174,8 @@ def tolerance(scene: Any, p: Plan, nominal: np.ndarray, rays_per_pixel: int,
     lamps that keep correlation ``KEEPS_CORRELATION`` at the design's height
     (``lamp_range_mm``); ``vs_designed``: a case's plain correlation with the picture as
     designed. ``scene`` is the exported jelly's ``mitsuba_render.MeshScene`` (built once for
-    all the renders), ``nominal`` its picture as designed."""
+    all the renders), ``nominal`` its picture as designed. ``on_lamp(diameter_mm, image)``
+    is shown each lamp size's render but the design's own (an edible tag reads them)."""
     from .align import aligned_figures
 
     prm = p.params
@@ -195,8 +198,13 @@ def tolerance(scene: Any, p: Plan, nominal: np.ndarray, rays_per_pixel: int,
                       "vs_designed": round(pearson(img, nominal), 4)})
     sizes = []
     for d in LAMP_SIZES_MM:  # the design's own lamp: its verification render (more rays)
-        fig = nominal_fig if d == lamp else aligned_figures(
-            render(prm.light_height_mm, (0.0, 0.0), prm.ior, d), p.target, p.extent_mm)
+        if d == lamp:
+            fig = nominal_fig
+        else:
+            img = render(prm.light_height_mm, (0.0, 0.0), prm.ior, d)
+            fig = aligned_figures(img, p.target, p.extent_mm)
+            if on_lamp is not None:
+                on_lamp(d, img)
         sizes.append({"diameter_mm": d, **fig})
     smallest, largest = lamp_range_mm(sizes)
     worst = min(cases, key=lambda c: c["correlation"])

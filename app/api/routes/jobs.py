@@ -169,13 +169,14 @@ def _form_schema() -> dict[str, Any]:
     """The request body in the OpenAPI: the image plus every field of DesignParams."""
     props: dict[str, Any] = {
         "image": {"type": "string", "format": "binary",
-                  "description": "Target picture (PNG, JPEG, ...)"},
+                  "description": "Target picture (PNG, JPEG, ...); may be left out when "
+                  "`tag` is given (the code is then the whole picture)"},
         "callback_url": {"type": "string", "maxLength": 2000, "description": "POSTed a "
                          "signed event (Standard Webhooks) when the job ends"},
     }
     props.update({name: spec.json_schema() for name, spec in SPECS.items()})
     return {"requestBody": {"required": True, "content": {"multipart/form-data": {
-        "schema": {"type": "object", "required": ["image"], "properties": props}}}},
+        "schema": {"type": "object", "properties": props}}}},
         "parameters": [{"name": "Idempotency-Key", "in": "header", "required": False,
                         "schema": {"type": "string", "maxLength": 200},
                         "description": "Replays the first answer to a request with this key "
@@ -307,20 +308,28 @@ def _admit(settings: Settings, storage: JobStorage, redis: Any, queue: Any, call
             check_url(callback_url, settings.webhook_allow_private)
         except ValueError as exc:
             raise RequestValidationError([error("callback_url", str(exc))]) from None
-    if data is None:
+    if data is None and not params.tag:  # a tag alone needs no image
         raise RequestValidationError([{"loc": ["body", "image"], "msg": "Field required",
                                        "type": "missing"}])
-    if len(data) > settings.max_upload_bytes:
-        raise _refuse(413, "too_large", f"image: the file is larger than the "
-                      f"{settings.max_upload_bytes / (1024 * 1024):g} MB upload limit")
-    if not data:
-        raise RequestValidationError([error("image", "image: the file is empty")])
-    try:
-        target = load_target(data, min_px=settings.min_image_px, max_px=settings.max_image_px)
-    except TargetImageError as exc:
-        raise RequestValidationError([error("image", f"image: {exc}")]) from None
+    picture = None
+    if data is not None:
+        if len(data) > settings.max_upload_bytes:
+            raise _refuse(413, "too_large", f"image: the file is larger than the "
+                          f"{settings.max_upload_bytes / (1024 * 1024):g} MB upload limit")
+        if not data:
+            raise RequestValidationError([error("image", "image: the file is empty")])
+        try:
+            picture = load_target(data, min_px=settings.min_image_px,
+                                  max_px=settings.max_image_px)
+        except TargetImageError as exc:
+            raise RequestValidationError([error("image", f"image: {exc}")]) from None
     from worker.engine.plan import plan
+    from worker.engine.tag import design_target
 
+    try:  # the tag's code fits this jelly (else the longest text that does is named)
+        target = design_target(picture, params)
+    except ValueError as exc:
+        raise RequestValidationError([error("tag", str(exc), params.tag)]) from None
     try:  # the engine's own checks: extent, lamp above the top, printer bed, ...
         plan(target, params)
     except ValueError as exc:
@@ -345,7 +354,8 @@ def _admit(settings: Settings, storage: JobStorage, redis: Any, queue: Any, call
         try:
             suffix = Path(filename or "").suffix.lower()
             ok = suffix.isascii() and suffix[1:].isalnum() and len(suffix) <= 6
-            storage.put(job_id, f"{UPLOAD_PREFIX}{suffix if ok else '.img'}", data)
+            if data is not None:
+                storage.put(job_id, f"{UPLOAD_PREFIX}{suffix if ok else '.img'}", data)
             if callback_url is not None:
                 from worker.webhooks import new_secret
 

@@ -1,0 +1,420 @@
+"""Edible tags: a QR code in the caustic, made from text and read back from the renders.
+
+The code is made by segno (every QR version and error-correction level, exact to ISO/IEC
+18004) and drawn as a phone expects it: dark modules on a lit ground, with a lit quiet zone
+of ``QUIET`` modules (readers, OpenCV's among them, do not read a code drawn inverted).
+
+Where the code lies: a square of side ``min(ex, ey)`` of the extent, at its +x end when the
+extent is wider than tall (at its -y end otherwise). ``--tag TEXT`` alone makes the extent
+that square (the whole picture is the code); with a picture the extent is the picture's
+aspect plus one square, the picture at the -x side and the code at the +x side. The layout
+depends on the extent alone, so the design reads its own code from ``Plan.extent_mm``.
+
+How large: the modules must be at least ``min_module_mm`` on the plate, the largest of
+``MIN_PX_PER_MODULE`` pixels of the optimiser's picture, ``LAMP_BLURS`` times the declared
+lamp's blur (``recipe.lamp_blur_mm``: D z / ((H - z) n)) and ``PRINTER_LINES`` times the
+thinnest caustic line the printer's printed and finished top resolves
+(``RESOLVED_LINE_MM``). The code is the smallest version that holds the text at one of
+H, Q, M (the largest modules: the jelly's blur, not damage, is what a reader fights), at
+the strongest of those levels that fits it; a text whose code breaks the limit is refused
+(``TagTooLong``, a ValueError whose message names the longest prefix of the text that fits).
+
+Reading: ``read_code`` decodes an image with zxing-cpp (the image as it is, then upsampled
+to ``READ_PX_PER_MODULE`` pixels a module, then binarised); ``read_block`` is result.json's
+``tag`` block. Mitsuba-free (numpy, Pillow, segno, zxing-cpp): the API imports it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .params import DesignParams
+
+QUIET = 4  # modules of lit quiet zone around the code (ISO/IEC 18004's minimum)
+LEVELS = ("H", "Q", "M")  # error-correction levels tried, most robust first (L: too weak)
+MIN_PX_PER_MODULE = 3.0  # the optimiser's picture: pixels a module, at the least
+LAMP_BLURS = 2.0  # a module at least this many lamp blurs wide
+PRINTER_LINES = 2.0  # ... and this many of the printer's thinnest resolved caustic lines
+MIN_MODULE_MM = 0.8  # and never smaller (a phone at a table's distance)
+# The thinnest caustic line on the plate (mm) that the printed and finished top resolves,
+# per printer profile: benchmarks/results-printing/results.md ("Thinnest resolved caustic
+# line", hemisphere, finished column); an unknown profile takes the worst.
+RESOLVED_LINE_MM = {"fdm-0.1": 0.3, "fdm-0.2": 0.3, "resin-0.05": 4.0, "resin-0.025": 3.0,
+                    "ideal": 0.3}
+MAX_TAG_CHARS = 400  # DesignParams.tag's bound; no jelly holds a code this long
+TARGET_PX = 512  # the tag target's height in px (plan resamples it to the render size)
+READ_PX_PER_MODULE = 8  # readers want a few px a module: renders are upsampled to this
+DENOISE_MODULES = 0.25  # the denoising blur, in modules (reader_views)
+FLAT_MODULES = 4.0  # the flat field's scale, in modules
+MIN_PICTURE_SHARE = 0.25  # with a picture, the picture's part of the extent's width
+
+
+class TagTooLong(ValueError):
+    """The tag's text does not fit on this jelly as a code a phone can read."""
+
+
+@dataclass(frozen=True)
+class TagCode:
+    """One code: its text, segno's symbol and where it lies on the plate (mm)."""
+
+    text: str
+    version: int
+    error: str  # "H", "Q" or "M"
+    matrix: np.ndarray  # (n, n) bool, True = dark module, without the quiet zone
+    side_mm: float  # the code's square with its quiet zone
+    box_mm: tuple[float, float, float, float]  # (x0, y0, x1, y1) of that square, plate mm
+
+    @property
+    def modules(self) -> int:
+        return int(self.matrix.shape[0])
+
+    @property
+    def module_mm(self) -> float:
+        return self.side_mm / (self.modules + 2 * QUIET)
+
+
+# --- where and how large -------------------------------------------------------------------
+def code_box(extent_mm: tuple[float, float]) -> tuple[float, float, float, float]:
+    """The code's square (x0, y0, x1, y1) in plate mm for a centred extent (see the module)."""
+    ex, ey = (float(v) for v in extent_mm)
+    s = min(ex, ey)
+    if ex >= ey:
+        return (ex / 2 - s, -ey / 2, ex / 2, ey / 2)
+    return (-ex / 2, -ey / 2, ex / 2, -ey / 2 + s)
+
+
+def tag_extent(params: DesignParams, picture_aspect: float | None) -> tuple[float, float]:
+    """The extent of a tag design: ``params.extent_mm``, or the shape's default extent for a
+    square (the code alone) or for the picture's aspect (width / height) plus one square."""
+    if params.extent_mm is not None:
+        return (float(params.extent_mm[0]), float(params.extent_mm[1]))
+    from .shapes import Shape
+
+    aspect = 1.0 if picture_aspect is None else float(picture_aspect) + 1.0
+    ex, ey = Shape.make(params.shape, params.size_mm).default_extent(aspect)
+    return (float(ex), float(ey))
+
+
+def min_module_mm(params: DesignParams, extent_mm: tuple[float, float]) -> dict[str, float]:
+    """The smallest module this jelly shows to a reader, and the three limits behind it (mm):
+    ``render`` (MIN_PX_PER_MODULE pixels of the optimiser's picture), ``lamp`` (LAMP_BLURS
+    lamp blurs), ``printer`` (PRINTER_LINES resolved lines) and ``module`` (the largest)."""
+    from .recipe import lamp_blur_mm
+    from .shapes import Shape
+
+    shape = Shape.make(params.shape, params.size_mm)
+    px_mm = max(extent_mm) / params.render_res
+    top = shape.height_mm
+    blur = (lamp_blur_mm(params.lamp_diameter_mm, params.light_height_mm, top, params.ior)
+            if params.light_height_mm > top else 0.0)
+    line = RESOLVED_LINE_MM.get(params.printer, max(RESOLVED_LINE_MM.values()))
+    limits = {"render": MIN_PX_PER_MODULE * px_mm, "lamp": LAMP_BLURS * blur,
+              "printer": PRINTER_LINES * line, "floor": MIN_MODULE_MM}
+    return {**{k: round(v, 3) for k, v in limits.items()}, "module": max(limits.values())}
+
+
+def _symbol(text: str, error: str, version: int | None = None) -> Any:
+    """segno's QR code of ``text`` (never a Micro QR), or None when it does not fit."""
+    import segno
+
+    try:
+        return segno.make(text, error=error.lower(), version=version, micro=False,
+                          boost_error=False)
+    except segno.DataOverflowError:
+        return None
+
+
+def choose_code(text: str, params: DesignParams, extent_mm: tuple[float, float]) -> TagCode:
+    """The code for ``text`` on this jelly: the first of LEVELS whose smallest version keeps
+    the modules at least ``min_module_mm``; raises TagTooLong (naming the longest prefix of
+    ``text`` that fits) when none does, ValueError for an empty text."""
+    if not text:
+        raise ValueError("tag: the text is empty; give the text the code should carry")
+    box = code_box(extent_mm)
+    side = box[2] - box[0]
+    need = min_module_mm(params, extent_mm)["module"]
+    best = None  # the smallest version (the largest modules); at a tie the stronger level
+    for level in LEVELS:
+        sym = _symbol(text, level)
+        if sym is not None and (best is None or sym.version < best.version):
+            best = sym
+    if best is not None and side / (best.symbol_size(border=0)[0] + 2 * QUIET) >= need:
+        matrix = np.array([[bool(v) for v in row] for row in best.matrix], bool)
+        return TagCode(text, int(best.version), best.error, matrix, side, box)
+    raise TagTooLong(_too_long(text, side, need, params, extent_mm))
+
+
+def _too_long(text: str, side: float, need: float, params: DesignParams,
+              extent_mm: tuple[float, float]) -> str:
+    """The refusal's message: the longest prefix of ``text`` that fits, or why none can."""
+    max_version = math.floor((side / need - 2 * QUIET - 17) / 4)
+    limits = min_module_mm(params, extent_mm)
+    why = {"render": f"{MIN_PX_PER_MODULE:g} px of a {params.render_res} px render",
+           "lamp": f"{LAMP_BLURS:g} blurs of the {params.lamp_diameter_mm:g} mm lamp",
+           "printer": f"{PRINTER_LINES:g} of the finest lines printer {params.printer} makes",
+           "floor": "the smallest module a phone reads here"}
+    binding = max((k for k in why), key=lambda k: limits[k])
+    where = (f"on this {params.shape.replace('_', ' ')} the code's square is {side:.1f} mm and "
+             f"its modules must be at least {need:.2f} mm ({why[binding]})")
+    if max_version < 1:
+        return (f"tag: no QR code fits: {where}, which leaves room for fewer than the 29 "
+                "modules of the smallest code; use a larger jelly, a smaller lamp, a finer "
+                "printer or a larger render_res (the standard preset)")
+    level = LEVELS[-1]
+    lo, hi = 0, len(text)  # the longest prefix that fits is text[:lo]
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if _symbol(text[:mid], level, max_version) is not None:
+            lo = mid
+        else:
+            hi = mid - 1
+    return (f"tag: the text is too long for this jelly ({len(text)} characters): {where}, "
+            f"so a code of at most version {max_version} ({17 + 4 * max_version} modules, "
+            f"error correction {level}); the longest start of this text that fits is "
+            f"{lo} characters: {text[:lo]!r}")
+
+
+def plan_tag(params: DesignParams, picture_aspect: float | None = None) -> TagCode:
+    """The code of ``params.tag`` on this jelly (see ``choose_code``); ``picture_aspect``
+    (width / height) when a picture goes beside it."""
+    if not params.tag:
+        raise ValueError("tag: the design has no tag")
+    extent = tag_extent(params, picture_aspect)
+    if picture_aspect is not None and extent[0] < (1 + MIN_PICTURE_SHARE) * extent[1]:
+        raise ValueError(
+            f"tag: the extent {extent[0]:g} x {extent[1]:g} mm leaves no room for the picture "
+            "beside the code; give a wider extent or leave it empty")
+    return choose_code(params.tag, params, extent)
+
+
+# --- the target ----------------------------------------------------------------------------
+def code_image(code: TagCode, size_px: int) -> np.ndarray:
+    """(size_px, size_px) float in [0, 1]: the code with its quiet zone, 1 lit and 0 dark,
+    each pixel the share of it that is lit (module edges area-averaged)."""
+    from PIL import Image
+
+    n = code.modules + 2 * QUIET
+    grid = np.ones((n, n), np.float32)
+    grid[QUIET:-QUIET, QUIET:-QUIET] = ~code.matrix
+    k = max(1, math.ceil(4 * size_px / n))
+    fine = np.kron(grid, np.ones((k, k), np.float32))
+    img = Image.fromarray(fine).resize((size_px, size_px), Image.Resampling.BOX)
+    return np.clip(np.asarray(img, np.float64), 0.0, 1.0)
+
+
+def tag_target(picture: np.ndarray | None, params: DesignParams) -> np.ndarray:
+    """The design's target for ``params.tag``: the code alone (``picture`` None) or the
+    picture (H, W in [0, 1]) with the code beside it, laid out over ``tag_extent`` as
+    ``code_box`` says; raises TagTooLong / ValueError as ``plan_tag``."""
+    aspect = None if picture is None else picture.shape[1] / picture.shape[0]
+    code = plan_tag(params, aspect)
+    ex, ey = tag_extent(params, aspect)
+    h = TARGET_PX
+    w = max(8, round(h * ex / ey))
+    out = np.zeros((h, w), np.float64)
+    x0, y0, x1, y1 = code.box_mm
+    c0 = round((x0 + ex / 2) / ex * w)
+    r0 = round((ey / 2 - y1) / ey * h)  # row 0 is the +y edge
+    side = min(w - c0, h - r0, round((x1 - x0) / ex * w))
+    out[r0:r0 + side, c0:c0 + side] = code_image(code, side)
+    if picture is not None:
+        from .images import resize_to
+
+        pw = max(1, c0) if ex >= ey else w
+        ph = h if ex >= ey else max(1, r0)
+        pa = picture.shape[1] / picture.shape[0]
+        fw, fh = (pw, max(1, round(pw / pa))) if pw / ph < pa else (max(1, round(ph * pa)), ph)
+        pic = np.clip(resize_to(picture, (fh, fw)), 0.0, 1.0)
+        oy, ox = (ph - fh) // 2, (pw - fw) // 2
+        out[oy:oy + fh, ox:ox + fw] = pic
+    return out
+
+
+def design_target(picture: np.ndarray | None, params: DesignParams) -> np.ndarray:
+    """What the design is asked to draw: the picture, or with ``params.tag`` the tag's target
+    (``tag_target``). The one place the CLI, the API and the worker make it."""
+    if params.tag:
+        return tag_target(picture, params)
+    if picture is None:
+        raise ValueError("a design needs a picture, a tag, or both")
+    return picture
+
+
+# --- reading -------------------------------------------------------------------------------
+def _to_u8(img: np.ndarray) -> np.ndarray:
+    """A render (flux) as 8-bit grey: the 99th percentile is white."""
+    a = np.asarray(img, np.float64)
+    top = float(np.percentile(a, 99.0)) or float(a.max()) or 1.0
+    return (np.clip(a / top, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+def reader_views(img: np.ndarray, px_per_module: float) -> list[tuple[str, np.ndarray]]:
+    """The images a reader is shown, in turn: the render as 8-bit grey; then denoised, as a
+    phone sees the light (a render of finitely many rays is speckled with Monte Carlo noise
+    that the lamp's light has not): blurred by DENOISE_MODULES of a module, divided by its
+    own light at FLAT_MODULES modules (the plate's slow fall-off, which a phone's exposure
+    evens out) and upsampled to READ_PX_PER_MODULE pixels a module; then that binarised at
+    Otsu's threshold."""
+    from PIL import Image
+    from scipy import ndimage
+
+    a = np.asarray(img, np.float64)
+    views = [("as is", _to_u8(a))]
+    ppm = max(px_per_module, 1e-6)
+    soft = ndimage.gaussian_filter(a, DENOISE_MODULES * ppm, mode="nearest")
+    flat = soft / np.maximum(ndimage.gaussian_filter(a, FLAT_MODULES * ppm, mode="nearest"),
+                             1e-12 * max(float(a.max()), 1e-300))
+    grey = Image.fromarray(_to_u8(flat))
+    f = READ_PX_PER_MODULE / ppm
+    if f > 1.25:
+        grey = grey.resize((round(a.shape[1] * f), round(a.shape[0] * f)),
+                           Image.Resampling.BILINEAR)
+    den = np.asarray(grey, np.uint8)
+    views.append(("denoised", den))
+    views.append(("binarised", np.where(den > _otsu(den), 255, 0).astype(np.uint8)))
+    return views
+
+
+def _otsu(u8: np.ndarray) -> int:
+    """Otsu's threshold of an 8-bit image (the between-class variance's maximum)."""
+    hist = np.bincount(u8.ravel(), minlength=256).astype(np.float64)
+    w = np.cumsum(hist)
+    m = np.cumsum(hist * np.arange(256))
+    total, mean = w[-1], m[-1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        between = (mean * w - m * total) ** 2 / (w * (total - w))
+    return int(np.nanargmax(between))
+
+
+def zxing_read(u8: np.ndarray) -> list[str]:
+    """The texts of the QR codes zxing-cpp finds in an 8-bit grey image."""
+    import zxingcpp
+
+    found = zxingcpp.read_barcodes(np.ascontiguousarray(u8), formats=zxingcpp.BarcodeFormat.QRCode)
+    return [b.text for b in found if b.valid]
+
+
+def read_code(img: np.ndarray, px_per_module: float, reader=zxing_read) -> dict[str, Any]:
+    """What ``reader`` reads from a render (any (H, W) non-negative image): ``text`` (None
+    when it finds no code) and ``view`` (which of ``reader_views`` it came from). The first
+    view that yields a code gives the read."""
+    for name, view in reader_views(img, px_per_module):
+        texts = reader(view)
+        if texts:
+            return {"text": texts[0], "view": name}
+    return {"text": None, "view": None}
+
+
+def crop_code(img: np.ndarray, extent_mm: tuple[float, float], code: TagCode,
+              margin: float = 0.08) -> tuple[np.ndarray, float]:
+    """The code's square of a render over ``extent_mm`` (plus ``margin`` of its side each way,
+    within the image) and its pixels per module."""
+    h, w = img.shape
+    ex, ey = extent_mm
+    x0, y0, x1, y1 = code.box_mm
+    m = margin * (x1 - x0)
+    c0 = max(0, math.floor((x0 - m + ex / 2) / ex * w))
+    c1 = min(w, math.ceil((x1 + m + ex / 2) / ex * w))
+    r0 = max(0, math.floor((ey / 2 - y1 - m) / ey * h))
+    r1 = min(h, math.ceil((ey / 2 - y0 + m) / ey * h))
+    return img[r0:r1, c0:c1], code.module_mm * w / ex
+
+
+def read_render(img: np.ndarray, extent_mm: tuple[float, float], code: TagCode
+                ) -> dict[str, Any]:
+    """One render's read by zxing-cpp: ``text`` read (None: nothing read), ``exact`` (the
+    tag's text exactly) and the ``view`` it was read from (``reader_views``)."""
+    crop, ppm = crop_code(np.asarray(img, np.float64), extent_mm, code)
+    r = read_code(crop, ppm)
+    return {**r, "exact": r["text"] == code.text, "px_per_module": round(ppm, 2)}
+
+
+def add_read(block: dict[str, Any] | None, p: Any, name: str, img: np.ndarray,
+             lamp_mm: float | None = None) -> dict[str, Any]:
+    """``block`` (result.json's ``tag`` block so far, or None) with the read of one more
+    render of the plan ``p`` (``plan.Plan``): a check the design must pass (``reads``), or,
+    with ``lamp_mm``, the design under another lamp (``lamps``, which ``ok`` does not count)."""
+    prm = p.params
+    code = choose_code(prm.tag, prm, p.extent_mm)
+    reads = dict(block["reads"]) if block else {}
+    lamps = list(block["lamps"]) if block else []
+    r = read_render(img, p.extent_mm, code)
+    if lamp_mm is None:
+        reads[name] = r
+    else:
+        lamps.append({"diameter_mm": lamp_mm, **r})
+    return read_block(code, prm, reads, min_module_mm(prm, p.extent_mm), lamps)
+
+
+def read_block(code: TagCode, params: DesignParams, reads: dict[str, dict[str, Any]],
+               limits: dict[str, float], lamps: list[dict[str, Any]] | None = None
+               ) -> dict[str, Any]:
+    """result.json's ``tag`` block: the code and what was read from each render
+    (``reads``: render name -> ``read_render``), with a one-line ``summary`` that says
+    plainly which renders did not read back exactly. ``ok`` only when every one did.
+    ``lamps``: reads of the design under other lamps (``largest_lamp_read_mm``: the largest
+    lamp up to which every one read exactly)."""
+    lamps = sorted(lamps or [], key=lambda r: r["diameter_mm"])
+    largest = None
+    for r in lamps:
+        if not r["exact"]:
+            break
+        largest = r["diameter_mm"]
+    failed = {k: r for k, r in reads.items() if not r["exact"]}
+    if not reads:
+        summary = "The code was not read: no render to read."
+    elif not failed:
+        summary = (f"The code reads back exactly ({code.text!r}) from every render: "
+                   + ", ".join(reads) + ".")
+    else:
+        summary = ("WARNING: the code did not read back exactly from "
+                   + "; ".join(f"{k} (read {'nothing' if r['text'] is None else repr(r['text'])})"
+                               for k, r in failed.items())
+                   + (f". It read exactly from {', '.join(k for k in reads if k not in failed)}."
+                      if len(failed) < len(reads) else ".")
+                   + " Test it with a phone before serving it.")
+    if lamps:
+        summary += (f" Under other lamps it reads up to {largest:g} mm." if largest is not None
+                    else " Under the other lamps tried it does not read.")
+    return {
+        "text": code.text, "version": code.version, "error_correction": code.error,
+        "modules": code.modules, "quiet_zone_modules": QUIET,
+        "module_mm": round(code.module_mm, 3), "side_mm": round(code.side_mm, 2),
+        "box_mm": [round(v, 2) for v in code.box_mm], "min_module_mm": limits,
+        "declared_lamp_mm": params.lamp_diameter_mm, "reader": "zxing-cpp",
+        "reads": reads, "ok": bool(reads) and not failed, "summary": summary,
+        "lamps": lamps, "largest_lamp_read_mm": largest,
+    }
+
+
+# --- the recipe ----------------------------------------------------------------------------
+def scan_markdown(code: TagCode, params: DesignParams, jelly_height_mm: float) -> str:
+    """recipe.md's section on scanning the code: the lamp, its height and the room's light."""
+    lamp = (f"a lamp whose glowing part is at most {params.lamp_diameter_mm:g} mm across"
+            if params.lamp_diameter_mm > 0 else
+            "a small bright lamp: a bare LED or a spotlight, its glowing part a few mm across")
+    x0, y0, x1, y1 = code.box_mm
+    where = ("the whole picture" if abs((x1 - x0) - code.side_mm) < 1e-6 and x0 <= -x1 + 1e-6
+             else "the square at the right of the picture, as seen from above")
+    return "\n".join([
+        "",
+        "## Scanning the code",
+        "",
+        f"The caustic carries a QR code of `{code.text}` (version {code.version}, error "
+        f"correction {code.error}): {where}, {code.side_mm:.0f} mm square with its lit border, "
+        f"modules {code.module_mm:.1f} mm.",
+        "",
+        f"1. Light the jelly with {lamp}, hung {params.light_height_mm:g} mm above the plate "
+        f"({params.light_height_mm - jelly_height_mm:.0f} mm above the jelly's top), straight "
+        "over its centre; a larger lamp or one hung lower blurs the modules together.",
+        "2. Darken the room: switch off the other lights and draw the curtains. Any other light "
+        "on the plate lifts its dark modules and the code fades.",
+        "3. Switch the phone's flash off (it lights the plate evenly and erases the code), hold "
+        "the phone 20 to 30 cm above the plate, tilted a little so that neither it nor your "
+        "hand shades the lamp, and point its camera or QR reader at the light on the plate.",
+        "",
+    ])
