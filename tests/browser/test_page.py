@@ -50,7 +50,9 @@ def test_upload_watch_and_download(server, browser, tmp_path, settings):
     fields = browser.eval("fetch('/api/options').then(r => r.json()).then(o => o.fields"
                           ".map(f => f.name))")
     names = browser.eval("[...document.querySelectorAll('#advanced [name]')].map(e => e.name)")
-    assert sorted(names) == sorted(set(fields) - {"shape", "size_mm", "preset", "printer"})
+    assert sorted(names) == sorted(set(fields) - {"shape", "size_mm", "preset", "printer",
+                                                  "tag"})
+    assert browser.eval("document.getElementById('tag').name") == "tag"  # its own text box
     assert browser.eval("[...document.getElementById('printer').options].map(o => o.value)"
                         ) == ["fdm-0.1", "fdm-0.2", "resin-0.05", "resin-0.025", "ideal"]
     assert "FDM" in browser.eval("document.getElementById('printer-summary').textContent")

@@ -48,8 +48,9 @@ RESOLVED_LINE_MM = {"fdm-0.1": 0.3, "fdm-0.2": 0.3, "resin-0.05": 4.0, "resin-0.
 MAX_TAG_CHARS = 400  # DesignParams.tag's bound; no jelly holds a code this long
 TARGET_PX = 512  # the tag target's height in px (plan resamples it to the render size)
 READ_PX_PER_MODULE = 8  # readers want a few px a module: renders are upsampled to this
-DENOISE_MODULES = 0.25  # the denoising blur, in modules (reader_views)
-FLAT_MODULES = 4.0  # the flat field's scale, in modules
+DENOISE_MODULES = 0.2  # the denoising blur, in modules (reader_views)
+FLAT_MODULES = (2.0, 1.5)  # the flat fields' scales, in modules
+GAMMA = 2.2  # the tone curve of a render shown to a reader
 MIN_PICTURE_SHARE = 0.25  # with a picture, the picture's part of the extent's width
 
 
@@ -246,19 +247,21 @@ def design_target(picture: np.ndarray | None, params: DesignParams) -> np.ndarra
 
 # --- reading -------------------------------------------------------------------------------
 def _to_u8(img: np.ndarray) -> np.ndarray:
-    """A render (flux) as 8-bit grey: the 99th percentile is white."""
+    """A render (linear flux) as a camera's 8-bit picture of it: the 99th percentile white,
+    the sRGB-like gamma of ``images.save_caustic_png`` (a phone's picture has one too)."""
     a = np.asarray(img, np.float64)
     top = float(np.percentile(a, 99.0)) or float(a.max()) or 1.0
-    return (np.clip(a / top, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    return (np.clip(a / top, 0.0, 1.0) ** (1 / GAMMA) * 255.0 + 0.5).astype(np.uint8)
 
 
 def reader_views(img: np.ndarray, px_per_module: float) -> list[tuple[str, np.ndarray]]:
-    """The images a reader is shown, in turn: the render as 8-bit grey; then denoised, as a
-    phone sees the light (a render of finitely many rays is speckled with Monte Carlo noise
-    that the lamp's light has not): blurred by DENOISE_MODULES of a module, divided by its
-    own light at FLAT_MODULES modules (the plate's slow fall-off, which a phone's exposure
-    evens out) and upsampled to READ_PX_PER_MODULE pixels a module; then that binarised at
-    Otsu's threshold."""
+    """The images a reader is shown, in turn: the render as 8-bit grey (``_to_u8``); then
+    denoised, as a phone sees the light (a render of finitely many rays is speckled with
+    Monte Carlo noise that a lamp's light has not): blurred by DENOISE_MODULES of a module,
+    divided by its own light over each of FLAT_MODULES modules (the plate's slow fall-off,
+    which a phone's exposure and its reader's local threshold even out) and upsampled to
+    READ_PX_PER_MODULE pixels a module; then the first of those binarised at Otsu's
+    threshold."""
     from PIL import Image
     from scipy import ndimage
 
@@ -266,15 +269,17 @@ def reader_views(img: np.ndarray, px_per_module: float) -> list[tuple[str, np.nd
     views = [("as is", _to_u8(a))]
     ppm = max(px_per_module, 1e-6)
     soft = ndimage.gaussian_filter(a, DENOISE_MODULES * ppm, mode="nearest")
-    flat = soft / np.maximum(ndimage.gaussian_filter(a, FLAT_MODULES * ppm, mode="nearest"),
-                             1e-12 * max(float(a.max()), 1e-300))
-    grey = Image.fromarray(_to_u8(flat))
     f = READ_PX_PER_MODULE / ppm
-    if f > 1.25:
-        grey = grey.resize((round(a.shape[1] * f), round(a.shape[0] * f)),
-                           Image.Resampling.BILINEAR)
-    den = np.asarray(grey, np.uint8)
-    views.append(("denoised", den))
+    floor = 1e-12 * max(float(a.max()), 1e-300)
+    for flat_modules in FLAT_MODULES:
+        flat = soft / np.maximum(ndimage.gaussian_filter(a, flat_modules * ppm,
+                                                         mode="nearest"), floor)
+        grey = Image.fromarray(_to_u8(flat))
+        if f > 1.25:
+            grey = grey.resize((round(a.shape[1] * f), round(a.shape[0] * f)),
+                               Image.Resampling.BILINEAR)
+        views.append((f"denoised, flat {flat_modules:g}", np.asarray(grey, np.uint8)))
+    den = views[1][1]
     views.append(("binarised", np.where(den > _otsu(den), 255, 0).astype(np.uint8)))
     return views
 
@@ -287,7 +292,9 @@ def _otsu(u8: np.ndarray) -> int:
     total, mean = w[-1], m[-1]
     with np.errstate(divide="ignore", invalid="ignore"):
         between = (mean * w - m * total) ** 2 / (w * (total - w))
-    return int(np.nanargmax(between))
+    if not np.isfinite(between).any():  # one grey level: nothing to split
+        return int(u8.flat[0]) if u8.size else 0
+    return int(np.nanargmax(np.where(np.isfinite(between), between, np.nan)))
 
 
 def zxing_read(u8: np.ndarray) -> list[str]:

@@ -1,0 +1,162 @@
+"""Edible tags (worker/engine/tag.py): the code is made, sized, refused and read back with
+real readers (zxing-cpp, the product's; OpenCV's QRCodeDetector, an independent one)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from tests.conftest import ROOT
+from worker.engine import tag
+from worker.engine.params import DesignParams
+
+URL = "https://tea.example.net/q/7Kp2"  # not a text the project tunes on
+
+
+def _opencv(u8: np.ndarray) -> list[str]:
+    import cv2
+
+    text = cv2.QRCodeDetector().detectAndDecode(np.ascontiguousarray(u8))[0]
+    return [text] if text else []
+
+
+def _u8(img: np.ndarray) -> np.ndarray:
+    return (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+@pytest.mark.parametrize("text", [URL, "JELLY-7Q", "Allergens: milk, egg; gluten free"])
+def test_code_image_reads_exactly_with_two_readers(text):
+    """The drawn code carries exactly the text, dark modules on a lit ground: OpenCV (which
+    does not read inverted codes) reads it too."""
+    prm = DesignParams.from_preset("standard", tag=text)
+    code = tag.plan_tag(prm)
+    img = tag.code_image(code, 8 * (code.modules + 2 * tag.QUIET))
+    assert tag.zxing_read(_u8(img)) == [text]
+    assert _opencv(_u8(img)) == [text]
+    q = 8 * tag.QUIET
+    assert img[:q].min() == 1.0 and img[:, -q:].min() == 1.0  # the lit quiet zone
+    assert img[q:q + 8, q:q + 8].max() == 0.0  # the finder's dark corner module
+
+
+def test_inverted_code_is_not_read_by_opencv():
+    """Why the code is drawn dark on lit: the inverse is what OpenCV does not read (the
+    issue's first finding), so a test of the drawing above can fail."""
+    code = tag.plan_tag(DesignParams.from_preset("standard", tag=URL))
+    img = 1.0 - tag.code_image(code, 8 * (code.modules + 2 * tag.QUIET))
+    assert _opencv(_u8(img)) == []
+
+
+def test_size_follows_jelly_lamp_and_printer():
+    base = DesignParams.from_preset("standard", tag=URL)
+    limits = tag.min_module_mm(base, tag.tag_extent(base, None))
+    assert limits["module"] == max(limits["render"], limits["lamp"], limits["printer"],
+                                   limits["floor"])
+    # the README's blur, D z / ((H - z) n), twice: a 30 mm lamp at 300 mm over this jelly
+    lamp = base.model_copy(update={"lamp_diameter_mm": 30.0})
+    z = 52.0  # the default hemisphere's height (diameter 104)
+    want = 2 * 30.0 * z / ((300.0 - z) * 1.35)
+    assert tag.min_module_mm(lamp, tag.tag_extent(lamp, None))["lamp"] == pytest.approx(
+        want, rel=1e-3)
+    code = tag.plan_tag(base)
+    assert (code.version, code.error) == (3, "Q")  # the smallest version, then the strongest
+    assert code.module_mm >= limits["module"]
+    short = tag.plan_tag(DesignParams.from_preset("standard", tag="JELLY-7Q"))
+    assert (short.version, short.error) == (1, "H")
+    # a resin master's finish resolves only millimetre lines: no code fits
+    with pytest.raises(tag.TagTooLong, match="no QR code fits"):
+        tag.plan_tag(DesignParams.from_preset("standard", tag="JELLY-7Q", printer="resin-0.05"))
+
+
+def test_too_long_names_the_longest_text_that_fits():
+    text = "https://shop.example.org/menus/" + "abcdefghij" * 30
+    prm = DesignParams.from_preset("standard", tag=text, shape="cube")
+    with pytest.raises(tag.TagTooLong) as err:
+        tag.plan_tag(prm)
+    msg = str(err.value)
+    assert isinstance(err.value, ValueError)
+    n = int(msg.split("the longest start of this text that fits is ")[1].split()[0])
+    assert repr(text[:n]) in msg
+    tag.plan_tag(prm.model_copy(update={"tag": text[:n]}))  # that one fits ...
+    with pytest.raises(tag.TagTooLong):  # ... and one character more does not
+        tag.plan_tag(prm.model_copy(update={"tag": text[:n + 1]}))
+
+
+def test_picture_and_code_side_by_side():
+    rng = np.random.default_rng(3)
+    picture = rng.random((90, 120))
+    prm = DesignParams.from_preset("standard", tag="JELLY-7Q")
+    target = tag.design_target(picture, prm)
+    h, w = target.shape
+    assert w / h == pytest.approx(120 / 90 + 1, abs=0.01)
+    code, left = target[:, w - h:], target[:, : w - h]
+    assert tag.zxing_read(_u8(code)) == ["JELLY-7Q"]
+    from worker.engine.images import resize_to
+
+    assert np.corrcoef(left.ravel(), resize_to(picture, left.shape).ravel())[0, 1] > 0.95
+
+
+def test_read_render_says_when_it_does_not_read():
+    prm = DesignParams.from_preset("standard", tag="JELLY-7Q")
+    code = tag.plan_tag(prm)
+    ext = tag.tag_extent(prm, None)
+    other = tag.plan_tag(prm.model_copy(update={"tag": "JELLY-8Q"}))
+    wrong = tag.read_render(tag.code_image(other, 256), ext, code)
+    assert wrong == {**wrong, "text": "JELLY-8Q", "exact": False}
+    blank = tag.read_render(np.ones((256, 256)), ext, code)
+    assert blank["text"] is None and not blank["exact"]
+    block = tag.read_block(code, prm, {"exported": blank}, tag.min_module_mm(prm, ext))
+    assert block["ok"] is False and "WARNING" in block["summary"] and "read nothing" in \
+        block["summary"]
+
+
+def test_noisy_render_reads_after_denoising():
+    """A render of few rays per pixel (Poisson noise, 6 px a module) is read by the denoised
+    view, not as it is: what reader_views is for."""
+    prm = DesignParams.from_preset("standard", tag=URL)
+    code = tag.plan_tag(prm)
+    ext = tag.tag_extent(prm, None)
+    clean = tag.code_image(code, 256) * 0.9 + 0.1
+    noisy = np.random.default_rng(0).poisson(clean * 3.0) / 3.0
+    r = tag.read_render(noisy, ext, code)
+    assert r["exact"] and r["view"] != "as is"
+
+
+def test_cli_refuses_a_too_long_tag(tmp_path):
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "worker.cli", "design", "--tag", "x" * 390,
+                        "--shape", "cube", "--out", str(out)], cwd=ROOT, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert "too long for this jelly" in r.stderr and "Traceback" not in r.stderr
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_small_design_reads_its_own_code(tmp_path):
+    """A reduced standard design of a short code alone: its verification render of
+    jelly.stl reads back exactly, and result.json's tag block says so."""
+    out = tmp_path / "d"
+    r = subprocess.run([
+        sys.executable, "-m", "worker.cli", "design", "--tag", "EC-25", "--out", str(out),
+        "--render-res", "128", "--heightmap-res", "128", "--upsampling-steps", "2",
+        "--iterations", "120", "--spp", "8", "--mesh-res", "256", "--verify-spp", "32",
+        "--no-verify-printed", "--dessert-px", "0", "--quiet"],
+        cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads((out / "result.json").read_text())
+    t = res["tag"]
+    assert (t["text"], t["version"]) == ("EC-25", 1)
+    assert t["reads"]["exported"]["text"] == "EC-25" and t["ok"], t["summary"]
+    # read independently, by OpenCV, from the product's own caustic.npy
+    from worker.engine.plan import plan
+
+    prm = DesignParams.model_validate(res["params"])
+    p = plan(tag.design_target(None, prm), prm)
+    crop, ppm = tag.crop_code(np.load(out / "caustic.npy"), p.extent_mm,
+                              tag.choose_code(prm.tag, prm, p.extent_mm))
+    assert any(_opencv(v) == ["EC-25"] for _, v in tag.reader_views(crop, ppm))
+    assert "Scanning the code" in (out / "recipe.md").read_text()
