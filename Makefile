@@ -26,13 +26,16 @@ lint: setup
 
 ## Speed and fidelity per preset; every shape x the shipped targets; the printed result per
 ## printer profile (as designed, printed raw, printed and finished) and the line-width chart;
-## the lamp chart (correlation and SSIM against lamp diameter, designs for a point and a lamp).
+## the lamp chart (correlation and SSIM against lamp diameter, designs for a point and a lamp);
+## edible tags (issue 25's judge: zxing-cpp and OpenCV read the code, as is and from a phone).
 bench: setup
 	$(PY) benchmarks/run.py
 	$(PY) benchmarks/matrix.py
 	$(PY) benchmarks/printing.py
 	$(PY) benchmarks/printed_judge.py
 	$(PY) benchmarks/lamp.py
+	@scripts/setup.sh --test  # the test extra has OpenCV, the tag judge's second reader
+	nice -n 5 $(PY) benchmarks/tags.py
 
 ## Status polls while a design runs: p50/p99 and req/s at 200 polls/s from 50 clients.
 bench-polls: setup
