@@ -61,6 +61,7 @@ JUDGE_MAX_PX = 720
 JUDGE_LAMP_MM = 5.0
 TILT_DEG = 15.0
 JPEG_QUALITY = 70
+PHONE_SCALE = 2  # the phone's pixels across the plate, per render pixel
 
 
 def tone(img, metered, white_percentile: float = 99.5):
@@ -87,12 +88,15 @@ def denoised(img, px_per_module: float):
 
 def phone(u8, px_per_module: float, seed: int):
     """A simulated phone capture of an 8-bit picture of the plate: seen 15 degrees off the
-    normal (a pinhole camera at 1.5 picture widths, tilted about the x axis), defocused by a
-    disk a third of a module across, with shot noise (a full well of 200 electrons at
-    white) and read noise (2 of 255), saved as JPEG at quality 70 and decoded."""
+    normal (a pinhole camera at 1.5 picture widths, tilted about the x axis) by a sensor of
+    PHONE_SCALE times the render's pixels across, defocused by a disk a third of a module
+    across, with shot noise (a full well of 200 electrons at white) and read noise (2 of
+    255), saved as JPEG at quality 70 and decoded."""
     import cv2
     import numpy as np
 
+    u8 = cv2.resize(u8, None, fx=PHONE_SCALE, fy=PHONE_SCALE, interpolation=cv2.INTER_LINEAR)
+    px_per_module *= PHONE_SCALE
     h, w = u8.shape
     f = 1.5 * max(h, w)
     t = math.radians(TILT_DEG)
@@ -151,7 +155,7 @@ def run_case(name: str, a: argparse.Namespace) -> dict:
     from worker.engine.verify import verify_printed
 
     shape, text, with_picture = CASES[name]
-    params = DesignParams.from_preset(a.preset, shape=shape, tag=text)
+    params = DesignParams.from_preset(a.preset, shape=shape, tag=text, **a.overrides)
     picture = images.load_target(PICTURE) if with_picture else None
     target = design_target(picture, params)
     p = plan(target, params)
@@ -258,7 +262,18 @@ def main(argv: list[str] | None = None) -> int:
                     "the one its result.json recorded)")
     ap.add_argument("--work", default=str(ROOT / "benchmarks" / "out" / "tags"))
     ap.add_argument("--results", default=str(ROOT / "benchmarks" / "results-tags"))
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="a design parameter for every case (DesignParams field, as the API's "
+                    "form parses it), e.g. --set smoothing=3e7")
     a = ap.parse_args(argv)
+    from app.core.form import SPECS, parse_value
+
+    a.overrides = {}
+    for item in a.set:
+        k, _, v = item.partition("=")
+        if k not in SPECS:
+            ap.error(f"--set {item}: {k!r} is not a design parameter")
+        a.overrides[k] = parse_value(SPECS[k], v)
     names = [c.strip() for c in a.cases.split(",") if c.strip()]
     unknown = [n for n in names if n not in CASES]
     if unknown:
@@ -295,8 +310,8 @@ def _markdown(rows: list[dict], a: argparse.Namespace) -> str:
              "readers zxing-cpp (Z) and OpenCV (O), as is / phone capture "
              f"({TILT_DEG:g} deg tilt, defocus, noise, JPEG q{JPEG_QUALITY}); "
              "a cell is Z as is, O as is, Z phone, O phone (+ exact, - not read or wrong)", "",
-             "| case | code | exported | printed + finished | lamp 5 mm | denoised (Z, O; "
-             "diagnostic) | design's own reads | SSIM vs target.png | wall |",
+             "| case | code | exported | printed + finished | lamp 5 mm | denoised, ZO: exported, "
+             "lamp, printed (diagnostic) | design's own reads | SSIM vs target.png | wall |",
              "|" + " --- |" * 9]
     for r in rows:
         if "reads" not in r:
