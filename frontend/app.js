@@ -225,6 +225,7 @@ $("job-form").addEventListener("submit", async (ev) => {
   if (!$("image").files[0] && !$("tag").value) { showError($("form-error"), "Choose a picture, write a tag's text, or both."); return; }
   const data = new FormData($("job-form"));
   for (const [k, v] of [...data.entries()]) if (v === "") data.delete(k);  // the preset decides
+  if (!$("image").files[0]) data.delete("image");  // a tag alone: no empty file part
   $("submit").disabled = true;
   try {
     const job = await api("/api/jobs", { method: "POST", body: data, headers: authHeaders() });
