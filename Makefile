@@ -27,7 +27,8 @@ lint: setup
 ## Speed and fidelity per preset; every shape x the shipped targets; the printed result per
 ## printer profile (as designed, printed raw, printed and finished) and the line-width chart;
 ## the lamp chart (correlation and SSIM against lamp diameter, designs for a point and a lamp);
-## the whole plate per shape and kind of picture (share of the light in the picture, the peak around it).
+## the whole plate per shape and kind of picture (share of the light in the picture, the peak around it);
+## edible tags (issue 25's judge: zxing-cpp and OpenCV read the code, as is and from a phone).
 bench: setup
 	$(PY) benchmarks/run.py
 	$(PY) benchmarks/matrix.py
@@ -35,6 +36,8 @@ bench: setup
 	$(PY) benchmarks/printed_judge.py
 	$(PY) benchmarks/lamp.py
 	$(PY) benchmarks/plate.py --printed
+	@scripts/setup.sh --test  # the test extra has OpenCV, the tag judge's second reader
+	nice -n 5 $(PY) benchmarks/tags.py
 
 ## Status polls while a design runs: p50/p99 and req/s at 200 polls/s from 50 clients.
 bench-polls: setup
