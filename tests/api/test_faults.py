@@ -159,7 +159,7 @@ def test_killed_worker_job_resumes_on_the_other(cluster):
 
     killed_at = time.monotonic()
     c.kill_worker(name, horse)
-    assert not alive(horse)
+    wait_for(lambda: not alive(horse), 10, 0.05, what="the killed work horse to die")
 
     def resumed():
         info = _info(base, job_id, auth)

@@ -46,9 +46,13 @@ def test_result_records_the_lamp_and_judges_the_picture_under_it(lamp_design):
     p = plan(np.asarray(Image.open(out / "target.png"), np.float64) / 255.0, prm)
     jelly = trimesh.load(out / "jelly.stl", force="mesh")
     scene = MeshScene(np.asarray(jelly.vertices), np.asarray(jelly.faces), prm.ior)
-    args = (prm.light_height_mm, p.extent_mm, p.image_hw, prm.verify_spp)
-    under = scene.render(*args, seed=prm.seed + 1, lamp_diameter_mm=10.0).image
-    point = scene.render(*args, seed=prm.seed + 1).image
+    # the verification renders the plate window with the picture's rays and keeps the
+    # picture's pixels
+    win = p.plate
+    args = (prm.light_height_mm, win.extent_mm, win.image_hw,
+            prm.verify_spp * win.picture_pixels / np.prod(win.image_hw))
+    under = win.crop(scene.render(*args, seed=prm.seed + 1, lamp_diameter_mm=10.0).image)
+    point = win.crop(scene.render(*args, seed=prm.seed + 1).image)
     # the design's verification is that render under the 10 mm lamp (the same rays), judged
     # as every figure is (blurred 1 px) ...
     from scipy import ndimage
@@ -75,8 +79,10 @@ def test_tolerance_is_after_the_best_shift_and_scale_with_lamp_sizes(lamp_design
     off = next(c for c in tol["cases"] if c["case"] == "lamp 5 mm off axis")
     assert -2.0 < off["shift_mm"][0] < -0.4 and abs(off["shift_mm"][1]) < 0.5
     # a 20 mm lamp blurs the picture more than a point
-    sizes = {r["diameter_mm"]: r["correlation"] for r in tol["lamp_sizes"]}
-    assert sizes[20.0] < sizes[0.0] - 0.03
+    # (judged blurred 1 px, as every figure is; the blur shows most in SSIM)
+    rows = {r["diameter_mm"]: r for r in tol["lamp_sizes"]}
+    assert rows[20.0]["ssim"] < rows[0.0]["ssim"] - 0.03
+    assert rows[20.0]["correlation"] < rows[0.0]["correlation"] - 0.01
     largest = tol["largest_lamp_mm"]
     assert largest is None or 0.0 <= largest <= 20.0
     assert "shift and scale" in tol["summary"] and "20 mm" in tol["summary"]

@@ -396,7 +396,9 @@ def test_last_level_renders_the_finished_print_and_the_exported_top_in_turn(prin
         return
     rng = np.random.default_rng(1)
     h = mi.TensorXf(rng.normal(0.0, 0.05, (24, 24)).astype(np.float32))
-    a, b, c = (np.asarray(r.render(h).numpy(), np.float64) for _ in range(3))
+    # the picture's pixels of each view's plate window (the light beside the picture is the
+    # footprint's outline, alike in every view)
+    a, b, c = (p.plate.crop(np.asarray(r.render(h).numpy(), np.float64)) for _ in range(3))
     finished = np.asarray(views[0].render(h, sample_set=0).numpy(), np.float64)
     exported = np.asarray(views[1].render(h, sample_set=1).numpy(), np.float64)
     # the printed-and-finished view levels the fine relief: its picture differs from the
