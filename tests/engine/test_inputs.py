@@ -128,13 +128,13 @@ def run_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     (lambda p: p.write_bytes(png_bytes(np.full((64, 64), 200, np.uint8))),
      ["--shape", "cube", "--size", "300"], "out of range"),
 ])
-def test_cli_bad_input_exits_nonzero_without_traceback(tmp_path, make_input, extra, words):
+def test_cli_bad_input_exits_2_without_traceback(tmp_path, make_input, extra, words):
     target = tmp_path / "t.png"
     make_input(target)
     out = tmp_path / "out"
     r = run_cli("design", str(target), "--out", str(out), "--preset", "draft", *extra,
                 cwd=tmp_path)
-    assert r.returncode != 0
+    assert r.returncode == 2, (r.returncode, r.stderr)  # a usage error, as argparse's own
     assert words in r.stderr
     assert "Traceback" not in r.stderr
     assert not out.exists(), "a refused request must not leave an output folder"
