@@ -56,10 +56,29 @@ def test_off_and_unwritable_folders_still_build(tmp_path, monkeypatch):
 
 
 def test_keeps_the_most_recently_used(folder, monkeypatch):
+    """Reading an entry makes it the most recently used: the entry evicted is the one least
+    recently read or written, not the first written. The entries' times are set apart by hand
+    (a minute each), so the order does not rest on the clock's resolution."""
+    import os
+    import time
+
     monkeypatch.setattr(cache, "MAX_ENTRIES", 2)
     calls: list[int] = []
-    for k in range(4):
+    paths = []
+    for k in range(2):
         cache.cached_arrays("t", (k,), ("cache",), _builder(calls, float(k)))
-    assert len(list(folder.glob("*.npz"))) == 2
-    cache.cached_arrays("t", (3,), ("cache",), _builder(calls, 9.0))
-    assert len(calls) == 4  # the newest is kept
+        (new,) = set(folder.glob("*.npz")) - set(paths)
+        paths.append(new)
+    long_ago = time.time() - 3600
+    for age, path in enumerate(paths):  # entry 0 written first, entry 1 a minute later
+        os.utime(path, (long_ago + 60 * age, long_ago + 60 * age))
+    read = cache.cached_arrays("t", (0,), ("cache",), _builder(calls, 7.0))
+    assert len(calls) == 2 and read["a"][1] == 0.0  # from disk: now the most recently used
+    cache.cached_arrays("t", (2,), ("cache",), _builder(calls, 2.0))  # over the limit
+    assert len(calls) == 3 and len(list(folder.glob("*.npz"))) == 2
+    assert paths[0].exists(), "the entry read last was evicted (first written, not LRU)"
+    assert not paths[1].exists()
+    again = cache.cached_arrays("t", (0,), ("cache",), _builder(calls, 8.0))
+    assert len(calls) == 3 and again["a"][1] == 0.0
+    cache.cached_arrays("t", (1,), ("cache",), _builder(calls, 1.0))
+    assert len(calls) == 4  # the least recently used one was built anew
