@@ -6,6 +6,7 @@ from __future__ import annotations
 import base64
 import hashlib
 import hmac
+import inspect
 import json
 import threading
 import time
@@ -60,12 +61,16 @@ def receiver():
     r.close()
 
 
-def test_webhook_signed_and_retried(client, settings, start_worker, monkeypatch, receiver):
+BACKOFF_S = [1.0, 2.0]
+
+
+def test_webhook_signed_and_retried(client, settings, start_worker, monkeypatch, receiver,
+                                    redis_conn):
     from app.core.config import get_settings
 
     monkeypatch.setenv("EDIBLE_CAUSTICS_WEBHOOK_ALLOW_PRIVATE", "true")
     monkeypatch.setenv("EDIBLE_CAUSTICS_WEBHOOK_PORTS", "[]")  # the receiver's random port
-    monkeypatch.setenv("EDIBLE_CAUSTICS_WEBHOOK_BACKOFF_S", "[1.0, 2.0]")
+    monkeypatch.setenv("EDIBLE_CAUSTICS_WEBHOOK_BACKOFF_S", json.dumps(BACKOFF_S))
     files = {"image": ("t.png", target_png(), "image/png")}
     # a shared service refuses callbacks into its own network
     r = client.post("/api/jobs", data={"preset": "draft", "callback_url": receiver.url},
@@ -91,5 +96,20 @@ def test_webhook_signed_and_retried(client, settings, start_worker, monkeypatch,
     assert h1["webhook-id"] == h2["webhook-id"]  # the same message, retried
     assert abs(int(h2["webhook-timestamp"]) - time.time()) < 60
     assert t2 - t1 >= 0.9  # the first back-off
-    time.sleep(1.5)
-    assert len(receiver.got) == 2  # delivered: no more tries
+    # delivered: its message is gone and nothing of it is due again (the sender deletes the
+    # message just after the receiver's answer, hence the bounded wait; one scheduled again
+    # is kept until its tries run out, two seconds on)
+    from worker.webhooks import BODY_KEY, DUE_KEY, Sender
+
+    msg_id = h2["webhook-id"]
+    wait_for(lambda: not redis_conn.exists(BODY_KEY.format(msg_id)), 10,
+             what="the delivered message's removal")
+    assert redis_conn.zscore(DUE_KEY, msg_id) is None, "a delivered webhook is due again"
+    assert len(receiver.got) == 2, "a delivered webhook was sent again"
+    # and no further try comes within the whole schedule: the longest back-off, one tick of
+    # the sender, and a margin for this shared machine
+    quiet_s = max(BACKOFF_S) + inspect.signature(Sender).parameters["interval_s"].default + 1.0
+    deadline = time.monotonic() + quiet_s
+    while time.monotonic() < deadline and len(receiver.got) == 2:
+        time.sleep(0.1)
+    assert len(receiver.got) == 2, "a delivered webhook was sent again"
