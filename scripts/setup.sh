@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Sets up everything on a fresh Debian/Ubuntu machine: a libLLVM that Dr.Jit accepts,
-# (with --test) Chromium for the browser tests, PrusaSlicer for the slicing tests, and the Python virtual environment.
+# (with --test) Chromium for the browser tests, PrusaSlicer for the slicing tests, a compose client
+# for the compose file's check, and the Python virtual environment.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 want_test=0; [ "${1:-}" = "--test" ] && want_test=1
@@ -24,6 +25,10 @@ if [ $want_test = 1 ]; then
   command -v chromium >/dev/null || need+=(chromium)
   command -v redis-server >/dev/null || need+=(redis-server)
   command -v prusa-slicer >/dev/null || need+=(prusa-slicer)
+  # a compose client to validate docker-compose.yml (tests/api/test_deploy.py): Debian's
+  # docker-compose (v1; `config` needs no daemon) where the v2 plugin is absent
+  command -v docker-compose >/dev/null || docker compose version >/dev/null 2>&1 \
+    || need+=(docker-compose)
 fi
 PY=${PYTHON:-python3}
 if ! "$PY" -c "import venv, ensurepip" >/dev/null 2>&1; then need+=(python3-venv); fi

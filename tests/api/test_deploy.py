@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 
@@ -11,6 +12,8 @@ from tests.conftest import ROOT
 
 
 def _compose() -> list[str] | None:
+    """The v2 plugin (``docker compose``) where it works, else Debian's v1 ``docker-compose``;
+    both validate a file with ``config`` and no daemon."""
     if shutil.which("docker"):
         r = subprocess.run(["docker", "compose", "version"], capture_output=True, timeout=30)
         if r.returncode == 0:
@@ -23,7 +26,10 @@ def _compose() -> list[str] | None:
 def test_compose_file_is_valid():
     cmd = _compose()
     if cmd is None:
-        pytest.skip("no docker compose client installed (apt-get install docker-compose)")
+        why = "no docker compose client installed (scripts/setup.sh --test installs one)"
+        if os.environ.get("CI"):  # CI ran setup.sh --test: a missing client is a failure there
+            pytest.fail(why)
+        pytest.skip(why)
     r = subprocess.run([*cmd, "-f", "docker-compose.yml", "config", "-q"], cwd=ROOT,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
