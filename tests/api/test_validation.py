@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import re
 import subprocess
 import sys
 
@@ -27,6 +28,13 @@ def _detail_text(r) -> str:
     return d if isinstance(d, str) else " ".join(f"{e['loc']} {e['msg']}" for e in d)
 
 
+def _image_error(r) -> str:
+    """The one 422 error's message, which must be about the upload (``image``) alone."""
+    d = r.json()["detail"]
+    assert r.status_code == 422 and [e["loc"] for e in d] == [["body", "image"]], d
+    return d[0]["msg"]
+
+
 def _nothing_queued(settings, redis_conn) -> bool:
     from rq import Queue
 
@@ -36,8 +44,7 @@ def _nothing_queued(settings, redis_conn) -> bool:
 
 def test_not_an_image(client, settings, redis_conn):
     r = _post(client, files={"image": ("t.png", b"hello, this is text" * 10, "image/png")})
-    assert r.status_code == 422
-    assert "image" in _detail_text(r)
+    assert "not an image" in _image_error(r)
     assert _nothing_queued(settings, redis_conn)
 
 
@@ -70,15 +77,16 @@ def test_oversized_pixels(client, settings):
     client.app.dependency_overrides[get_settings] = lambda: settings.model_copy(
         update={"max_image_px": 64})
     r = _post(client)  # the target is 96 x 96
-    assert r.status_code == 422
-    assert "image" in _detail_text(r) and "96" in _detail_text(r)
+    msg = _image_error(r)
+    assert "96 x 96 pixels" in msg and re.search(r"\b64\b", msg), msg  # what it is, the limit
 
 
 def test_too_small_pixels(client):
     buf = io.BytesIO()
     Image.fromarray(np.full((8, 8), 200, np.uint8)).save(buf, format="PNG")
     r = _post(client, files={"image": ("t.png", buf.getvalue(), "image/png")})
-    assert r.status_code == 422 and "image" in _detail_text(r)
+    msg = _image_error(r)
+    assert "8 x 8 pixels" in msg and "at least 32" in msg, msg  # the documented minimum
 
 
 def test_unknown_shape(client):
