@@ -98,12 +98,18 @@ def test_smoothing_term_lowers_laplacian_energy():
     assert e_smooth < 0.7 * e_rough, (e_smooth, e_rough)
 
 
+MOLD_WALL_MM = 6.0
+
+
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory):
     out = tmp_path_factory.mktemp("design")
     events: list[Progress] = []
-    # the verification's rays per pixel as standard's: the reported figures' convention
-    result = design(ring_target(), tiny(shape="hemisphere", verify_spp=64), out,
+    # the verification's rays per pixel as standard's: the reported figures' convention;
+    # mold walls other than build_mold's own default, so a design that drops its
+    # mold_wall_mm (or fixes a wall) shows in the mold's size
+    result = design(ring_target(), tiny(shape="hemisphere", verify_spp=64,
+                                        mold_wall_mm=MOLD_WALL_MM), out,
                     on_progress=events.append)
     return out, result, events
 
@@ -162,6 +168,25 @@ def test_exported_jelly_and_mold_are_watertight_and_agree(finished):
             {k: want[k] for k in ("watertight", "is_volume", "bodies", "triangles")}
         assert got["volume_ml"] == pytest.approx(want["volume_ml"], rel=1e-6)
         assert got["bbox_mm"] == pytest.approx(want["bbox_mm"], abs=1e-4)
+
+
+def test_mold_walls_are_the_designs_mold_wall_mm(finished):
+    """The mold's outer size is the jelly's footprint (about the centre) + two walls of the
+    design's mold_wall_mm, and its height the jelly's + one wall, in whole 0.2 mm layers."""
+    out, result, _ = finished
+    assert result["params"]["mold_wall_mm"] == MOLD_WALL_MM
+    jelly = trimesh.load(out / "jelly.stl", force="mesh")
+    mold = trimesh.load(out / "mold.stl", force="mesh")
+    lo, hi = jelly.bounds
+    size = mold.bounds[1] - mold.bounds[0]
+    for axis in (0, 1):
+        half = max(abs(lo[axis]), abs(hi[axis]))
+        assert size[axis] == pytest.approx(2 * half + 2 * MOLD_WALL_MM, abs=1e-3), axis
+        # the jelly is centred, so that is its own width + 2 walls, within the centring
+        assert size[axis] == pytest.approx(hi[axis] - lo[axis] + 2 * MOLD_WALL_MM, abs=1.0)
+    height = hi[2] - lo[2] + MOLD_WALL_MM
+    assert height - 1e-6 <= size[2] < height + 0.2 + 1e-6
+    assert result["mold"]["bbox_mm"] == pytest.approx(list(size), abs=1e-3)
 
 
 def test_caustic_of_the_exported_mesh_shows_the_target(finished):
