@@ -71,9 +71,7 @@ def test_tolerance_is_after_the_best_shift_and_scale_with_lamp_sizes(lamp_design
     tol = result["tolerance"]
     assert tol["lamp_diameter_mm"] == 10.0
     assert [r["diameter_mm"] for r in tol["lamp_sizes"]] == [0.0, 3.0, 5.0, 10.0, 20.0]
-    for row in (*tol["cases"], *tol["lamp_sizes"]):
-        assert -1.0 <= row["correlation"] <= 1.0 and len(row["shift_mm"]) == 2
-        assert 0.75 <= row["scale"] <= 1.25
+    assert all(len(row["shift_mm"]) == 2 for row in (*tol["cases"], *tol["lamp_sizes"]))
     # the lamp 5 mm off the axis moves the picture the other way (-x), by about
     # 5 z / ((H - z) n) mm: 5 * 67 / (233 * 1.35) = 1.1 mm for the 67 mm cube
     off = next(c for c in tol["cases"] if c["case"] == "lamp 5 mm off axis")
@@ -86,6 +84,58 @@ def test_tolerance_is_after_the_best_shift_and_scale_with_lamp_sizes(lamp_design
     largest = tol["largest_lamp_mm"]
     assert largest is None or 0.0 <= largest <= 20.0
     assert "shift and scale" in tol["summary"] and "20 mm" in tol["summary"]
+
+
+def _aligned_correlation(image: np.ndarray, target: np.ndarray, extent_mm, shift_mm, scale
+                         ) -> float:
+    """An independent reference for a tolerance row's correlation: the picture resampled by
+    scipy's map_coordinates at the row's shift and scale (align's convention, image(s q +
+    shift) ~ target(q), row 0 the +y edge), correlated by numpy's corrcoef."""
+    from scipy import ndimage
+
+    H, W = target.shape
+    rows, cols = np.mgrid[0:H, 0:W].astype(np.float64)
+    src_r = (H - 1) / 2 + scale * (rows - (H - 1) / 2) - shift_mm[1] / (extent_mm[1] / H)
+    src_c = (W - 1) / 2 + scale * (cols - (W - 1) / 2) + shift_mm[0] / (extent_mm[0] / W)
+    warped = ndimage.map_coordinates(np.asarray(image, np.float64), [src_r, src_c], order=1,
+                                     mode="constant", cval=0.0)
+    return float(np.corrcoef(warped.ravel(), np.asarray(target, np.float64).ravel())[0, 1])
+
+
+def test_tolerance_rows_are_the_correlation_at_their_shift_and_scale(lamp_design):
+    """Each row's correlation is the picture's at the shift and scale it reports (checked by
+    an independent resampling), that scale is the best one near it, and aligning never
+    scores below the picture as it is: for the design's own lamp (its verification render,
+    caustic.npy) and for the lamp 5 mm off the axis (rendered here again, same rays)."""
+    import trimesh
+
+    from worker.engine.design import plan
+    from worker.engine.mitsuba_render import MeshScene
+    from worker.engine.params import DesignParams
+
+    out, result = lamp_design
+    tol = result["tolerance"]
+    prm = DesignParams(**result["params"])
+    p = plan(np.asarray(Image.open(out / "target.png"), np.float64) / 255.0, prm)
+    target = p.target
+    own = next(r for r in tol["lamp_sizes"] if r["diameter_mm"] == 10.0)
+    assert {k: v for k, v in own.items() if k != "diameter_mm"} == tol["designed"]
+    jelly = trimesh.load(out / "jelly.stl", force="mesh")
+    scene = MeshScene(np.asarray(jelly.vertices), np.asarray(jelly.faces), prm.ior)
+    off = scene.render(prm.light_height_mm, p.extent_mm, p.image_hw, tol["rays_per_pixel"],
+                       seed=prm.seed + 3, light_offset_mm=(5.0, 0.0),
+                       lamp_diameter_mm=10.0).image
+    case = next(c for c in tol["cases"] if c["case"] == "lamp 5 mm off axis")
+    for row, image in ((own, np.load(out / "caustic.npy")), (case, np.asarray(off))):
+        at = _aligned_correlation(image, target, p.extent_mm, row["shift_mm"], row["scale"])
+        # the row's figures are rounded (shift to 0.01 mm, correlation to 1e-4)
+        assert row["correlation"] == pytest.approx(at, abs=3e-3), (row, at)
+        plain = float(np.corrcoef(np.ravel(image), target.ravel())[0, 1])
+        assert row["correlation"] >= plain - 1e-3, (row, plain)
+        for ds in (-0.05, 0.05):  # no better scale beside it (Nelder-Mead's tolerance 0.02)
+            near = _aligned_correlation(image, target, p.extent_mm, row["shift_mm"],
+                                        row["scale"] + ds)
+            assert near <= at + 2e-3, (row, ds, near, at)
 
 
 def test_recipe_and_result_carry_the_lamp_guidance(lamp_design):

@@ -306,15 +306,34 @@ def test_design_reports_its_print_block_and_printed_pictures(tmp_path) -> None:
     assert pb == {"printer": "fdm-0.2", "layer_mm": 0.2, "layer_axis": "x",
                   "layer_origin_mm": -15.0,
                   "finish": {"kind": "levelling-coat", "sigma_mm": 0.2}}
+    # each printed figure is the correlation of its picture with the target, as read back
+    # from its PNG (tone map undone; the 8 bits and the 99.5 % white point cost ~0.01)
+    from PIL import Image
+
+    from worker.engine.design import plan
+
+    planned = plan(target, params)
+    want = planned.target.ravel()
     for k in ("raw", "finished"):
-        assert -1 <= res["printed"][k]["correlation"] <= 1
+        png = np.asarray(Image.open(tmp_path / f"caustic_{k}.png"), np.float64) / 255.0
+        ref = float(np.corrcoef((png ** 2.2).ravel(), want)[0, 1])
+        assert res["printed"][k]["correlation"] == pytest.approx(ref, abs=0.03), (k, ref)
     assert (tmp_path / "caustic_raw.png").is_file()
     assert (tmp_path / "caustic_finished.png").is_file()
     assert res["printed"]["finished"]["correlation"] > res["printed"]["raw"]["correlation"], \
         "the finish levels the standing layers' steps"
     t = res["tolerance"]
     assert len(t["cases"]) == 5 and t["summary"]
-    assert all(-1 <= c["correlation"] <= 1 for c in t["cases"])
+    # the designed row is the verification render's (caustic.npy) correlation at its own
+    # shift and scale, by an independent resampling; the summary quotes every case's figure
+    from tests.engine.test_lamp_design import _aligned_correlation
+
+    d = t["designed"]
+    ref = _aligned_correlation(np.load(tmp_path / "caustic.npy"), planned.target,
+                               planned.extent_mm, d["shift_mm"], d["scale"])
+    assert d["correlation"] == pytest.approx(ref, abs=3e-3), (d, ref)
+    for c in t["cases"]:
+        assert f"{c['case']}: {c['correlation']:.2f} (moved" in t["summary"], c
     assert res["optimizer_vs_mesh"]["optimizer_sees"] == \
         "printed and finished, and as exported, in turn"
 
