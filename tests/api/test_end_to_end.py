@@ -153,10 +153,15 @@ def test_killed_work_horse_is_requeued_then_fails(client, start_worker, settings
     assert _status(client, job_id)["status"] == "failed"
 
 
-def test_cancel_inside_a_long_render(client, start_worker, api_key):
+def test_cancel_inside_a_long_render(client, start_worker, api_key, redis_conn):
     """Cancel while the design sits in one long call that never returns to the iteration
     loop (the verification render, 65536 rays a pixel): the work horse's watcher stops it
-    within seconds, the job ends cancelled (not re-queued, not failed), the worker lives."""
+    inside that call, the job ends cancelled (not re-queued, not failed), the worker lives.
+    Judged by what was done, not by the clock: the optimisation and the export had ended, the
+    verification never did, and RQ stopped the job (a design that reached its own cancel
+    check after the render would end RQ's job as finished)."""
+    from rq.job import Job, JobStatus
+
     r = client.post("/api/jobs", data={**DRAFT, "verify_spp": "65536", "iterations": "2"},
                     headers=bearer(api_key[1]),
                     files={"image": ("ring.png", target_png(), "image/png")})
@@ -166,13 +171,17 @@ def test_cancel_inside_a_long_render(client, start_worker, api_key):
     worker = start_worker(burst=False)
     wait_for(lambda: _status(client, job_id).get("stage") == "verify", 180,
              what="the verification render to start")
-    time.sleep(1.0)
-    t0 = time.monotonic()
+    time.sleep(1.0)  # into the render
     assert client.post(f"/api/jobs/{job_id}/cancel", headers=TOKENS[job_id]).status_code == 200
-    info = wait_for(lambda: _ended(client, job_id), 20, 0.2, what="the cancel to take effect")
-    took = time.monotonic() - t0
+    # bounded far below the render's own time (minutes at 65536 rays a pixel)
+    info = wait_for(lambda: _ended(client, job_id), 60, 0.2, what="the cancel to take effect")
     assert info["status"] == "cancelled" and info["error"] is None, info
-    assert took < 10, f"cancel took {took:.1f} s"
-    time.sleep(3)
-    assert _status(client, job_id)["status"] == "cancelled"
+    assert info["stage"] == "verify" and info["iteration"] == info["iterations"] == 2, info
+    assert {"jelly.stl", "mold.stl"} <= set(info["final_files"]), info["final_files"]
+    assert "caustic.png" not in info["final_files"] and "result.json" not in \
+        info["final_files"], info["final_files"]  # the render never ended
+    rq_job = Job.fetch(job_id, connection=redis_conn)
+    wait_for(lambda: rq_job.get_status(refresh=True) == JobStatus.STOPPED, 60,
+             what="RQ to record the job as stopped")
+    assert _status(client, job_id)["status"] == "cancelled"  # not re-queued
     assert worker.poll() is None, "the worker itself must survive"
