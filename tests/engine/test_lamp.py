@@ -1,6 +1,6 @@
 """A lamp of a size: the disk emitter of the verification and of the fast renderer, checked
 against physics (a disk lamp is the point lamps over its disk averaged; it blurs a focal spot
-by D z / ((H - z) n)), and the alignment the tolerance report compares after."""
+by D z / ((H - z) n)). The alignment the tolerance report compares after: test_align.py."""
 
 from __future__ import annotations
 
@@ -20,7 +20,6 @@ except BackendError as exc:  # pragma: no cover - no usable LLVM / GPU
     pytest.skip(f"no Mitsuba backend: {exc}", allow_module_level=True)
 
 from tests.engine.test_mitsuba_render import heightfield_solid  # noqa: E402
-from worker.engine.align import align, aligned_figures  # noqa: E402
 from worker.engine.mitsuba_render import MeshScene  # noqa: E402
 
 H, N = 300.0, 1.35
@@ -122,44 +121,3 @@ def test_fast_renderer_disk_lamp_matches_the_verification():
     assert r_disk > 0.98
     assert r_point < r_disk - 0.01
     assert g[0].max() < 0.9 * g[1].max()  # the disk lamp blurs the bright spot
-
-
-def test_alignment_recovers_a_known_shift_and_scale():
-    H_, W_ = 128, 160
-    r, c = np.mgrid[0:H_, 0:W_]
-    target = ((np.hypot(r - 64, c - 80) < 30) & (np.hypot(r - 64, c - 80) > 18)) * 1.0
-    target[20:30, 100:140] = 1.0
-    ext = (80.0, 64.0)  # 0.5 mm pixels
-    # the picture moved 3 mm to +x and 2 mm to +y (toward row 0) and scaled 1.04
-    s, sx_px, sy_px = 1.04, 6.0, -4.0
-    cy, cx = (H_ - 1) / 2, (W_ - 1) / 2
-    img = ndimage.map_coordinates(target, [cy + (r - cy - sy_px) / s, cx + (c - cx - sx_px) / s],
-                                  order=1)
-    img = ndimage.gaussian_filter(img, 1.0)
-    al = align(img, target, ext)
-    assert al.shift_mm == pytest.approx((3.0, 2.0), abs=0.15)
-    assert al.scale == pytest.approx(1.04, abs=0.005)
-    fig = aligned_figures(img, target, ext)
-    raw = np.corrcoef(img.ravel(), target.ravel())[0, 1]
-    assert fig["correlation"] > 0.9 > raw
-    # a picture already in place is left in place
-    still = align(ndimage.gaussian_filter(target, 1.0), target, ext)
-    assert still.shift_mm == pytest.approx((0.0, 0.0), abs=0.1)
-    assert still.scale == pytest.approx(1.0, abs=0.005)
-
-
-@pytest.mark.parametrize("hw", [(128, 160), (33, 20), (2, 5)])
-def test_alignment_warp_is_bilinear_resampling_zero_outside(hw):
-    """The alignment's separable warp is scipy's order-1, constant-mode resampling."""
-    from worker.engine.align import _warp
-
-    rng = np.random.default_rng(3)
-    img = rng.random(hw)
-    H_, W_ = hw
-    r, c = np.mgrid[0:H_, 0:W_].astype(float)
-    cy, cx = (H_ - 1) / 2, (W_ - 1) / 2
-    for (dx, dy), s in (((0.0, 0.0), 1.0), ((3.3, -2.7), 1.1), ((-10.5, 4.2), 0.8),
-                        ((0.5, 0.5), 1.25)):
-        ref = ndimage.map_coordinates(img, [cy + s * (r - cy) + dy, cx + s * (c - cx) + dx],
-                                      order=1, mode="constant", cval=0.0)
-        assert np.abs(_warp(img, (dx, dy), s) - ref).max() < 1e-12
