@@ -95,3 +95,47 @@ def test_alignment_never_scores_below_none_and_refuses_other_sizes():
     np.testing.assert_array_equal(flat.image, np.full(target.shape, 2.0))
     with pytest.raises(ValueError, match="same 2-D size"):
         align(target[:-1], target, (40.0, 32.0))
+
+
+def _moved(target: np.ndarray, dx_px: float, dy_px: float, s: float) -> np.ndarray:
+    """The target moved dx px to +x, dy px toward row 0 (+y) and scaled s about the centre."""
+    H_, W_ = target.shape
+    r, c = np.mgrid[0:H_, 0:W_].astype(float)
+    cy, cx = (H_ - 1) / 2, (W_ - 1) / 2
+    return ndimage.map_coordinates(target, [cy + (r - cy + dy_px) / s, cx + (c - cx - dx_px) / s],
+                                   order=1, mode="nearest")
+
+
+@pytest.mark.parametrize("dx, dy", [(11.0, -7.0), (-9.0, 12.0)])
+def test_alignment_finds_a_large_shift(dx, dy):
+    """A shift of many pixels (beyond the refinement's reach: the FFT's coarse search finds
+    it) in either direction, in a picture whose sides differ."""
+    target = _ring((72, 96))
+    al = align(_moved(target, dx, dy, 1.0) * 3.0, target, (48.0, 36.0))  # 0.5 mm pixels
+    assert al.shift_mm == pytest.approx((dx * 0.5, dy * 0.5), abs=0.15)
+    assert al.scale == pytest.approx(1.0, abs=0.01)
+
+
+@pytest.mark.parametrize("s, kept", [(1.32, 1.0 + MAX_SCALE_CHANGE), (0.7, 1.0 - MAX_SCALE_CHANGE)])
+def test_alignment_stops_its_scale_at_the_limit(s, kept):
+    """A picture scaled beyond the search's limit is aligned at that limit, not past it."""
+    target = _ring((96, 96))
+    al = aligned_figures(_moved(target, 0.0, 0.0, s), target, (48.0, 48.0))
+    assert al["scale"] == pytest.approx(kept, abs=1e-4)
+
+
+def test_aligned_figures_are_rounded_as_reported():
+    target = _ring()
+    fig = aligned_figures(_moved(target, 2.0, 3.0, 0.95) * 30.0, target, (40.0, 32.0))
+    for key, digits in (("ssim", 4), ("correlation", 4), ("scale", 4)):
+        assert isinstance(fig[key], float) and fig[key] == round(fig[key], digits)
+        assert fig[key] != round(fig[key], digits - 1), (key, fig[key])  # no fewer digits
+    assert all(isinstance(v, float) and v == round(v, 2) for v in fig["shift_mm"])
+    assert any(v != round(v, 1) for v in fig["shift_mm"])
+    # the SSIM is skimage's of the aligned picture (unit mean, clipped to the target's white)
+    from skimage.metrics import structural_similarity
+
+    al = align(_moved(target, 2.0, 3.0, 0.95) * 30.0, target, (40.0, 32.0))
+    t, c = target / target.mean(), al.image / al.image.mean()
+    want = structural_similarity(np.clip(c, 0, t.max()), t, data_range=float(t.max()))
+    assert fig["ssim"] == pytest.approx(want, abs=1e-4)
