@@ -2,7 +2,7 @@ HOST ?= 127.0.0.1
 PORT ?= 8000
 PY := .venv/bin/python
 
-.PHONY: setup run test lint bench bench-polls example
+.PHONY: setup run test lint bench bench-polls example mutate
 
 setup:
 	@scripts/setup.sh
@@ -42,3 +42,10 @@ bench: setup
 ## Status polls while a design runs: p50/p99 and req/s at 200 polls/s from 50 clients.
 bench-polls: setup
 	$(PY) benchmarks/polls.py --worker-nice 10
+
+## Mutation testing of the engine's figures and alignment (mutmut): its score and the
+## surviving mutants go to benchmarks/results-mutation/README.md.
+mutate:
+	@scripts/setup.sh --test
+	@test -x .venv/bin/mutmut || .venv/bin/pip install -q -e ".[test,mutate]"
+	nice -n 5 $(PY) benchmarks/mutation.py
