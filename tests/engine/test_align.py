@@ -59,8 +59,9 @@ def _ring(hw: tuple[int, int] = (64, 80)) -> np.ndarray:
 
 
 def test_aligned_figures_are_numpys_correlation_at_the_alignment():
-    """aligned_figures' correlation is numpy's corrcoef of the target and the picture
-    resampled (scipy) at the shift and scale it reports, rounded as reported."""
+    """aligned_figures' correlation is numpy's corrcoef of the target and the picture,
+    blurred 1 px (the figures' convention) and resampled (scipy) at the shift and scale it
+    reports, rounded as reported."""
     target = _ring()
     H_, W_ = target.shape
     ext = (40.0, 32.0)  # 0.5 mm pixels
@@ -74,7 +75,8 @@ def test_aligned_figures_are_numpys_correlation_at_the_alignment():
     sx, sy = fig["shift_mm"]
     s = fig["scale"]
     back = [cy + s * (r - cy) - sy / 0.5, cx + s * (c - cx) + sx / 0.5]
-    warped = ndimage.map_coordinates(img, back, order=1, mode="constant", cval=0.0)
+    warped = ndimage.map_coordinates(ndimage.gaussian_filter(img, 1.0), back, order=1,
+                                     mode="constant", cval=0.0)
     want = np.corrcoef(warped.ravel(), target.ravel())[0, 1]
     assert fig["correlation"] == pytest.approx(want, abs=2e-3)
     assert fig["shift_mm"] == pytest.approx([1.0, 1.5], abs=0.15)
@@ -132,10 +134,12 @@ def test_aligned_figures_are_rounded_as_reported():
         assert fig[key] != round(fig[key], digits - 1), (key, fig[key])  # no fewer digits
     assert all(isinstance(v, float) and v == round(v, 2) for v in fig["shift_mm"])
     assert any(v != round(v, 1) for v in fig["shift_mm"])
-    # the SSIM is skimage's of the aligned picture (unit mean, clipped to the target's white)
+    # the SSIM is skimage's of the aligned picture, blurred 1 px first (unit mean, clipped to
+    # the target's white)
     from skimage.metrics import structural_similarity
 
-    al = align(_moved(target, 2.0, 3.0, 0.95) * 30.0, target, (40.0, 32.0))
+    blurred = ndimage.gaussian_filter(_moved(target, 2.0, 3.0, 0.95) * 30.0, 1.0)
+    al = align(blurred, target, (40.0, 32.0))
     t, c = target / target.mean(), al.image / al.image.mean()
     want = structural_similarity(np.clip(c, 0, t.max()), t, data_range=float(t.max()))
     assert fig["ssim"] == pytest.approx(want, abs=1e-4)

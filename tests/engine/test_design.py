@@ -130,15 +130,18 @@ def test_design_writes_every_file_and_figure(finished):
     caustic = np.load(out / "caustic.npy").astype(np.float64)
     target = plan(ring_target(), tiny(shape="hemisphere")).target
     # SSIM and correlation of the verification render (caustic.npy, float32) with the
-    # target, computed here from their definitions: skimage's SSIM of the two at unit mean,
-    # the caustic clipped to the target's range; numpy's Pearson coefficient
+    # target, computed here from their definitions: the render blurred 1 px (scipy's
+    # Gaussian: the figures' convention), skimage's SSIM of the two at unit mean, the caustic
+    # clipped to the target's range; numpy's Pearson coefficient
+    from scipy import ndimage
     from skimage.metrics import structural_similarity
 
-    t, c = target / target.mean(), caustic / caustic.mean()
+    blurred = ndimage.gaussian_filter(caustic, 1.0)
+    t, c = target / target.mean(), blurred / blurred.mean()
     ref_ssim = structural_similarity(np.clip(c, 0, t.max()), t, data_range=float(t.max()))
     assert saved["fidelity"]["ssim"] == pytest.approx(ref_ssim, abs=1e-3)
     assert saved["fidelity"]["ssim"] < 0.99  # a tiny design: far from a perfect picture
-    ref_r = float(np.corrcoef(caustic.ravel(), target.ravel())[0, 1])
+    ref_r = float(np.corrcoef(blurred.ravel(), target.ravel())[0, 1])
     assert saved["fidelity"]["correlation"] == pytest.approx(ref_r, abs=1e-3)
     assert saved["fidelity"]["stray_light"] == pytest.approx(stray_light(caustic, target),
                                                              abs=1e-4)

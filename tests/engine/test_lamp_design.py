@@ -88,11 +88,13 @@ def test_tolerance_is_after_the_best_shift_and_scale_with_lamp_sizes(lamp_design
 
 def _aligned_correlation(image: np.ndarray, target: np.ndarray, extent_mm, shift_mm, scale
                          ) -> float:
-    """An independent reference for a tolerance row's correlation: the picture resampled by
-    scipy's map_coordinates at the row's shift and scale (align's convention, image(s q +
-    shift) ~ target(q), row 0 the +y edge), correlated by numpy's corrcoef."""
+    """An independent reference for a tolerance row's correlation: the picture blurred by
+    1 px (scipy's Gaussian: the figures' convention), resampled by scipy's map_coordinates at
+    the row's shift and scale (align's convention, image(s q + shift) ~ target(q), row 0 the
+    +y edge), correlated by numpy's corrcoef."""
     from scipy import ndimage
 
+    image = ndimage.gaussian_filter(np.asarray(image, np.float64), 1.0)
     H, W = target.shape
     rows, cols = np.mgrid[0:H, 0:W].astype(np.float64)
     src_r = (H - 1) / 2 + scale * (rows - (H - 1) / 2) - shift_mm[1] / (extent_mm[1] / H)
@@ -103,11 +105,13 @@ def _aligned_correlation(image: np.ndarray, target: np.ndarray, extent_mm, shift
 
 
 def test_tolerance_rows_are_the_correlation_at_their_shift_and_scale(lamp_design):
-    """Each row's correlation is the picture's at the shift and scale it reports (checked by
-    an independent resampling), that scale is the best one near it, and aligning never
-    scores below the picture as it is: for the design's own lamp (its verification render,
-    caustic.npy) and for the lamp 5 mm off the axis (rendered here again, same rays)."""
+    """Each row's correlation is the picture's (blurred 1 px) at the shift and scale it
+    reports (checked by an independent resampling), that scale is the best one near it, and
+    aligning never scores below the picture as it is: for the design's own lamp (its
+    verification render, caustic.npy) and for the lamp 5 mm off the axis (rendered here
+    again, same rays)."""
     import trimesh
+    from scipy import ndimage
 
     from worker.engine.design import plan
     from worker.engine.mitsuba_render import MeshScene
@@ -130,7 +134,8 @@ def test_tolerance_rows_are_the_correlation_at_their_shift_and_scale(lamp_design
         at = _aligned_correlation(image, target, p.extent_mm, row["shift_mm"], row["scale"])
         # the row's figures are rounded (shift to 0.01 mm, correlation to 1e-4)
         assert row["correlation"] == pytest.approx(at, abs=3e-3), (row, at)
-        plain = float(np.corrcoef(np.ravel(image), target.ravel())[0, 1])
+        blurred = ndimage.gaussian_filter(np.asarray(image, np.float64), 1.0)
+        plain = float(np.corrcoef(blurred.ravel(), target.ravel())[0, 1])
         assert row["correlation"] >= plain - 1e-3, (row, plain)
         for ds in (-0.05, 0.05):  # no better scale beside it (Nelder-Mead's tolerance 0.02)
             near = _aligned_correlation(image, target, p.extent_mm, row["shift_mm"],

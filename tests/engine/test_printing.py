@@ -306,9 +306,11 @@ def test_design_reports_its_print_block_and_printed_pictures(tmp_path) -> None:
     assert pb == {"printer": "fdm-0.2", "layer_mm": 0.2, "layer_axis": "x",
                   "layer_origin_mm": -15.0,
                   "finish": {"kind": "levelling-coat", "sigma_mm": 0.2}}
-    # each printed figure is the correlation of its picture with the target, as read back
-    # from its PNG (tone map undone; the 8 bits and the 99.5 % white point cost ~0.01)
+    # each printed figure is the correlation of its picture, blurred 1 px (the figures'
+    # convention), with the target, as read back from its PNG (tone map undone; the 8 bits
+    # and the 99.5 % white point cost ~0.01)
     from PIL import Image
+    from scipy import ndimage
 
     from worker.engine.design import plan
 
@@ -316,7 +318,7 @@ def test_design_reports_its_print_block_and_printed_pictures(tmp_path) -> None:
     want = planned.target.ravel()
     for k in ("raw", "finished"):
         png = np.asarray(Image.open(tmp_path / f"caustic_{k}.png"), np.float64) / 255.0
-        ref = float(np.corrcoef((png ** 2.2).ravel(), want)[0, 1])
+        ref = float(np.corrcoef(ndimage.gaussian_filter(png ** 2.2, 1.0).ravel(), want)[0, 1])
         assert res["printed"][k]["correlation"] == pytest.approx(ref, abs=0.03), (k, ref)
     assert (tmp_path / "caustic_raw.png").is_file()
     assert (tmp_path / "caustic_finished.png").is_file()
