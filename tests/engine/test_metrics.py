@@ -186,3 +186,17 @@ def test_stroke_distance_and_stray_light_by_hand():
         metrics.stray_light(caustic, np.zeros((9, 12)))
     with pytest.raises(ValueError, match="differ in size"):
         metrics.stray_light(caustic[:, :-1], target)
+
+
+def test_judged_figures_blur_float32_renders_in_float64_and_round_to_4_places():
+    """caustic.npy is float32: the 1 px blur runs in float64 (scipy keeps its input's type),
+    and the reported figures carry 4 decimals."""
+    caustic, target = _ring_pair(5)  # figures of four significant decimals
+    c32 = caustic.astype(np.float32)
+    blurred = metrics.judged(c32)
+    assert blurred.dtype == np.float64
+    np.testing.assert_allclose(blurred, ndimage.gaussian_filter(c32.astype(np.float64), 1.0),
+                               rtol=0, atol=1e-12)
+    f = judged_figures(c32, target)
+    for key in ("ssim", "correlation"):
+        assert f[key] == round(f[key], 4) and f[key] != round(f[key], 3), (key, f[key])
