@@ -2,7 +2,7 @@ HOST ?= 127.0.0.1
 PORT ?= 8000
 PY := .venv/bin/python
 
-.PHONY: setup run test lint bench bench-polls example mutate
+.PHONY: setup run test lint bench bench-polls example mutate picture
 
 setup:
 	@scripts/setup.sh
@@ -49,3 +49,9 @@ mutate:
 	@scripts/setup.sh --test
 	@test -x .venv/bin/mutmut || .venv/bin/pip install -q -e ".[test,mutate]"
 	nice -n 5 $(PY) benchmarks/mutation.py
+
+## Retake the README's picture of the page (docs/page.png) in headless Chromium: a standard
+## design of examples/heart.png under a 5 mm lamp, on a service started as make run starts it.
+picture:
+	@scripts/setup.sh --test
+	$(PY) scripts/page_picture.py --out docs/page.png
