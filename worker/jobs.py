@@ -273,8 +273,8 @@ def run_design(job_ref: str) -> dict[str, Any]:
               "variant": os.environ.get("EDIBLE_CAUSTICS_VARIANT") or None}
     meta.update(state="running", stage="start", attempt=attempt, pid=os.getpid(),
                 started_at=started, error=None, ran_on=ran_on)
-    if attempt > 1:
-        meta["notice"] = "The worker stopped during this design; it resumed from its checkpoint"
+    if attempt > 1:  # on_progress says from where, once the design has read its checkpoint
+        meta["notice"] = "The worker stopped during this design; it started again"
     last_warning = [0.0]
 
     def save_meta() -> None:
@@ -346,6 +346,10 @@ def run_design(job_ref: str) -> dict[str, Any]:
             except Exception as exc:  # noqa: BLE001 - offered once the uploader has them
                 log.warning("job %s: final files not stored yet: %s", job_id, exc)
                 final = list(meta.get("final_files") or [])
+        resumed = (p.figures or {}).get("resumed_from_iteration")
+        if attempt > 1 and resumed is not None:
+            meta["notice"] = ("The worker stopped during this design; it resumed from its "
+                              f"checkpoint at iteration {resumed}")
         meta.update(
             stage=p.stage, iteration=p.iteration, iterations=p.iterations,
             loss=None if p.loss is None else float(p.loss), elapsed_s=float(p.elapsed_s),

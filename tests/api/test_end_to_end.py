@@ -120,8 +120,9 @@ def test_cancel_running_job(client, start_worker):
 
 def test_killed_work_horse_is_requeued_then_fails(client, start_worker, settings):
     """SIGKILL the work horse on every attempt: each time but the last RQ's Retry re-queues
-    the job (it resumes from its checkpoint), the last time it ends as failed with a plain
-    reason."""
+    the job and it resumes from the checkpoint in the storage (the scratch folder's copy is
+    removed after each kill, as on another machine: only the stored one can resume it), the
+    last time it ends as failed with a plain reason."""
     from rq.job import Job
 
     job_id = _submit(client, iterations="5000")
@@ -129,18 +130,27 @@ def test_killed_work_horse_is_requeued_then_fails(client, start_worker, settings
     from redis import Redis
 
     conn = Redis.from_url(settings.effective_redis_url)
+    stored = settings.storage_dir / job_id
     pids = []
     last = settings.kill_retries + 1
     assert last >= 2
     for attempt in range(1, last + 1):
         def horse(attempt=attempt):
             meta = Job.fetch(job_id, connection=conn).meta
-            ok = meta.get("attempt") == attempt and meta.get("stage") == "optimize"
-            return meta.get("pid") if ok else None
+            ok = (meta.get("attempt") == attempt and meta.get("stage") == "optimize"
+                  and (meta.get("iteration") or 0) >= 40)  # a checkpoint every 20 (draft)
+            return meta if ok else None
 
-        pid = wait_for(horse, 120, what=f"attempt {attempt} to optimise")
-        pids.append(pid)
-        os.kill(pid, signal.SIGKILL)
+        meta = wait_for(horse, 120, what=f"attempt {attempt} to optimise")
+        if attempt > 1:  # it read the stored checkpoint of the attempt before
+            assert "resumed from its checkpoint at iteration" in meta["notice"], meta
+            assert meta["figures"]["resumed_from_iteration"] >= 20, meta
+        wait_for(lambda: (stored / "checkpoint.npz").is_file(), 60,
+                 what="the checkpoint to be stored")
+        pids.append(meta["pid"])
+        os.kill(meta["pid"], signal.SIGKILL)
+        # at once: the next attempt's horse is forked only after RQ has reaped this one
+        (settings.effective_scratch_dir / job_id / "checkpoint.npz").unlink(missing_ok=True)
         if attempt < last:
             info = wait_for(lambda a=attempt: _status(client, job_id)["attempt"] == a + 1 and
                             _status(client, job_id), 60, what="the job to be re-queued")

@@ -156,7 +156,8 @@ def _health(base):
 
 def test_restart_serve_with_jobs_queued_and_running(tmp_path):
     """SIGTERM serve while one design runs and another waits: after the restart both end
-    succeeded (the running one resumes from its checkpoint), none is lost or stuck."""
+    succeeded, none is lost or stuck, and the running one resumed from its checkpoint (it is
+    long enough, 8000 iterations of about 4 ms, to outlast serve's 10 s warm shutdown)."""
     import httpx
 
     storage = tmp_path / "storage"
@@ -167,7 +168,7 @@ def test_restart_serve_with_jobs_queued_and_running(tmp_path):
     jobs = {}
     try:
         wait_for(lambda: _health(base), 60, 0.5, what="serve to be up with one worker")
-        for iterations in ("400", "40"):
+        for iterations in ("8000", "40"):
             r = httpx.post(f"{base}/api/jobs", data={"preset": "draft", "iterations": iterations},
                            files={"image": ("t.png", target_png(), "image/png")})
             assert r.status_code == 202, r.text
@@ -193,6 +194,11 @@ def test_restart_serve_with_jobs_queued_and_running(tmp_path):
 
         infos = wait_for(both_ended, 300, 1.0, what="both designs to end after the restart")
         assert [i["status"] for i in infos] == ["succeeded", "succeeded"], infos
+        assert "resumed from its checkpoint at iteration" in infos[0]["notice"], infos[0]
+        result = httpx.get(f"{base}/api/jobs/{first}/files/result.json",
+                           headers=jobs[first]).json()
+        assert result["resumed_from_iteration"] >= 30, result["resumed_from_iteration"]
+        assert result["iterations"] == 8000
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.wait(90)

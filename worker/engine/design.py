@@ -246,6 +246,7 @@ def _start(run: _Run) -> Start:
     if saved is None:
         return Start(levels, State(np.zeros(levels[0])), None)
     state, optimised = saved
+    run.figures["resumed_from_iteration"] = state.iteration  # in the progress reports
     if optimised is not None:  # the optimisation had ended: its files again, then export
         run.iteration = state.iteration
         run.loss = state.losses[-1][1] if state.losses else None
