@@ -147,6 +147,23 @@ class _WorkerKeeper:
                                      env=self.env, start_new_session=True,
                                      preexec_fn=(lambda: os.nice(nice)) if nice else None)
 
+
+def batch_priority(nice: int, idle_class: bool) -> str:
+    """Lower this process (and the work horses and threads it starts later) to batch
+    priority: at least niceness ``nice``, and with ``idle_class`` Linux's SCHED_IDLE class.
+    Only ever lowers; returns what it did, for the log."""
+    done = []
+    if nice and os.getpriority(os.PRIO_PROCESS, 0) < nice:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+        done.append(f"nice {nice}")
+    if idle_class and hasattr(os, "SCHED_IDLE"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+            done.append("SCHED_IDLE")
+        except OSError as exc:  # not Linux, or a seccomp profile that forbids it
+            done.append(f"no SCHED_IDLE ({exc})")
+    return ", ".join(done) or "unchanged"
+
     def _run(self) -> None:
         while not self.stopping.wait(2.0):
             if self.proc is not None and self.proc.poll() is not None:
@@ -365,8 +382,8 @@ def run_worker(burst: bool = False, queues: list[str] | None = None,
 
     # Designs are batch work: below the API's priority on a shared machine, so status
     # polls stay quick (serve's worker is niced already; this only ever lowers priority).
-    if settings.worker_nice and os.getpriority(os.PRIO_PROCESS, 0) < settings.worker_nice:
-        os.setpriority(os.PRIO_PROCESS, 0, settings.worker_nice)
+    log.info("worker priority: %s",
+             batch_priority(settings.worker_nice, settings.worker_idle_class))
 
     gone = sweep_scratch(settings.effective_scratch_dir)  # left by a killed horse or worker
     if gone:

@@ -26,11 +26,17 @@ def _redis_for(url: str) -> Redis:
                           health_check_interval=30, max_connections=64)
 
 
-SettingsDep = Annotated[Settings, Depends(get_settings)]
-
-
 # The dependencies below are async (they never block): FastAPI runs a sync dependency in its
 # thread pool, and a status poll would hop threads once per dependency.
+async def current_settings(request: Request) -> Settings:
+    """``get_settings()``, or the app's override of it (``app.dependency_overrides``, as the
+    maintenance thread reads it), in the event loop."""
+    return request.app.dependency_overrides.get(get_settings, get_settings)()
+
+
+SettingsDep = Annotated[Settings, Depends(current_settings)]
+
+
 async def get_redis(settings: SettingsDep) -> Redis:
     return _redis_for(settings.effective_redis_url)
 

@@ -58,6 +58,11 @@ class Settings(BaseSettings):
     worker_nice: int = Field(10, ge=0, le=19, description="A design worker runs at this CPU "
                              "niceness (at least), so status polls stay quick while it "
                              "designs.")
+    worker_idle_class: bool = Field(True, description="A design worker runs in Linux's "
+                                    "SCHED_IDLE class: it gets the CPU only when the API, "
+                                    "Redis and the store do not want it (wakeups of those "
+                                    "preempt it at once), where niceness only shares the CPU "
+                                    "out by weight.")
     kill_retries: int = Field(
         2, ge=0, le=10, description="How often a job whose worker died is re-queued (it "
         "resumes from its checkpoint) before it is marked failed.",

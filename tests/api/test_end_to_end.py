@@ -163,6 +163,32 @@ def test_killed_work_horse_is_requeued_then_fails(client, start_worker, settings
     assert _status(client, job_id)["status"] == "failed"
 
 
+def test_designs_run_at_batch_priority(client, start_worker, settings):
+    """The worker, its work horse and every thread of the horse (Dr.Jit's pool among them)
+    run niced and in SCHED_IDLE while a design optimises, so the API's polls preempt them."""
+    from redis import Redis
+    from rq.job import Job
+
+    assert settings.worker_nice >= 1 and settings.worker_idle_class
+    job_id = _submit(client, iterations="5000")
+    worker = start_worker(burst=True)
+    conn = Redis.from_url(settings.effective_redis_url)
+
+    def horse():
+        meta = Job.fetch(job_id, connection=conn).meta
+        return meta.get("pid") if meta.get("stage") == "optimize" else None
+
+    pid = wait_for(horse, 120, what="the design to optimise")
+    threads = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    assert len(threads) > 2  # the horse's own, its cancel watcher, Dr.Jit's pool
+    for tid in [worker.pid, *threads]:
+        assert os.sched_getscheduler(tid) == os.SCHED_IDLE, tid
+        assert os.getpriority(os.PRIO_PROCESS, tid) >= settings.worker_nice, tid
+    assert os.sched_getscheduler(os.getpid()) == os.SCHED_OTHER  # the test (the API's side)
+    client.post(f"/api/jobs/{job_id}/cancel", headers=TOKENS[job_id])
+    wait_for(lambda: _ended(client, job_id), 60, what="the cancel")
+
+
 def test_cancel_inside_a_long_render(client, start_worker, api_key, redis_conn):
     """Cancel while the design sits in one long call that never returns to the iteration
     loop (the verification render, 65536 rays a pixel): the work horse's watcher stops it
