@@ -154,7 +154,7 @@ services:
       bucket:
         condition: service_completed_successfully
     # The compiled Dr.Jit kernels (~/.drjit) and the engine's geometric tables
-    # (~/.cache/edible-caustics, engine/cache.py) outlive the container: a worker's first
+    # (~/.cache/edible-caustics, engine/geometry/cache.py) outlive the container: a worker's first
     # design otherwise builds them again (a few seconds: 31.3 s against 28.1 s warm).
     volumes:
       - secrets:/secrets:ro

@@ -4,7 +4,7 @@
     python benchmarks/admission.py [--forms NAME ...] [--picture PNG] [--out FILE.json]
 
 For each form (a preset, or a preset with a few fields changed) it prints the estimate that
-``POST /api/jobs`` admits a job by (``worker.engine.cost.estimate``: seconds on an idle
+``POST /api/jobs`` admits a job by (``worker.engine.pipeline.cost.estimate``: seconds on an idle
 2-core machine, peak memory, stored bytes) beside the measured figures of a whole design run
 as ``python -m worker.cli design`` in a fresh process: wall time, peak RSS (``wait4``) and the
 bytes of the files it leaves, and their ratios. The estimate should hold within +-30 %.
@@ -53,9 +53,9 @@ CLI_FLAGS = {"preset": "--preset"}
 
 def estimate(form: dict[str, str], picture: Path) -> dict[str, float]:
     from app.core.form import build_params
-    from worker.engine.cost import estimate as cost
     from worker.engine.images import load_target
-    from worker.engine.plan import plan
+    from worker.engine.pipeline.cost import estimate as cost
+    from worker.engine.pipeline.plan import plan
 
     p = plan(load_target(picture.read_bytes()), build_params(dict(form)))
     c = cost(p)

@@ -23,9 +23,9 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # this checkout's engine, not an installed one
     sys.path.insert(0, str(ROOT))
 
-from worker.engine.mesh import build_jelly_mesh, write_stl  # noqa: E402
-from worker.engine.mold import build_mold  # noqa: E402
-from worker.engine.shapes import Shape  # noqa: E402
+from worker.engine.fabrication.mold import build_mold  # noqa: E402
+from worker.engine.geometry.mesh import build_jelly_mesh, write_stl  # noqa: E402
+from worker.engine.geometry.shapes import Shape  # noqa: E402
 
 
 def best_of(fn, repeat: int) -> tuple[tuple[float, float], object]:
@@ -63,8 +63,8 @@ def main() -> None:
         t, _ = best_of(lambda: write_stl(mold, out / "mold.stl"), a.repeat)
         rows.append(("write_stl(mold)", t))
         if not a.no_route:
-            from worker.engine.printers import get_printer
-            from worker.engine.route import write_print_files
+            from worker.engine.fabrication.printers import get_printer
+            from worker.engine.fabrication.route import write_print_files
 
             prof = get_printer(a.printer)
             t, _ = best_of(lambda: write_print_files(jelly, shape, prof, out), a.repeat)

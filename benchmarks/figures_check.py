@@ -49,15 +49,15 @@ def _rpp(p) -> int:
 
 
 def check(name: str, picture: str, folder: Path, a: argparse.Namespace) -> dict:
-    from worker.engine.align import aligned_figures
+    from worker.engine.checks.align import aligned_figures
+    from worker.engine.checks.metrics import ceiling, judged_figures
+    from worker.engine.fabrication.mold import build_mold
+    from worker.engine.fabrication.walls import printable_top, wall_thickness
+    from worker.engine.geometry.mesh import build_jelly_mesh, read_stl
     from worker.engine.images import load_target
-    from worker.engine.mesh import build_jelly_mesh, read_stl
-    from worker.engine.metrics import ceiling, judged_figures
-    from worker.engine.mitsuba_render import MeshScene
-    from worker.engine.mold import build_mold
     from worker.engine.params import DesignParams
-    from worker.engine.plan import plan
-    from worker.engine.walls import printable_top, wall_thickness
+    from worker.engine.pipeline.plan import plan
+    from worker.engine.render.mitsuba_render import MeshScene
 
     r = json.loads((folder / "result.json").read_text())
     p = plan(load_target(picture), DesignParams(**r["params"]))
@@ -157,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repair", action="store_true")
     ap.add_argument("--json", default="")
     a = ap.parse_args(argv)
-    from worker.engine.backend import init_mitsuba
+    from worker.engine.render.backend import init_mitsuba
 
     init_mitsuba()
     rows = []

@@ -48,10 +48,10 @@ def run_case(name: str, shape: str, design_lamp: float, a: argparse.Namespace) -
     import trimesh
 
     from worker.engine import images
-    from worker.engine.align import aligned_figures
+    from worker.engine.checks.align import aligned_figures
     from worker.engine.design import design, plan
-    from worker.engine.mitsuba_render import MeshScene
     from worker.engine.params import DesignParams
+    from worker.engine.render.mitsuba_render import MeshScene
 
     params = DesignParams.from_preset(a.preset, shape=shape, lamp_diameter_mm=design_lamp)
     target = images.load_target(PICTURES[name])

@@ -47,11 +47,11 @@ def run_cell(shape: str, name: str, path: Path, a: argparse.Namespace) -> dict:
     import trimesh
 
     from worker.engine import images
-    from worker.engine.auto import line_art_share
+    from worker.engine.checks.metrics import fidelity, stray_light
     from worker.engine.design import design, plan
-    from worker.engine.metrics import fidelity, stray_light
-    from worker.engine.mitsuba_render import render_mesh_caustic
     from worker.engine.params import DesignParams
+    from worker.engine.pipeline.auto import line_art_share
+    from worker.engine.render.mitsuba_render import render_mesh_caustic
 
     params = DesignParams.from_preset(a.preset, shape=shape, **a.overrides)
     target = images.load_target(path)
@@ -76,7 +76,7 @@ def run_cell(shape: str, name: str, path: Path, a: argparse.Namespace) -> dict:
     shown = [image]
     printed = {}
     if a.printed:  # the same judge on the top as printed in the profile's layers and finished
-        from worker.engine.verify import verify_printed
+        from worker.engine.checks.verify import verify_printed
 
         pv = verify_printed(np.asarray(jelly.vertices, np.float64),
                             np.asarray(jelly.faces, np.int64), p, a.verify_rays,

@@ -1,9 +1,10 @@
 """Mutation testing of the engine's figures and alignment (``make mutate``).
 
 Runs mutmut (its settings: ``[tool.mutmut]`` in pyproject.toml: the mutants of
-worker/engine/metrics.py and worker/engine/align.py, against tests/engine/test_metrics.py and
-tests/engine/test_align.py) from a clean ``mutants/`` folder, prints the score, and writes it
-with the surviving mutants to benchmarks/results-mutation/README.md.
+worker/engine/checks/metrics.py and worker/engine/checks/align.py, against
+tests/engine/checks/test_metrics.py and tests/engine/checks/test_align.py) from a clean
+``mutants/`` folder, prints the score, and writes it with the surviving mutants to
+benchmarks/results-mutation/README.md.
 
     .venv/bin/python benchmarks/mutation.py [--max-children 2] [--timeout 1800]
 """
@@ -69,9 +70,10 @@ def main() -> int:
     lines = [
         "# Mutation testing: the engine's figures and alignment",
         "",
-        "`make mutate` (benchmarks/mutation.py): mutmut's mutants of worker/engine/metrics.py "
-        "and worker/engine/align.py, each run against tests/engine/test_metrics.py and "
-        "tests/engine/test_align.py (`[tool.mutmut]` in pyproject.toml).",
+        "`make mutate` (benchmarks/mutation.py): mutmut's mutants of "
+        "worker/engine/checks/metrics.py and worker/engine/checks/align.py, each run against "
+        "tests/engine/checks/test_metrics.py and tests/engine/checks/test_align.py "
+        "(`[tool.mutmut]` in pyproject.toml).",
         "",
         f"**Score: {killed} of {total} mutants killed, {100 * score:.1f} %** "
         f"({stats['survived']} survived, {stats['timeout']} timed out, "

@@ -57,9 +57,9 @@ def judge(out: Path, rays: float = 4e6, seed: int = 7, printed: bool = False,
           lamp_mm: float | None = None, png: Path | None = None) -> dict:
     from scipy import ndimage
 
-    from worker.engine.mesh import read_stl
-    from worker.engine.metrics import fidelity
-    from worker.engine.mitsuba_render import MeshScene
+    from worker.engine.checks.metrics import fidelity
+    from worker.engine.geometry.mesh import read_stl
+    from worker.engine.render.mitsuba_render import MeshScene
 
     res = json.loads((out / "result.json").read_text())
     prm = res["params"]
@@ -74,10 +74,10 @@ def judge(out: Path, rays: float = 4e6, seed: int = 7, printed: bool = False,
     win_mm, win_hw, (r0, c0) = window(extent, (H, W), foot)
     lamp = float(prm.get("lamp_diameter_mm", 0.0) if lamp_mm is None else lamp_mm)
     if printed:
+        from worker.engine.checks.verify import measured_top
         from worker.engine.design import plan
         from worker.engine.params import DesignParams
-        from worker.engine.printed import top_surface
-        from worker.engine.verify import measured_top
+        from worker.engine.render.printed import top_surface
 
         p = plan(target, DesignParams(**prm))
         top = measured_top(v, f, p)

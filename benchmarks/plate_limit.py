@@ -34,8 +34,8 @@ def reachable(shape_kind: str, picture: np.ndarray, turn_deg: float = 40.0,
               ior: float = 1.35, light_mm: float = 300.0) -> dict[str, float]:
     from scipy import ndimage
 
-    from worker.engine.ot import source_flux
-    from worker.engine.shapes import Shape
+    from worker.engine.geometry.shapes import Shape
+    from worker.engine.pipeline.ot import source_flux
 
     shape = Shape.make(shape_kind, None)
     H, W = picture.shape

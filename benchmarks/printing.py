@@ -76,9 +76,9 @@ def linear_printed(out: Path, target: np.ndarray, r: dict) -> tuple[np.ndarray, 
     """The printed raw and finished renders in flux (the PNGs are tone-mapped)."""
     import trimesh
 
+    from worker.engine.checks.verify import verify_printed
     from worker.engine.params import DesignParams
-    from worker.engine.plan import plan
-    from worker.engine.verify import verify_printed
+    from worker.engine.pipeline.plan import plan
 
     params = DesignParams(**{k: v for k, v in r["params"].items()})
     mesh = trimesh.load(out / "jelly.stl", force="mesh")
@@ -101,8 +101,8 @@ def design_one(target: np.ndarray, shape: str, printer: str, preset: str, out: P
 
 
 def main(argv: list[str] | None = None) -> int:
+    from worker.engine.fabrication.printers import PRINTERS
     from worker.engine.images import load_target
-    from worker.engine.printers import PRINTERS
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--printers", default=",".join(PRINTERS))

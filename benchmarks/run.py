@@ -72,10 +72,10 @@ def run_one(a: argparse.Namespace) -> None:
     import trimesh
 
     from worker.engine import images
+    from worker.engine.checks.metrics import fidelity
     from worker.engine.design import design, plan
-    from worker.engine.metrics import fidelity
-    from worker.engine.mitsuba_render import render_mesh_caustic
     from worker.engine.params import DesignParams
+    from worker.engine.render.mitsuba_render import render_mesh_caustic
 
     out = Path(a.out)
     overrides = json.loads(a.overrides)
@@ -501,7 +501,7 @@ def main(argv: list[str] | None = None) -> int:
         "`RUSAGE_SELF` high-water mark right after `design()` returns)",
         f"- fidelity: a separate Mitsuba render of the exported `jelly.stl` (read back with "
         f"trimesh) at {a.verify_rays} rays per pixel at the preset's render resolution, "
-        "against the target, both scaled to unit mean (`worker.engine.metrics.fidelity`); "
+        "against the target, both scaled to unit mean (`worker.engine.checks.metrics.fidelity`); "
         "'light in extent' = flux_in_extent / incident_flux",
         f"- '0.1 mm': the same render of the jelly with the z of every vertex above the base "
         f"rounded to a multiple of {LAYER_MM} mm (FDM layer height)",

@@ -147,12 +147,12 @@ def run_case(name: str, a: argparse.Namespace) -> dict:
     import trimesh
 
     from worker.engine import images
+    from worker.engine.checks.metrics import fidelity
+    from worker.engine.checks.verify import verify_printed
     from worker.engine.design import design, plan
-    from worker.engine.metrics import fidelity
-    from worker.engine.mitsuba_render import MeshScene
     from worker.engine.params import DesignParams
+    from worker.engine.render.mitsuba_render import MeshScene
     from worker.engine.tag import choose_code, design_target
-    from worker.engine.verify import verify_printed
 
     shape, text, with_picture = CASES[name]
     params = DesignParams.from_preset(a.preset, shape=shape, tag=text, **a.overrides)

@@ -215,7 +215,7 @@ def build_params(fields: dict[str, str]) -> DesignParams:
     with one entry per wrong field, in FastAPI's 422 shape."""
     from fastapi.exceptions import RequestValidationError  # not at import: the CLI uses SPECS
 
-    from worker.engine.shapes import resolve_size
+    from worker.engine.geometry.shapes import resolve_size
 
     errors: list[dict[str, Any]] = []
     values: dict[str, Any] = {}

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from worker.engine import auto
 from worker.engine.design import Cancelled, Progress, design, make_renderer, plan
-from worker.engine.optimize import State, laplacian_energy, level_resolutions, optimize
 from worker.engine.params import DesignParams
+from worker.engine.pipeline import auto
+from worker.engine.pipeline.optimize import State, laplacian_energy, level_resolutions, optimize
 
 
 def ring_target(n: int = 64) -> np.ndarray:
@@ -46,7 +46,7 @@ def test_optimising_from_flat_lowers_the_loss_and_matches_the_target():
     p, _, st, losses = run_optimizer(params, ring_target())
     assert np.mean(losses[-5:]) < 0.75 * np.mean(losses[:5]), losses[:: max(1, len(losses) // 8)]
     # Judge the result with rays the optimiser never saw: a separate renderer, more rays.
-    from worker.engine.fastrender import FastRenderer
+    from worker.engine.render.fastrender import FastRenderer
 
     judge = FastRenderer(p.shape, params.light_height_mm, params.ior, p.extent_mm, p.image_hw,
                          32, seed=99)
@@ -69,7 +69,7 @@ def test_frozen_iterations_are_the_traced_ones(monkeypatch, facets):
     first iteration: the same sample sets, losses and heights as tracing every iteration
     (float rounding aside), on the smooth surface and on the exported mesh's facets, and
     for a disk lamp, whose points come from each sample set's key."""
-    import worker.engine.optimize as optimize_module
+    import worker.engine.pipeline.optimize as optimize_module
 
     params = tiny(init="flat", iterations=12, spp=8, shape="hemisphere", smoothing=3e7,
                   lamp_diameter_mm=6.0, upsampling_steps=1)
@@ -125,7 +125,7 @@ def test_design_writes_every_file_and_figure(finished):
     for key in ("ssim", "correlation", "fraction_in_extent"):
         assert np.isfinite(saved["fidelity"][key])
     # the ring is line art: its stray light is the render's own, and the crease is recorded
-    from worker.engine.metrics import stray_light
+    from worker.engine.checks.metrics import stray_light
 
     caustic = np.load(out / "caustic.npy").astype(np.float64)
     target = plan(ring_target(), tiny(shape="hemisphere")).target
@@ -174,7 +174,7 @@ def test_exported_jelly_and_mold_are_watertight_and_agree(finished):
     cavity = box - mold.volume
     assert cavity == pytest.approx(jelly.volume, rel=0.005)
     # result.json's reports (read_stl's own reading of the files) are trimesh's
-    from worker.engine.mesh import mesh_report
+    from worker.engine.geometry.mesh import mesh_report
 
     for m, key in ((jelly, "jelly"), (mold, "mold")):
         want, got = mesh_report(m), result[key]
@@ -250,8 +250,8 @@ def test_cancel_then_resume_from_checkpoint(tmp_path):
 
 def test_height_bounds_keep_curved_tops_inside_their_rim():
     """Displacing a steep rim outward would make an undercut: the jelly could not be demoulded."""
-    from worker.engine.optimize import height_bounds
-    from worker.engine.shapes import Shape
+    from worker.engine.geometry.shapes import Shape
+    from worker.engine.pipeline.optimize import height_bounds
 
     for kind in ("hemisphere", "half_cylinder"):
         shape = Shape.make(kind)
@@ -269,7 +269,7 @@ def test_height_bounds_keep_curved_tops_inside_their_rim():
 
 
 def test_last_level_learning_rate_settles_along_a_half_cosine():
-    from worker.engine.optimize import final_lr_factor
+    from worker.engine.pipeline.optimize import final_lr_factor
 
     f = [final_lr_factor(t, 0.1) for t in np.linspace(0.0, 1.0, 11)]
     assert f[0] == 1.0 and abs(f[-1] - 0.1) < 1e-12 and abs(f[5] - 0.55) < 1e-12
@@ -312,8 +312,8 @@ def test_a_check_failing_after_the_export_fails_the_design_and_keeps_its_files(
         tmp_path, monkeypatch):
     """A failing dessert render (a stand-in for any check's failure) fails the design with a
     reason that names the files that are still good; result.json is not written."""
-    from worker.engine import dessert
     from worker.engine.design import CheckFailed
+    from worker.engine.render import dessert
 
     def broken(*_a, **_k):
         raise ValueError("the plate could not be rendered")
@@ -358,8 +358,8 @@ def test_resume_after_the_optimisation_goes_straight_to_the_export(tmp_path):
 def test_haze_term_pulls_the_background_light_toward_the_strokes():
     # the same design with and without the haze term, judged by stray light (the share far
     # from every stroke) on rays the optimiser never saw
-    from worker.engine.fastrender import FastRenderer
-    from worker.engine.metrics import stray_light
+    from worker.engine.checks.metrics import stray_light
+    from worker.engine.render.fastrender import FastRenderer
 
     target = np.clip((ring_target() - 0.05) / 0.95, 0.0, 1.0)
     stray = {}
@@ -376,8 +376,8 @@ def test_haze_term_pulls_the_background_light_toward_the_strokes():
 
 def _independent_render(out, lamp_mm: float = 0.0, rpp: int = 256):
     """jelly.stl as read back, rendered with another seed and 4 times the design's rays."""
-    from worker.engine.mesh import read_stl
-    from worker.engine.mitsuba_render import render_mesh_caustic
+    from worker.engine.geometry.mesh import read_stl
+    from worker.engine.render.mitsuba_render import render_mesh_caustic
 
     p = plan(ring_target(), tiny(shape="hemisphere"))
     v, f = read_stl(out / "jelly.stl")
@@ -393,8 +393,8 @@ def test_the_reported_figures_agree_with_an_independent_render(finished):
     within 0.03 of an independent render under a 3 mm disk, aligned."""
     from scipy import ndimage
 
-    from worker.engine.align import aligned_figures
-    from worker.engine.metrics import fidelity
+    from worker.engine.checks.align import aligned_figures
+    from worker.engine.checks.metrics import fidelity
 
     out, result, _ = finished
     img, p = _independent_render(out)
@@ -417,8 +417,8 @@ def test_the_reported_figures_agree_with_an_independent_render(finished):
 def test_result_reports_the_molds_own_walls(finished):
     """result.json's mold block carries mold.stl's wall thickness (walls.wall_thickness, as
     the file reads back), at least the default printer's 2 mm at its 1st percentile."""
-    from worker.engine.mesh import read_stl
-    from worker.engine.walls import wall_thickness
+    from worker.engine.fabrication.walls import wall_thickness
+    from worker.engine.geometry.mesh import read_stl
 
     out, result, _ = finished
     mold = result["mold"]

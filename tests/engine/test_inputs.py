@@ -13,9 +13,9 @@ from PIL import Image
 from pydantic import ValidationError
 
 from worker.engine.design import plan
+from worker.engine.geometry.shapes import Shape, resolve_size
 from worker.engine.images import TargetImageError, load_target
 from worker.engine.params import DesignParams
-from worker.engine.shapes import Shape, resolve_size
 
 ROOT = Path(__file__).resolve().parents[2]
 

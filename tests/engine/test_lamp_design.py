@@ -34,10 +34,10 @@ def lamp_design(tmp_path_factory):
 def test_result_records_the_lamp_and_judges_the_picture_under_it(lamp_design):
     import trimesh
 
+    from worker.engine.checks.metrics import pearson
     from worker.engine.design import plan
-    from worker.engine.metrics import pearson
-    from worker.engine.mitsuba_render import MeshScene
     from worker.engine.params import DesignParams
+    from worker.engine.render.mitsuba_render import MeshScene
 
     out, result = lamp_design
     assert result["lamp"] == {"diameter_mm": 10.0}
@@ -114,8 +114,8 @@ def test_tolerance_rows_are_the_correlation_at_their_shift_and_scale(lamp_design
     from scipy import ndimage
 
     from worker.engine.design import plan
-    from worker.engine.mitsuba_render import MeshScene
     from worker.engine.params import DesignParams
+    from worker.engine.render.mitsuba_render import MeshScene
 
     out, result = lamp_design
     tol = result["tolerance"]

@@ -157,7 +157,7 @@ def test_small_design_reads_its_own_code(tmp_path):
     assert t["reads"]["exported"]["text"] == "EC-25" and t["ok"], t["summary"]
     # the same read again from the product's own caustic.npy (what result.json reports is
     # what the reader reads from the file the job offers)
-    from worker.engine.plan import plan
+    from worker.engine.pipeline.plan import plan
 
     prm = DesignParams.model_validate(res["params"])
     p = plan(tag.design_target(None, prm), prm)

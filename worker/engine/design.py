@@ -21,7 +21,12 @@ from typing import Any, TypeVar
 import numpy as np
 
 from . import images
-from .auto import (
+from .checks.metrics import JUDGE_BLUR_PX, ceiling, judged_figures, pearson, stray_light
+from .fabrication.printers import changes_top
+from .files import FILES, atomic_write
+from .geometry.shapes import resample_heightmap
+from .params import DesignParams
+from .pipeline.auto import (
     PLATE_REACH_MM,
     line_art_share,
     margin_density,
@@ -30,15 +35,10 @@ from .auto import (
     resolved_plate_weight,
     resolved_smoothing,
 )
-from .eta import Clock, optimise_part, stage_estimates
-from .files import FILES, atomic_write
-from .metrics import JUDGE_BLUR_PX, ceiling, judged_figures, pearson, stray_light
-from .optimize import Cancelled, State, Step, View, level_resolutions, optimize
-from .params import DesignParams
-from .plan import MIN_LEVEL_RENDER, PRINTER_BED_MM, Plan, _image_hw, plan
-from .plate import plate_figures, window
-from .printers import changes_top
-from .shapes import resample_heightmap
+from .pipeline.eta import Clock, optimise_part, stage_estimates
+from .pipeline.optimize import Cancelled, State, Step, View, level_resolutions, optimize
+from .pipeline.plan import MIN_LEVEL_RENDER, PRINTER_BED_MM, Plan, _image_hw, plan
+from .pipeline.plate import plate_figures, window
 
 __all__ = ["design", "plan", "Plan", "Progress", "STAGES", "Cancelled", "PRINTER_BED_MM"]
 
@@ -236,7 +236,7 @@ def _start(run: _Run) -> Start:
     p = run.p
     images.save_gray_png(p.target, run.path("target"))
     run.made_final("target")
-    from .backend import init_mitsuba
+    from .render.backend import init_mitsuba
 
     run.mi = init_mitsuba()
     run.figures["engine"] = {"variant": run.mi.variant()}
@@ -257,7 +257,7 @@ def _ot_start(run: _Run, start: Start) -> Start:
     """The optimal-transport start. The transport map is smooth at the scale of the target's
     features; it is solved on a grid of at most OT_MAX_RES and resampled to the last level.
     A resumed design keeps its checkpoint's heights but needs the start's detail band."""
-    from .ot import ot_initial_heightmap
+    from .pipeline.ot import ot_initial_heightmap
 
     p, prm = run.p, run.p.params
     ot_grid = p.shape.grid_shape(min(OT_MAX_RES, max(start.levels[-1])))
@@ -348,8 +348,8 @@ def _export(run: _Run, opt: Optimised) -> Exported:
     that mold is too thin the design stops with a ValueError before mold.stl is offered. A
     top whose mold is printable is exported as optimised: the repair would also level a
     photograph's fine relief."""
-    from .printers import get_printer
-    from .walls import printable_top
+    from .fabrication.printers import get_printer
+    from .fabrication.walls import printable_top
 
     p, prm = run.p, run.p.params
     profile = get_printer(prm.printer)
@@ -371,7 +371,7 @@ def _export(run: _Run, opt: Optimised) -> Exported:
                 f"{profile.name} prints (1st percentile {out.walls.p1_mm:.2f} mm) even after "
                 "the top's repair; use a taller jelly, a smaller max displacement or a "
                 "finer printer")
-    from .recipe import lamp_guidance, recipe, recipe_markdown
+    from .fabrication.recipe import lamp_guidance, recipe, recipe_markdown
 
     rec = recipe(out.jelly["volume_ml"], ior=prm.ior)
     lamp = lamp_guidance(prm.light_height_mm, out.jelly["bbox_mm"][2], prm.ior,
@@ -395,10 +395,10 @@ class _TopFiles:
 
 def _export_top(run: _Run, heightmap: np.ndarray, profile: Any) -> _TopFiles:
     """jelly.stl of ``heightmap``, mold.stl and the print files, read back and measured."""
-    from .mesh import build_jelly_mesh, mesh_report_arrays, read_stl, write_stl
-    from .mold import build_mold
-    from .route import write_print_files
-    from .walls import wall_thickness
+    from .fabrication.mold import build_mold
+    from .fabrication.route import write_print_files
+    from .fabrication.walls import wall_thickness
+    from .geometry.mesh import build_jelly_mesh, mesh_report_arrays, read_stl, write_stl
 
     p, prm = run.p, run.p.params
     jelly = build_jelly_mesh(p.shape, heightmap, prm.mesh_res)
@@ -447,8 +447,8 @@ class Verified:
 def _verify(run: _Run, exported: Exported) -> Verified:
     """The caustic of jelly.stl by Mitsuba's full light transport: caustic.png and .npy
     (and, under a point lamp, the dessert's plate texture from the same light paths)."""
-    from .dessert import plate_texture
-    from .mitsuba_render import MeshScene
+    from .render.dessert import plate_texture
+    from .render.mitsuba_render import MeshScene
 
     p, prm = run.p, run.p.params
     scene = MeshScene(exported.vertices, exported.faces, prm.ior)
@@ -485,7 +485,7 @@ def _verify(run: _Run, exported: Exported) -> Verified:
 def _verify_printed(run: _Run, exported: Exported, verified: Verified) -> Any:
     """The top as printed raw and as printed and finished (``verify.verify_printed``):
     caustic_raw.png and caustic_finished.png."""
-    from .verify import verify_printed
+    from .checks.verify import verify_printed
 
     prm = run.p.params
     printed = verify_printed(exported.vertices, exported.faces, run.p, prm.verify_spp,
@@ -502,7 +502,7 @@ def _verify_printed(run: _Run, exported: Exported, verified: Verified) -> Any:
 def _dessert(run: _Run, exported: Exported, verified: Verified) -> dict[str, Any]:
     """dessert.png: the jelly on its plate under the lamp, as a diner sees it (its light
     pass is the verification render's, or under a disk lamp its own in that scene)."""
-    from .dessert import render_dessert
+    from .render.dessert import render_dessert
 
     prm = run.p.params
     w_px = prm.dessert_px
@@ -518,10 +518,10 @@ def _dessert(run: _Run, exported: Exported, verified: Verified) -> dict[str, Any
 
 def _tolerance(run: _Run, verified: Verified) -> dict[str, Any]:
     """The picture with the lamp or the jelly off the design (``verify.tolerance``)."""
-    from .verify import tolerance
+    from .checks.verify import tolerance
 
     prm = run.p.params
-    from .recipe import lamp_guidance
+    from .fabrication.recipe import lamp_guidance
 
     tol = tolerance(verified.scene, run.p, verified.caustic, tolerance_rays_per_pixel(run.p),
                     seed=prm.seed + 3,
@@ -655,20 +655,20 @@ def _make_renderer(p: Plan, extent_mm: tuple[float, float], hw: tuple[int, int],
     if prm.renderer == "fast":
         block = p.print_block if printed else None
         if _grid_model(p, rays_hw or hw, spp, block):
-            from .facetrender import PrintedGridRenderer
+            from .render.facetrender import PrintedGridRenderer
 
             return PrintedGridRenderer(p.shape, prm.light_height_mm, prm.ior, extent_mm, hw,
                                        spp, prm.mesh_res, block, seed=prm.seed + seed_offset)
         if facets:
-            from .facetrender import FacetRenderer
+            from .render.facetrender import FacetRenderer
 
             return FacetRenderer(p.shape, prm.light_height_mm, prm.ior, extent_mm, hw, spp,
                                  prm.mesh_res, seed=prm.seed + seed_offset, print_block=block)
-        from .fastrender import FastRenderer
+        from .render.fastrender import FastRenderer
 
         return FastRenderer(p.shape, prm.light_height_mm, prm.ior, extent_mm, hw, spp,
                             seed=prm.seed + seed_offset, print_block=block)
-    from .mitsuba_render import MitsubaRenderer
+    from .render.mitsuba_render import MitsubaRenderer
 
     return MitsubaRenderer(p.shape, prm.light_height_mm, prm.ior, extent_mm, hw, spp,
                            prm.mesh_res, seed=prm.seed + seed_offset)
@@ -680,7 +680,7 @@ def _grid_model(p: Plan, hw: tuple[int, int], spp: int, block: dict | None) -> b
     least one ray for every two of the grid's cells. It samples every cell, so a view of
     fewer rays (the draft preset) would pay for the rays it did not ask for; those keep the
     smooth surface's model."""
-    from .printed import grid_cells
+    from .render.printed import grid_cells
 
     if block is None or block["layer_axis"] == "z" or not changes_top(block):
         return False
@@ -777,7 +777,7 @@ def _sees(renderer: Any) -> str:
     """What the last level rendered, in words, for result.json."""
     if not isinstance(renderer, _InTurn):
         return "as designed"
-    from .facetrender import PrintedGridRenderer
+    from .render.facetrender import PrintedGridRenderer
 
     grid = isinstance(renderer.renderers[0], PrintedGridRenderer)
     return ("printed and finished" + (" (the verification's 0.1 mm grid)" if grid else "")

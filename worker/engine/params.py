@@ -12,7 +12,7 @@ from typing import ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from .sizes import SHAPES, resolve_size  # noqa: F401 (SHAPES: re-exported)
+from .geometry.sizes import SHAPES, resolve_size  # noqa: F401 (SHAPES: re-exported)
 
 ShapeKind = Literal["hemisphere", "cube", "half_cylinder", "rectangular_prism"]
 RendererKind = Literal["fast", "mitsuba"]

@@ -93,7 +93,7 @@ def tag_extent(params: DesignParams, picture_aspect: float | None) -> tuple[floa
     square (the code alone) or for the picture's aspect (width / height) plus one square."""
     if params.extent_mm is not None:
         return (float(params.extent_mm[0]), float(params.extent_mm[1]))
-    from .shapes import Shape
+    from .geometry.shapes import Shape
 
     aspect = 1.0 if picture_aspect is None else float(picture_aspect) + 1.0
     ex, ey = Shape.make(params.shape, params.size_mm).default_extent(aspect)
@@ -104,8 +104,8 @@ def min_module_mm(params: DesignParams, extent_mm: tuple[float, float]) -> dict[
     """The smallest module this jelly shows to a reader, and the three limits behind it (mm):
     ``render`` (MIN_PX_PER_MODULE pixels of the optimiser's picture), ``lamp`` (LAMP_BLURS
     lamp blurs), ``printer`` (PRINTER_LINES resolved lines) and ``module`` (the largest)."""
-    from .recipe import lamp_blur_mm
-    from .shapes import Shape
+    from .fabrication.recipe import lamp_blur_mm
+    from .geometry.shapes import Shape
 
     shape = Shape.make(params.shape, params.size_mm)
     px_mm = max(extent_mm) / params.render_res

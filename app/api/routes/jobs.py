@@ -8,7 +8,7 @@ A submission is refused cheaply before it costs anything: the quota, the queue a
 storage quota are checked before the body is read, the body's size while it streams, the
 picture's declared size before it is decoded, and no more than ``decode_concurrency``
 uploads are decoded and planned at once; then the design's estimated cost
-(``worker.engine.cost``) decides whether it is open to this caller."""
+(``worker.engine.pipeline.cost``) decides whether it is open to this caller."""
 
 from __future__ import annotations
 
@@ -268,7 +268,7 @@ def _needs_large(settings: Settings, params: Any) -> str | None:
 
 def _over_limits(settings: Settings, params: Any, cost: Any) -> list[str]:
     """What of the estimated cost passes the limits open to everyone, each with what fits."""
-    from worker.engine.cost import STORED_BASE, STORED_PER_CELL, STORED_PER_VERTEX
+    from worker.engine.pipeline.cost import STORED_BASE, STORED_PER_CELL, STORED_PER_VERTEX
 
     out = []
     limit_s = settings.anonymous_max_seconds
@@ -517,8 +517,8 @@ def _admit(settings: Settings, storage: JobStorage, redis: Any, queue: Any, call
     if large and not (caller.key is not None and caller.key.large):
         raise _refuse(403, "budget", f"This request needs {large}: only API keys allowed "
                       "large budgets may submit it; use a smaller preset")
-    from worker.engine.cost import estimate
-    from worker.engine.plan import plan
+    from worker.engine.pipeline.cost import estimate
+    from worker.engine.pipeline.plan import plan
 
     # The cost from the picture's declared size (its header: nothing decoded yet); a form
     # beyond the limits open to everyone is refused before the picture is decoded.

@@ -6,9 +6,9 @@ from fastapi import APIRouter
 
 from app.api.deps import SettingsDep
 from app.core.form import SPECS
+from worker.engine.fabrication.printers import PRINTERS
+from worker.engine.geometry.shapes import DEFAULT_SIZES_MM
 from worker.engine.params import PRESETS, SHAPES, DesignParams
-from worker.engine.printers import PRINTERS
-from worker.engine.shapes import DEFAULT_SIZES_MM
 
 router = APIRouter(prefix="/api", tags=["options"])
 

@@ -1,0 +1,106 @@
+"""The optimal-transport start: its caustic resembles the target; sane heights."""
+
+import numpy as np
+import pytest
+
+from worker.engine.geometry.shapes import Shape
+from worker.engine.render.backend import init_mitsuba
+
+mi = init_mitsuba()
+
+from worker.engine.pipeline.ot import flat_landing, ot_initial_heightmap  # noqa: E402
+from worker.engine.render.fastrender import FastRenderer  # noqa: E402
+
+LIGHT, IOR, R = 300.0, 1.35, 64
+
+
+def _targets():
+    yy, xx = np.mgrid[0:R, 0:R]
+    rr = np.hypot(xx - R / 2 + 0.5, yy - R / 2 + 0.5) / R
+    ring = np.exp(-(((rr - 0.28) / 0.06) ** 2))
+    blob = np.exp(-(((xx - 0.35 * R) / (0.12 * R)) ** 2 + ((yy - 0.4 * R) / (0.25 * R)) ** 2))
+    return {"ring": ring, "blob": blob}
+
+
+def _check(kind, name):
+    sh = Shape.make(kind)
+    ext = sh.default_extent(1.0)
+    tgt = _targets()[name]
+    grid = sh.grid_shape(64)
+    h = ot_initial_heightmap(sh, LIGHT, IOR, ext, tgt, grid)
+    assert h.shape == grid and np.isfinite(h).all()
+    x, y = sh.grid_xy(*grid)
+    fade = sh.fade(x, y)
+    rim = sh.contains(x, y) & (fade < 0.1)
+    assert np.abs((fade * h)[rim]).max() < 0.1 * np.abs(h).max() + 1e-9  # displacement
+    img = FastRenderer(sh, LIGHT, IOR, ext, (R, R), 8).render(mi.TensorXf(h.astype(np.float32)))
+    return float(np.corrcoef(img.numpy().ravel(), tgt.ravel())[0, 1])
+
+
+@pytest.mark.parametrize("name", ["ring", "blob"])
+def test_ot_cube_correlates(name):
+    assert _check("cube", name) > 0.6
+
+
+def test_ot_hemisphere_correlates():
+    assert _check("hemisphere", "ring") > 0.6
+
+
+def test_ot_respects_height_bounds():
+    from worker.engine.pipeline.optimize import height_bounds
+
+    sh = Shape.make("hemisphere")
+    grid = sh.grid_shape(48)
+    h = ot_initial_heightmap(sh, LIGHT, IOR, sh.default_extent(1.0), _targets()["blob"], grid,
+                             max_abs_mm=12.0)
+    lo, hi = height_bounds(sh, grid, 12.0)
+    assert np.all(h >= lo - 1e-4) and np.all(h <= hi + 1e-4)
+
+
+def test_uniform_target_gives_near_zero_heights():
+    sh = Shape.make("cube")
+    grid = sh.grid_shape(48)
+    fx, _ = flat_landing(sh, LIGHT, IOR, grid)
+    half = float(fx[grid[0] // 2, -1])  # where the flat top sends its edge's midpoint
+    ext, flat = (2 * half, 2 * half), np.ones((32, 32))
+    h = ot_initial_heightmap(sh, LIGHT, IOR, ext, flat, grid, refine_steps=0)
+    assert np.isfinite(h).all()
+    assert np.abs(h).max() < 1.0
+    # the image refinement may correct the flat top's own falloff (and adds some sampling
+    # noise), but stays small
+    h = ot_initial_heightmap(sh, LIGHT, IOR, ext, flat, grid)
+    assert np.isfinite(h).all() and np.abs(h).max() < 2.0
+
+
+def test_the_device_flow_moves_points_as_scipy_interpolation_would():
+    """``ot._flow`` (Dr.Jit) against the same RK2 steps with scipy's bilinear
+    ``map_coordinates`` (mode "nearest"), on random fields and points that start and wander
+    beyond the outer pixel centres."""
+    from scipy import ndimage
+
+    from worker.engine.pipeline.ot import _flow
+
+    rng = np.random.default_rng(3)
+    H, W, n, steps = 23, 31, 500, 8
+    sig, tau = rng.uniform(0.2, 2.0, (H, W)), rng.uniform(0.2, 2.0, (H, W))
+    gr, gc = rng.normal(0, 3.0, (H, W)), rng.normal(0, 3.0, (H, W))
+    r0, c0 = rng.uniform(-0.5, H - 0.5, n), rng.uniform(-0.5, W - 0.5, n)
+    floor = 0.3
+
+    def at(a, rr, cc):
+        return ndimage.map_coordinates(a, [rr, cc], order=1, mode="nearest")
+
+    def vel(rr, cc, t):
+        rho = np.maximum((1 - t) * at(sig, rr, cc) + t * at(tau, rr, cc), floor)
+        return at(gr, rr, cc) / rho, at(gc, rr, cc) / rho
+
+    r, c, dt = r0.copy(), c0.copy(), 1.0 / steps
+    for k in range(steps):
+        vr, vc = vel(r, c, k * dt)
+        vr, vc = vel(np.clip(r + 0.5 * dt * vr, 0, H - 1), np.clip(c + 0.5 * dt * vc, 0, W - 1),
+                     (k + 0.5) * dt)
+        r, c = np.clip(r + dt * vr, -0.5, H - 0.5), np.clip(c + dt * vc, -0.5, W - 0.5)
+    got_r, got_c = _flow(r0, c0, sig, tau, gr, gc, floor, steps)
+    assert np.abs(r - r0).max() > 1.0  # the points did move
+    np.testing.assert_allclose(got_r, r, atol=1e-9)
+    np.testing.assert_allclose(got_c, c, atol=1e-9)
