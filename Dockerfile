@@ -37,9 +37,10 @@ RUN apt-get update \
 WORKDIR /app
 # Dependencies first so code changes do not reinstall them.
 COPY pyproject.toml README.md ./
-RUN mkdir -p app worker && touch app/__init__.py worker/__init__.py \
+RUN mkdir -p app core worker && touch app/__init__.py core/__init__.py worker/__init__.py \
  && pip install . && pip uninstall -y edible-caustics
 COPY app ./app
+COPY core ./core
 COPY worker ./worker
 COPY frontend ./frontend
 RUN pip install --no-deps . && rm -rf build \

@@ -103,7 +103,7 @@ services:
   # The operator's step, once: the bucket exists before the API and the workers start.
   bucket:
     image: edible-caustics:latest
-    entrypoint: ["/bin/sh", "-c", ". /secrets/env && AWS_ACCESS_KEY_ID=\"$$S3_ADMIN_ACCESS_KEY\" AWS_SECRET_ACCESS_KEY=\"$$S3_ADMIN_SECRET_KEY\" exec python -m app.core.storage --create-bucket"]
+    entrypoint: ["/bin/sh", "-c", ". /secrets/env && AWS_ACCESS_KEY_ID=\"$$S3_ADMIN_ACCESS_KEY\" AWS_SECRET_ACCESS_KEY=\"$$S3_ADMIN_SECRET_KEY\" exec python -m core.storage --create-bucket"]
     environment:
       <<: *s3
     volumes:

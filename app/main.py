@@ -11,9 +11,9 @@ from starlette.routing import Match, Mount
 
 from app.api import docs, errors
 from app.api.routes import health, jobs, metrics, options, tag
-from app.core.config import get_settings
 from app.core.maintenance import Maintenance
 from app.core.security import SecurityMiddleware
+from core.config import get_settings
 
 FRONTEND_DIR = Path(__file__).resolve().parent.parent / "frontend"
 

@@ -52,7 +52,7 @@ CLI_FLAGS = {"preset": "--preset"}
 
 
 def estimate(form: dict[str, str], picture: Path) -> dict[str, float]:
-    from app.core.form import build_params
+    from core.form import build_params
     from worker.engine.cost import estimate as cost
     from worker.engine.images import load_target
     from worker.engine.plan import plan

@@ -110,7 +110,7 @@ class Soak:
 
     # ---- the set-up ---------------------------------------------------------------------
     def start(self) -> None:
-        from app.core import keys
+        from core import keys
 
         self.redis.start()
         self.c.start_s3()

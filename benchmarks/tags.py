@@ -266,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="a design parameter for every case (DesignParams field, as the API's "
                     "form parses it), e.g. --set smoothing=3e7")
     a = ap.parse_args(argv)
-    from app.core.form import SPECS, parse_value
+    from core.form import SPECS, parse_value
 
     a.overrides = {}
     for item in a.set:

@@ -40,7 +40,7 @@ def redis_conn():
 
 @pytest.fixture
 def settings(tmp_path, redis_conn, monkeypatch):
-    from app.core.config import Settings, get_settings
+    from core.config import Settings, get_settings
 
     env = {"REDIS_URL": TEST_REDIS_URL, "EDIBLE_CAUSTICS_STORAGE_DIR": str(tmp_path / "storage"),
            "EDIBLE_CAUSTICS_QUEUE_NAME": "test-designs"}
@@ -58,8 +58,8 @@ def app_client(settings):
     start-up and shut-down)."""
     from fastapi.testclient import TestClient
 
-    from app.core.config import get_settings
     from app.main import create_app
+    from core.config import get_settings
 
     app = create_app()
     app.dependency_overrides[get_settings] = lambda: settings
@@ -145,7 +145,7 @@ def submit(client, data: dict | None = None, image: bytes | None = None, headers
 @pytest.fixture
 def api_key(settings):
     """A fresh API key (large budgets allowed) in the test's storage: (name, key)."""
-    from app.core import keys
+    from core import keys
 
     return "tester", keys.create(settings.storage_dir, "tester", max_active=4, large=True)
 

@@ -1,6 +1,6 @@
 """`edible-caustics design | serve | worker | keys`: the engine and the service from a terminal.
 
-The design options are generated from ``DesignParams`` (see ``app/core/form.py``).
+The design options are generated from ``DesignParams`` (see ``core/form.py``).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ EXIT_FAILED = 1
 
 def _arg_type(spec):
     """An argparse type for one DesignParams field, with the API form's parsing rules."""
-    from app.core.form import parse_value
+    from core.form import parse_value
 
     def convert(text: str):
         try:
@@ -46,7 +46,7 @@ def _pydantic_message(exc: ValidationError) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from app.core.form import SPECS
+    from core.form import SPECS
 
     ap = argparse.ArgumentParser(prog="edible-caustics",
                                  description="Design caustic jellies and print their molds.")
@@ -57,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="grayscale target image (colour is converted); may be left out with "
                    "--tag, whose QR code is then the whole picture")
     d.add_argument("--out", type=Path, required=True, help="output folder")
-    # One option per field of DesignParams (app/core/form.py reads them off the model).
+    # One option per field of DesignParams (core/form.py reads them off the model).
     for spec in SPECS.values():
         help_text = spec.description.replace("%", "%%")
         if spec.kind == "boolean":
@@ -105,8 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cmd_keys(args: argparse.Namespace) -> int:
-    from app.core import keys
-    from app.core.config import get_settings
+    from core import keys
+    from core.config import get_settings
 
     settings = get_settings()
     try:
@@ -128,7 +128,7 @@ def cmd_keys(args: argparse.Namespace) -> int:
 
 
 def cmd_design(args: argparse.Namespace) -> int:
-    from app.core.form import SPECS
+    from core.form import SPECS
     from worker.engine.design import Cancelled, Progress, design, plan
     from worker.engine.images import TargetImageError, load_target
     from worker.engine.params import DesignParams

@@ -1,7 +1,7 @@
 """The RQ adapter: one job = one design in a local scratch folder, its files in the storage.
 
 The API stores ``upload.<ext>`` and ``params.json`` under the job's id in the job storage
-(``app.core.storage``: a folder, or an S3 bucket) and enqueues ``"worker.jobs.run_design"``
+(``core.storage``: a folder, or an S3 bucket) and enqueues ``"worker.jobs.run_design"``
 by name with the job's id: no path travels through the queue. ``run_design`` fetches the
 inputs (and a checkpoint, when the job resumes after its worker died, maybe on another
 machine) into ``<scratch>/<job id>/``, calls the engine there, uploads the files as they
@@ -11,7 +11,7 @@ when it ends, so a finished job is still listed after Redis has forgotten it.
 Redis is a convenience to a running design, not a lifeline: progress writes and the cancel
 check are best-effort, so a design rides through a Redis outage and ``status.json`` tells
 how it ended. An unreachable job storage is waited out the same way: the job's own storage
-calls retry with backoff (``app.core.storage.Patient``, ``EDIBLE_CAUSTICS_STORAGE_PATIENCE_S``)
+calls retry with backoff (``core.storage.Patient``, ``EDIBLE_CAUSTICS_STORAGE_PATIENCE_S``)
 and the uploads are sent again once the store is back. Nothing of a job stays in a scratch
 folder: a design that ends removes its own, and a worker sweeps those of dead work horses
 (``sweep_scratch``). A watcher thread stops a cancelled design within seconds at any stage,
@@ -237,8 +237,8 @@ def run_design(job_ref: str) -> dict[str, Any]:
     from redis.exceptions import RedisError
     from rq import get_current_job
 
-    from app.core.config import get_settings
-    from app.core.storage import Patient, storage_for
+    from core.config import get_settings
+    from core.storage import Patient, storage_for
     from worker.uploads import Uploader
 
     settings = get_settings()

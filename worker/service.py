@@ -20,7 +20,7 @@ import threading
 import time
 from pathlib import Path
 
-from app.core.config import get_settings
+from core.config import get_settings
 
 log = logging.getLogger("edible_caustics.service")
 

@@ -19,7 +19,7 @@ import threading
 import time
 from pathlib import Path
 
-from app.core.storage import JobStorage
+from core.storage import JobStorage
 from worker.engine.files import MEDIA_TYPES
 
 log = logging.getLogger(__name__)

@@ -173,7 +173,7 @@ def deliver_due(conn: Any, backoff_s: tuple[float, ...], timeout_s: float,
     """Send every due message once; returns how many were sent successfully. ``ports``:
     None takes the settings' ``webhook_ports``."""
     if ports is None:
-        from app.core.config import get_settings
+        from core.config import get_settings
 
         ports = get_settings().webhook_ports
     sent = 0

@@ -13,9 +13,9 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from redis import Redis
 from rq import Queue
 
-from app.core.config import Settings, get_settings
-from app.core.keys import KEYRING, ApiKey
-from app.core.storage import JobStorage, storage_for
+from core.config import Settings, get_settings
+from core.keys import KEYRING, ApiKey
+from core.storage import JobStorage, storage_for
 
 
 @lru_cache(maxsize=8)

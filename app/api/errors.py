@@ -15,7 +15,7 @@ from redis.exceptions import RedisError
 from rq.exceptions import NoSuchJobError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from app.core.storage import StorageUnavailable
+from core.storage import StorageUnavailable
 
 log = logging.getLogger("edible_caustics.api")
 REDIS_DOWN = "The job store (Redis) is unreachable; try again shortly"

@@ -21,7 +21,7 @@ import secrets
 import time
 from pathlib import Path
 
-from app.core.config import Settings
+from core.config import Settings
 
 SECRET_FILE = "secret.key"
 _CACHE: dict[Path, bytes] = {}

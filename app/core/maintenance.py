@@ -12,8 +12,8 @@ import time
 from collections.abc import Callable
 
 from app.core import store
-from app.core.config import Settings
-from app.core.storage import storage_for
+from core.config import Settings
+from core.storage import storage_for
 
 log = logging.getLogger("edible_caustics.maintenance")
 CLEANUP_EVERY_S = 2.0  # RQ's abandoned-job clean-up: one ZRANGEBYSCORE when none is

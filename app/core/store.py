@@ -1,7 +1,7 @@
 """A job as the API sees it: its files in the job storage plus its RQ job in Redis.
 
 Redis holds the live state (queue position, progress in ``job.meta``); the storage
-(``app.core.storage``: a folder or a bucket) holds the inputs, the owner, the files and
+(``core.storage``: a folder or a bucket) holds the inputs, the owner, the files and
 ``status.json`` that the worker writes when it ends. A job is known when its params.json is
 stored, so finished jobs stay listed after Redis has expired them, until the reaper deletes
 them after the retention period.
@@ -20,7 +20,7 @@ from rq import Queue
 from rq.exceptions import NoSuchJobError
 from rq.job import Job, JobStatus
 
-from app.core.storage import JobStorage, StorageUnavailable
+from core.storage import JobStorage, StorageUnavailable
 from worker.engine.files import MEDIA_TYPES
 from worker.jobs import PARAMS_FILE, STATUS_FILE, WORKER_DIED, cancel_key
 

@@ -72,7 +72,7 @@ def test_printer_is_a_form_field(client, settings):
 
 
 def test_paper_and_large_budgets_need_a_key_allowed_them(client, settings, api_key):
-    from app.core import keys
+    from core import keys
 
     small = keys.create(settings.storage_dir, "small", max_active=5, large=False)
     for creds in ({}, bearer(small)):
@@ -84,8 +84,8 @@ def test_paper_and_large_budgets_need_a_key_allowed_them(client, settings, api_k
 
 
 def test_quota_429_and_queue_cap_503(client, settings):
-    from app.core import keys
-    from app.core.config import get_settings
+    from core import keys
+    from core.config import get_settings
 
     key = keys.create(settings.storage_dir, "two", max_active=2)
     ids = [submit(client, {"preset": "draft"}, headers=bearer(key))[0] for _ in range(2)]
@@ -109,7 +109,7 @@ def test_quota_429_and_queue_cap_503(client, settings):
 
 
 def test_low_disk_507(client, settings, redis_conn):
-    from app.core.config import get_settings
+    from core.config import get_settings
 
     client.app.dependency_overrides[get_settings] = lambda: settings.model_copy(
         update={"min_free_bytes": 1 << 60})

@@ -42,7 +42,7 @@ def test_draft_design_end_to_end(client, start_worker, settings, redis_conn, mon
 
     import trimesh
 
-    from app.core.config import get_settings
+    from core.config import get_settings
     from tests.api.test_webhooks import Receiver, verify
 
     receiver = Receiver()

@@ -17,7 +17,7 @@ JOB = str(uuid.uuid4())
 
 @pytest.fixture
 def dead_s3(settings, monkeypatch, tmp_path):
-    from app.core import storage
+    from core import storage
 
     port = free_port()  # bound and closed again: nothing listens there
     env = {"AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}", "AWS_ACCESS_KEY_ID": "k",
@@ -33,7 +33,7 @@ def dead_s3(settings, monkeypatch, tmp_path):
 
 
 def test_every_storage_call_says_unavailable(dead_s3, tmp_path):
-    from app.core.storage import StorageUnavailable, storage_for
+    from core.storage import StorageUnavailable, storage_for
 
     st = storage_for(dead_s3)
     calls = {
@@ -58,11 +58,11 @@ def test_every_storage_call_says_unavailable(dead_s3, tmp_path):
 
 
 def test_patient_gives_up_after_its_patience(dead_s3, caplog):
-    from app.core.storage import Patient, StorageUnavailable, storage_for
+    from core.storage import Patient, StorageUnavailable, storage_for
 
     st = Patient(storage_for(dead_s3), patience_s=2.0)
     assert st.kind == "s3"  # attributes pass through
-    with caplog.at_level(logging.WARNING, logger="app.core.storage"):
+    with caplog.at_level(logging.WARNING, logger="core.storage"):
         with pytest.raises(StorageUnavailable):
             st.get_json(JOB, "params.json")
     retries = [r for r in caplog.records if "retrying in" in r.getMessage()]

@@ -17,7 +17,7 @@ def _age(folder, days: float) -> None:
 
 
 def test_reaper_deletes_expired_jobs_only(client, settings, redis_conn):
-    from app.core.config import get_settings
+    from core.config import get_settings
 
     old_id, old_auth = submit(client, {"preset": "draft"})
     new_id, new_auth = submit(client, {"preset": "draft"})
@@ -40,7 +40,7 @@ def test_reaper_deletes_expired_jobs_only(client, settings, redis_conn):
 
 def test_retention_is_configurable(settings, tmp_path):
     from app.core import store
-    from app.core.storage import LocalStorage
+    from core.storage import LocalStorage
 
     folder = settings.storage_dir / "0b7e9a52-3c1d-4f8e-9a6b-2d4c8e1f3a5b"
     folder.mkdir()

@@ -30,7 +30,7 @@ def _schemathesis() -> list[str]:
 def test_schemathesis_finds_nothing(live_api, settings, tmp_path):
     import httpx
 
-    from app.core import keys
+    from core import keys
 
     cmd = _schemathesis()
     key = keys.create(settings.storage_dir, "schemathesis", max_active=10_000, large=True)

@@ -39,7 +39,7 @@ def _ping(conn) -> bool:
 
 
 def test_api_answers_503_while_redis_is_down(client, settings, own_redis):
-    from app.core.config import get_settings
+    from core.config import get_settings
 
     proc, url = own_redis
     s = settings.model_copy(update={"redis_url": url})

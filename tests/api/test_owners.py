@@ -43,8 +43,9 @@ def test_second_client_gets_404_everywhere(client, settings):
 
 
 def test_api_keys_own_their_jobs_and_list_them(client, settings):
-    from app.core import keys, store
-    from app.core.storage import storage_for
+    from app.core import store
+    from core import keys
+    from core.storage import storage_for
 
     alice = keys.create(settings.storage_dir, "alice", max_active=10)
     bob = keys.create(settings.storage_dir, "bob", max_active=10)
@@ -86,7 +87,7 @@ def test_keys_cli_prints_key_once_on_last_line(settings, tmp_path):
     assert r.returncode == 0, r.stderr
     key = r.stdout.strip().splitlines()[-1]
     assert key.startswith("ec_carol_") and len(key) > 40
-    from app.core.keys import KEYRING
+    from core.keys import KEYRING
 
     found = KEYRING.lookup(settings.storage_dir, key)
     assert found is not None and found.max_active == 3 and not found.large
@@ -99,7 +100,7 @@ def test_keys_cli_prints_key_once_on_last_line(settings, tmp_path):
 
 
 def test_anonymous_off_needs_a_key(client, settings, api_key):
-    from app.core.config import get_settings
+    from core.config import get_settings
 
     client.app.dependency_overrides[get_settings] = lambda: settings.model_copy(
         update={"anonymous": False})

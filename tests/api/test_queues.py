@@ -11,7 +11,7 @@ from tests.conftest import ROOT, submit, wait_for, worker_env
 
 
 def test_worker_on_its_own_queue_records_where_it_ran(client, settings, tmp_path):
-    from app.core.config import get_settings
+    from core.config import get_settings
 
     own = settings.model_copy(update={"queue_name": "test-gpu"})
     client.app.dependency_overrides[get_settings] = lambda: own

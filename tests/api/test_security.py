@@ -78,7 +78,7 @@ def test_costly_form_open_to_a_key_allowed_large_budgets(client, api_key):
 
 def test_storage_quota_per_owner(client, settings):
     """Each owner's kept files are counted (by the estimate); beyond the quota, 429."""
-    from app.core.config import get_settings
+    from core.config import get_settings
 
     # standard keeps about 82 MB; a quota of 200 MB takes two such jobs, not three
     client.app.dependency_overrides[get_settings] = lambda: settings.model_copy(
@@ -136,7 +136,7 @@ def test_over_quota_uploads_are_refused_before_decoding(live_api, settings, redi
 def test_concurrent_big_uploads_are_decoded_a_few_at_a_time(live_api, settings, api_key):
     """Under quota, 24 uploads of the 4096 x 4096 picture at once: at most
     decode_concurrency are decoded at a time, so the API's memory stays bounded."""
-    from app.core import keys
+    from core import keys
 
     base = live_api()
     proc = live_api.procs[-1]
@@ -203,7 +203,7 @@ def test_forwarded_for_is_believed_from_trusted_proxies_only(live_api, settings)
 # --- tenants by identity --------------------------------------------------------------------
 def test_new_key_of_a_revoked_name_sees_nothing(live_api, settings):
     """Before: a new key of a revoked key's name listed, read and deleted the old jobs."""
-    from app.core import keys
+    from core import keys
 
     base = live_api()
     old = keys.create(settings.storage_dir, "bakery", max_active=4)

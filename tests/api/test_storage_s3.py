@@ -35,8 +35,8 @@ def s3(tmp_path_factory):
 @pytest.fixture
 def s3_settings(s3, redis_conn, tmp_path, monkeypatch):
     """Settings of an API whose storage is the bucket, under a prefix of this test's own."""
-    from app.core import storage
-    from app.core.config import Settings, get_settings
+    from core import storage
+    from core.config import Settings, get_settings
 
     prefix = f"t-{uuid.uuid4().hex[:8]}"
     env = {**s3.env, "REDIS_URL": TEST_REDIS_URL, "EDIBLE_CAUSTICS_QUEUE_NAME": "test-s3",
@@ -175,7 +175,7 @@ def test_two_workers_design_over_s3(s3, s3_settings, s3_client, s3_workers, tmp_
     client.app.dependency_overrides.clear()
     redirecting = s3_settings.model_copy(update={"downloads": "redirect",
                                                  "s3_public_url": public})
-    from app.core.config import get_settings
+    from core.config import get_settings
 
     client.app.dependency_overrides[get_settings] = lambda: redirecting
     r = client.get(f"/api/jobs/{job_id}/files/mold.stl", headers=auth, follow_redirects=False)
@@ -204,7 +204,7 @@ def test_killed_worker_job_resumes_on_the_other_from_s3(s3, s3_settings, s3_clie
     """SIGKILL worker A (its whole process group) once its checkpoint is in the bucket:
     the job is re-queued (three missed 3 s heartbeats) and worker B, on other folders,
     downloads the checkpoint and finishes the design from there."""
-    from app.core.storage import storage_for
+    from core.storage import storage_for
 
     client = s3_client
     job_id, auth = _submit(client, iterations="1500", checkpoint_every="10")
@@ -237,20 +237,20 @@ def test_killed_worker_job_resumes_on_the_other_from_s3(s3, s3_settings, s3_clie
 
 
 def test_storage_check_and_bad_urls(s3, s3_settings, monkeypatch):
-    """`python -m app.core.storage` writes, reads and deletes a probe in the configured
+    """`python -m core.storage` writes, reads and deletes a probe in the configured
     bucket; a wrong secret is refused in one line, a malformed URL by the settings."""
     env = {**os.environ}
-    r = subprocess.run([sys.executable, "-m", "app.core.storage"], cwd=ROOT, env=env,
+    r = subprocess.run([sys.executable, "-m", "core.storage"], cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and r.stdout.startswith("storage ok: s3://"), r.stderr
     env["AWS_SECRET_ACCESS_KEY"] = "wrong"
-    r = subprocess.run([sys.executable, "-m", "app.core.storage"], cwd=ROOT, env=env,
+    r = subprocess.run([sys.executable, "-m", "core.storage"], cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 1 and r.stderr.startswith("storage check failed: ClientError")
     assert r.stderr.count("\n") == 1, r.stderr
     from pydantic import ValidationError
 
-    from app.core.config import Settings
+    from core.config import Settings
 
     for bad in ("/data/jobs", "s3://", "s3://a/b", "s3://Bad_Bucket/x"):
         monkeypatch.setenv("EDIBLE_CAUSTICS_STORAGE_URL", bad)
@@ -313,7 +313,7 @@ def test_cancel_reaper_and_scratch_guard_over_s3(s3, s3_settings, s3_client, s3_
     import time
 
     from app.core import store
-    from app.core.storage import storage_for
+    from core.storage import storage_for
 
     client = s3_client
     storage = storage_for(s3_settings)

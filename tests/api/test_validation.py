@@ -63,7 +63,7 @@ def test_missing_image(client):
 
 def test_oversized_bytes(client, settings):
     limited = settings.model_copy(update={"max_upload_bytes": 4096})
-    from app.core.config import get_settings
+    from core.config import get_settings
 
     client.app.dependency_overrides[get_settings] = lambda: limited
     r = _post(client, files={"image": ("t.png", GOOD + b"\0" * 5000, "image/png")})
@@ -72,7 +72,7 @@ def test_oversized_bytes(client, settings):
 
 
 def test_oversized_pixels(client, settings):
-    from app.core.config import get_settings
+    from core.config import get_settings
 
     client.app.dependency_overrides[get_settings] = lambda: settings.model_copy(
         update={"max_image_px": 64})

@@ -66,7 +66,7 @@ BACKOFF_S = [1.0, 2.0]
 
 def test_webhook_signed_and_retried(client, settings, start_worker, monkeypatch, receiver,
                                     redis_conn):
-    from app.core.config import get_settings
+    from core.config import get_settings
 
     monkeypatch.setenv("EDIBLE_CAUSTICS_WEBHOOK_ALLOW_PRIVATE", "true")
     monkeypatch.setenv("EDIBLE_CAUSTICS_WEBHOOK_PORTS", "[]")  # the receiver's random port

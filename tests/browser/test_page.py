@@ -149,7 +149,7 @@ def test_upload_watch_and_download(server, browser, tmp_path, settings):
     # stand-ins copied from this design's own)
     import json
 
-    from app.core.storage import LocalStorage
+    from core.storage import LocalStorage
 
     files = LocalStorage(storage)  # the job's files as the service stores them (STLs gzipped)
     for name in ("caustic_raw.png", "caustic_finished.png", "dessert.png"):

@@ -16,8 +16,8 @@ from redis.exceptions import RedisError
 from rq import Worker
 
 from app.api.deps import QueueDep, RedisDep, SettingsDep, StorageDep
-from app.core.storage import StorageUnavailable
 from app.models import Health
+from core.storage import StorageUnavailable
 
 router = APIRouter(prefix="/api", tags=["health"])
 BEATS = 3  # missed beats before a worker stops counting (as before its job is re-queued)

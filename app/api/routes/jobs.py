@@ -37,12 +37,12 @@ from starlette.formparsers import FormParser, MultiPartException, MultiPartParse
 
 from app.api.deps import CallerDep, QueueDep, RedisDep, SettingsDep, StorageDep
 from app.core import links, store
-from app.core.config import Settings
-from app.core.form import SPECS, build_params, error
-from app.core.keys import digest
 from app.core.metrics import REFUSED, SUBMITTED
-from app.core.storage import JobStorage, Stored
 from app.models import JobCreated, JobInfo, JobLinks, JobList, errors
+from core.config import Settings
+from core.form import SPECS, build_params, error
+from core.keys import digest
+from core.storage import JobStorage, Stored
 from worker.engine.images import TargetImageError, load_target
 from worker.jobs import (
     CANCEL_TTL_S,

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from app.api.deps import SettingsDep
-from app.core.form import SPECS
+from core.form import SPECS
 from worker.engine.params import PRESETS, SHAPES, DesignParams
 from worker.engine.printers import PRINTERS
 from worker.engine.shapes import DEFAULT_SIZES_MM

@@ -11,8 +11,8 @@ import io
 from fastapi import APIRouter, Query, Request, Response
 from fastapi.exceptions import RequestValidationError
 
-from app.core.form import SPECS, build_params, error
 from app.models import errors
+from core.form import SPECS, build_params, error
 
 router = APIRouter(prefix="/api", tags=["options"])
 

@@ -18,6 +18,17 @@ DEFAULT_REDIS_URL = "redis://127.0.0.1:6379/0"
 DAY_S = 24 * 3600
 
 
+def parse_s3_url(url: str) -> tuple[str, str]:
+    """``s3://BUCKET/PREFIX`` -> (bucket, prefix); ValueError with what is wrong."""
+    if not url.startswith("s3://"):
+        raise ValueError("EDIBLE_CAUSTICS_STORAGE_URL must look like s3://BUCKET/PREFIX")
+    bucket, _, prefix = url[len("s3://"):].partition("/")
+    if not (3 <= len(bucket) <= 63) or not all(c.isalnum() or c in "-." for c in bucket):
+        raise ValueError(f"EDIBLE_CAUSTICS_STORAGE_URL: {bucket!r} is not a bucket name "
+                         "(3-63 letters, digits, '-' or '.')")
+    return bucket, prefix.strip("/")
+
+
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="EDIBLE_CAUSTICS_", extra="ignore")
 
@@ -139,8 +150,6 @@ class Settings(BaseSettings):
     def _check_storage_url(cls, v: str | None) -> str | None:
         if v in (None, ""):
             return None
-        from app.core.storage import parse_s3_url
-
         parse_s3_url(v)
         return v
 

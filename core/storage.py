@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import quote
 
+from core.config import parse_s3_url
 from worker.engine.files import atomic_write
 
 log = logging.getLogger(__name__)
@@ -541,22 +542,11 @@ class Patient:
         return call
 
 
-def parse_s3_url(url: str) -> tuple[str, str]:
-    """``s3://BUCKET/PREFIX`` -> (bucket, prefix); ValueError with what is wrong."""
-    if not url.startswith("s3://"):
-        raise ValueError("EDIBLE_CAUSTICS_STORAGE_URL must look like s3://BUCKET/PREFIX")
-    bucket, _, prefix = url[len("s3://"):].partition("/")
-    if not (3 <= len(bucket) <= 63) or not all(c.isalnum() or c in "-." for c in bucket):
-        raise ValueError(f"EDIBLE_CAUSTICS_STORAGE_URL: {bucket!r} is not a bucket name "
-                         "(3-63 letters, digits, '-' or '.')")
-    return bucket, prefix.strip("/")
-
-
 _BY_CONFIG: dict[tuple, JobStorage] = {}
 
 
 def storage_for(settings: Any) -> JobStorage:
-    """The storage that ``settings`` (an ``app.core.config.Settings``) names."""
+    """The storage that ``settings`` (a ``core.config.Settings``) names."""
     key = (settings.storage_url, str(settings.storage_dir), settings.s3_public_url,
            settings.download_url_expires_s)
     got = _BY_CONFIG.get(key)
@@ -594,13 +584,13 @@ def check(settings: Any, create: bool = False) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m app.core.storage [--create-bucket]``: check the configured storage."""
+    """``python -m core.storage [--create-bucket]``: check the configured storage."""
     import argparse
     import sys
 
-    from app.core.config import get_settings
+    from core.config import get_settings
 
-    ap = argparse.ArgumentParser(prog="python -m app.core.storage", description=main.__doc__)
+    ap = argparse.ArgumentParser(prog="python -m core.storage", description=main.__doc__)
     ap.add_argument("--create-bucket", action="store_true",
                     help="create the S3 bucket first if it does not exist")
     args = ap.parse_args(argv)
