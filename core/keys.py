@@ -21,7 +21,7 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
-from worker.jobs import write_json_atomic
+from core.contract import write_json_atomic
 
 KEYS_FILE = "keys.json"
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")

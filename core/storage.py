@@ -37,6 +37,7 @@ from typing import Any
 from urllib.parse import quote
 
 from core.config import parse_s3_url
+from core.contract import PARAMS_FILE, STATUS_FILE, UPLOAD_PREFIX, WEBHOOK_FILE
 from worker.engine.files import atomic_write
 
 log = logging.getLogger(__name__)
@@ -45,14 +46,15 @@ GZ = ".gz"
 # Stored gzipped: everything but the formats that are compressed already (PNG) and the small
 # control files the API reads on every poll (params.json, status.json, ...).
 _PLAIN = (".png", ".npz")
-_CONTROL = ("params.json", "status.json", "webhook.json")
+_CONTROL = (PARAMS_FILE, STATUS_FILE, WEBHOOK_FILE)
 CHUNK = 256 * 1024
 GZIP_LEVEL = 6
 
 
 def compressed(name: str) -> bool:
     """Whether ``name`` is stored gzipped."""
-    return not name.endswith(_PLAIN) and name not in _CONTROL and not name.startswith("upload.")
+    return (not name.endswith(_PLAIN) and name not in _CONTROL
+            and not name.startswith(f"{UPLOAD_PREFIX}."))
 
 
 @dataclass

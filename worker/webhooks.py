@@ -1,4 +1,5 @@
-"""Completion webhooks, signed as Standard Webhooks (https://www.standardwebhooks.com/).
+"""Completion webhooks, delivered: signed as Standard Webhooks
+(https://www.standardwebhooks.com/) and sent from the workers.
 
 A job submitted with a ``callback_url`` gets one POST when it ends: a JSON event
 ``{"type": "job.succeeded" | "job.failed" | "job.cancelled", "timestamp": ..., "data": {...}}``
@@ -6,11 +7,10 @@ with the headers ``webhook-id``, ``webhook-timestamp`` and ``webhook-signature``
 (``v1,<base64 HMAC-SHA256 of "id.timestamp.body">`` under the job's ``whsec_`` secret, which
 ``POST /api/jobs`` returned once).
 
-A delivery cannot be turned inward (Standard Webhooks' guidance for senders): the host is
-resolved once, every address it has must be public (unless ``webhook_allow_private``), the
-connection goes to the address that was checked (a second lookup, DNS rebinding, changes
-nothing), only the ports in ``webhook_ports`` (80 and 443) may be named, and no redirect is
-followed (a 3xx answer is a failed delivery).
+The URL's rules, the secret and the queue the events wait in are shared with the API
+(``core.webhooks``); the delivery is here. It connects to the address that was checked (one
+lookup: DNS rebinding changes nothing) and follows no redirect (a 3xx answer is a failed
+delivery).
 
 Deliveries wait in a Redis sorted set scored by when they are due; a thread in each worker
 process (not the work horse, so a long design never delays them) sends the due ones and puts
@@ -23,27 +23,18 @@ import base64
 import hashlib
 import hmac
 import http.client
-import ipaddress
 import json
 import logging
-import secrets
 import socket
 import ssl
 import threading
 import time
-import uuid
 from typing import Any
 from urllib.parse import urlsplit
 
+from core.webhooks import BODY_KEY, DUE_KEY, MSG_TTL_S, resolve, split_url
+
 log = logging.getLogger(__name__)
-
-DUE_KEY = "edible-caustics:webhooks:due"
-BODY_KEY = "edible-caustics:webhooks:msg:{}"
-MSG_TTL_S = 7 * 24 * 3600
-
-
-def new_secret() -> str:
-    return "whsec_" + base64.b64encode(secrets.token_bytes(24)).decode()
 
 
 def sign(secret: str, msg_id: str, timestamp: int, body: bytes) -> str:
@@ -51,56 +42,6 @@ def sign(secret: str, msg_id: str, timestamp: int, body: bytes) -> str:
     key = base64.b64decode(secret.removeprefix("whsec_"))
     content = f"{msg_id}.{timestamp}.".encode() + body
     return "v1," + base64.b64encode(hmac.new(key, content, hashlib.sha256).digest()).decode()
-
-
-DEFAULT_PORTS = (80, 443)
-
-
-def _port(url: str) -> tuple[str, str, int]:
-    """(scheme, host, port) of a callback URL; raises ValueError for one that is not."""
-    if len(url) > 2000:
-        raise ValueError("callback_url is longer than 2000 characters")
-    parts = urlsplit(url)
-    if parts.scheme not in ("http", "https") or not parts.hostname:
-        raise ValueError("callback_url must be an http:// or https:// URL with a host")
-    if parts.username or parts.password:
-        raise ValueError("callback_url must not carry a user name or password")
-    try:
-        port = parts.port or (443 if parts.scheme == "https" else 80)
-    except ValueError:
-        raise ValueError("callback_url has an invalid port") from None
-    return parts.scheme, parts.hostname, port
-
-
-def resolve(host: str, port: int, allow_private: bool) -> str:
-    """The address to connect to: the host's first address, after every address it has
-    was checked to be public (unless ``allow_private``); raises ValueError."""
-    try:
-        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
-    except (OSError, UnicodeError):
-        raise ValueError(f"callback_url: the host {host!r} cannot be resolved") from None
-    addresses = [str(info[4][0]) for info in infos]
-    if not addresses:
-        raise ValueError(f"callback_url: the host {host!r} has no address")
-    if not allow_private:
-        for a in addresses:
-            ip = ipaddress.ip_address(a.split("%")[0])
-            if not ip.is_global:
-                raise ValueError("callback_url must reach a public address (this service "
-                                 "does not call private or loopback networks)")
-    return addresses[0]
-
-
-def check_url(url: str, allow_private: bool,
-              ports: tuple[int, ...] | None = DEFAULT_PORTS) -> str:
-    """Return ``url`` if it may be called back; raise ValueError saying why not. ``ports``:
-    the ports it may name (empty or None: any)."""
-    _, host, port = _port(url)
-    if ports and port not in ports:
-        raise ValueError(f"callback_url may use port {' or '.join(map(str, ports))} only, "
-                         f"not {port}")
-    resolve(host, port, allow_private)
-    return url
 
 
 class _PinnedHTTP(http.client.HTTPConnection):
@@ -126,22 +67,10 @@ class _PinnedHTTPS(http.client.HTTPSConnection):
         self.sock = self._context.wrap_socket(sock, server_hostname=self.host)
 
 
-def schedule(conn: Any, url: str, secret: str, event: dict[str, Any]) -> str:
-    """Queue one delivery now; returns its message id."""
-    msg_id = f"msg_{uuid.uuid4().hex}"
-    record = {"url": url, "secret": secret, "body": json.dumps(event, separators=(",", ":")),
-              "attempt": 0}
-    pipe = conn.pipeline()
-    pipe.set(BODY_KEY.format(msg_id), json.dumps(record), ex=MSG_TTL_S)
-    pipe.zadd(DUE_KEY, {msg_id: time.time()})
-    pipe.execute()
-    return msg_id
-
-
 def _post(url: str, secret: str, msg_id: str, body: bytes, timeout_s: float,
           allow_private: bool, ports: tuple[int, ...] | None) -> int:
     """POST once to the checked address; the answer's status (a redirect is not followed)."""
-    scheme, host, port = _port(url)
+    scheme, host, port = split_url(url)
     if ports and port not in ports:
         raise ValueError(f"callback_url may use port {' or '.join(map(str, ports))} only")
     ip = resolve(host, port, allow_private)  # one lookup: the address checked is the one used

@@ -3,7 +3,7 @@
 Counted in this API process: submissions accepted and refused (by reason). Read from Redis
 at each scrape, so they hold across every API process and worker: queue depth, running jobs,
 live workers, jobs ended by state and the durations of successful designs (a histogram the
-workers fill in, ``worker.jobs.record_end``).
+workers fill in, ``core.contract.record_end``).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from prometheus_client import CollectorRegistry, Counter
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
 from prometheus_client.registry import Collector
 
-from worker.jobs import DURATION_BUCKETS_S, METRICS_KEY
+from core.contract import DURATION_BUCKETS_S, METRICS_KEY
 
 REGISTRY = CollectorRegistry(auto_describe=True)
 SUBMITTED = Counter("edible_caustics_jobs_submitted", "Design jobs accepted by this API "

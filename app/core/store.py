@@ -20,9 +20,9 @@ from rq import Queue
 from rq.exceptions import NoSuchJobError
 from rq.job import Job, JobStatus
 
+from core.contract import PARAMS_FILE, STATUS_FILE, WORKER_DIED, cancel_key
 from core.storage import JobStorage, StorageUnavailable
 from worker.engine.files import MEDIA_TYPES
-from worker.jobs import PARAMS_FILE, STATUS_FILE, WORKER_DIED, cancel_key
 
 _JOB_ID = re.compile(r"^[0-9a-f]{8}-[0-9a-f]{4}-4[0-9a-f]{3}-[89ab][0-9a-f]{3}-[0-9a-f]{12}$")
 

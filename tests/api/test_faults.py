@@ -198,7 +198,7 @@ def test_job_that_fails_every_attempt_says_why(tmp_path, redis_conn):
     from redis import Redis
     from rq.job import Job
 
-    from worker.jobs import WORKER_DIED
+    from core.contract import WORKER_DIED
 
     c = Cluster(tmp_path, TEST_REDIS_URL, extra_env={"EDIBLE_CAUSTICS_KILL_RETRIES": "0",
                                                      "EDIBLE_CAUSTICS_STATUS_CACHE_S": "0"})

@@ -296,15 +296,16 @@ class _Hook:
 
 def test_webhook_redirect_is_not_followed(redis_conn):
     """Before: a 302 to a private address was followed, unchecked."""
+    from core import webhooks as hooks
     from worker import webhooks
 
     inner = _Hook(200)
     outer = _Hook(302, inner.url.replace("/hook", "/internal"))
     try:
-        webhooks.schedule(redis_conn, outer.url, webhooks.new_secret(), {"type": "job.x"})
+        hooks.schedule(redis_conn, outer.url, hooks.new_secret(), {"type": "job.x"})
         assert webhooks.deliver_due(redis_conn, (60.0,), 5.0, True, ()) == 0
         assert outer.got == ["/hook"] and inner.got == []
-        assert redis_conn.zcard(webhooks.DUE_KEY) == 1  # a failed delivery, to retry
+        assert redis_conn.zcard(hooks.DUE_KEY) == 1  # a failed delivery, to retry
     finally:
         inner.close()
         outer.close()
@@ -312,12 +313,13 @@ def test_webhook_redirect_is_not_followed(redis_conn):
 
 def test_webhook_ports_and_pinned_address(monkeypatch):
     """Before: the host was resolved again after it was checked (DNS rebinding)."""
+    from core import webhooks as hooks
     from worker import webhooks
 
     with pytest.raises(ValueError, match="port 80 or 443 only"):
-        webhooks.check_url("http://example.com:6379/x", False)
+        hooks.check_url("http://example.com:6379/x", False)
     with pytest.raises(ValueError, match="public address"):
-        webhooks.check_url("http://127.0.0.1/x", False)
+        hooks.check_url("http://127.0.0.1/x", False)
     # a name that resolves to a public address, then to loopback: the sender looks it up
     # once, checks that, and connects there (this sandbox reaches no public address: the
     # connection is recorded and refused)
@@ -333,10 +335,10 @@ def test_webhook_ports_and_pinned_address(monkeypatch):
         seen.append(address)
         raise ConnectionRefusedError("no network here")
 
-    monkeypatch.setattr(webhooks.socket, "getaddrinfo", getaddrinfo)
-    monkeypatch.setattr(webhooks.socket, "create_connection", create_connection)
+    monkeypatch.setattr(hooks.socket, "getaddrinfo", getaddrinfo)  # the check's lookup
+    monkeypatch.setattr(webhooks.socket, "create_connection", create_connection)  # the sender's
     with pytest.raises(ConnectionRefusedError):
-        webhooks._post("http://hooks.example/x", webhooks.new_secret(), "msg_1", b"{}", 5.0,
+        webhooks._post("http://hooks.example/x", hooks.new_secret(), "msg_1", b"{}", 5.0,
                        False, (80, 443))
     assert lookups == ["hooks.example"] and seen == [("93.184.215.14", 80)]
 

@@ -99,7 +99,8 @@ def test_webhook_signed_and_retried(client, settings, start_worker, monkeypatch,
     # delivered: its message is gone and nothing of it is due again (the sender deletes the
     # message just after the receiver's answer, hence the bounded wait; one scheduled again
     # is kept until its tries run out, two seconds on)
-    from worker.webhooks import BODY_KEY, DUE_KEY, Sender
+    from core.webhooks import BODY_KEY, DUE_KEY
+    from worker.webhooks import Sender
 
     msg_id = h2["webhook-id"]
     wait_for(lambda: not redis_conn.exists(BODY_KEY.format(msg_id)), 10,

@@ -40,11 +40,7 @@ from app.core import links, store
 from app.core.metrics import REFUSED, SUBMITTED
 from app.models import JobCreated, JobInfo, JobLinks, JobList, errors
 from core.config import Settings
-from core.form import SPECS, build_params, error
-from core.keys import digest
-from core.storage import JobStorage, Stored
-from worker.engine.images import TargetImageError, load_target
-from worker.jobs import (
+from core.contract import (
     CANCEL_TTL_S,
     PARAMS_FILE,
     UPLOAD_PREFIX,
@@ -53,6 +49,10 @@ from worker.jobs import (
     cancel_key,
     record_end,
 )
+from core.form import SPECS, build_params, error
+from core.keys import digest
+from core.storage import JobStorage, Stored
+from worker.engine.images import TargetImageError, load_target
 
 router = APIRouter(prefix="/api/jobs", tags=["jobs"])
 
@@ -475,7 +475,7 @@ def _job_secrets(settings: Settings, job_id: str, salt: str | None) -> tuple[str
     """(job token, webhook secret): random, or for an idempotent request made from the
     server's key and the request's salt, so that a replay can give them again."""
     if salt is None:
-        from worker.webhooks import new_secret
+        from core.webhooks import new_secret
 
         return "ect_" + secrets.token_urlsafe(32), new_secret()
     tok = links.derived(settings, "job-token", job_id, salt, n=32)
@@ -498,7 +498,7 @@ def _admit(settings: Settings, storage: JobStorage, redis: Any, queue: Any, call
     callback_url = fields.pop("callback_url", "").strip() or None
     params = build_params(fields)
     if callback_url is not None:
-        from worker.webhooks import check_url
+        from core.webhooks import check_url
 
         try:
             check_url(callback_url, settings.webhook_allow_private, settings.webhook_ports)
