@@ -66,7 +66,7 @@ BACKOFF_S = [1.0, 2.0]
 
 def test_webhook_signed_and_retried(client, settings, start_worker, monkeypatch, receiver,
                                     redis_conn):
-    from app.core.config import get_settings
+    from core.config import get_settings
 
     monkeypatch.setenv("EDIBLE_CAUSTICS_WEBHOOK_ALLOW_PRIVATE", "true")
     monkeypatch.setenv("EDIBLE_CAUSTICS_WEBHOOK_PORTS", "[]")  # the receiver's random port
@@ -99,7 +99,8 @@ def test_webhook_signed_and_retried(client, settings, start_worker, monkeypatch,
     # delivered: its message is gone and nothing of it is due again (the sender deletes the
     # message just after the receiver's answer, hence the bounded wait; one scheduled again
     # is kept until its tries run out, two seconds on)
-    from worker.webhooks import BODY_KEY, DUE_KEY, Sender
+    from core.webhooks import BODY_KEY, DUE_KEY
+    from worker.webhooks import Sender
 
     msg_id = h2["webhook-id"]
     wait_for(lambda: not redis_conn.exists(BODY_KEY.format(msg_id)), 10,
