@@ -147,6 +147,16 @@ class _WorkerKeeper:
                                      env=self.env, start_new_session=True,
                                      preexec_fn=(lambda: os.nice(nice)) if nice else None)
 
+    def _run(self) -> None:
+        while not self.stopping.wait(2.0):
+            if self.proc is not None and self.proc.poll() is not None:
+                log.warning("worker exited with %s; starting a new one", self.proc.returncode)
+                self._spawn()
+
+    def stop(self) -> None:
+        self.stopping.set()
+        _stop(self.proc, "worker")
+
 
 def batch_priority(nice: int, idle_class: bool) -> str:
     """Lower this process (and the work horses and threads it starts later) to batch
@@ -163,16 +173,6 @@ def batch_priority(nice: int, idle_class: bool) -> str:
         except OSError as exc:  # not Linux, or a seccomp profile that forbids it
             done.append(f"no SCHED_IDLE ({exc})")
     return ", ".join(done) or "unchanged"
-
-    def _run(self) -> None:
-        while not self.stopping.wait(2.0):
-            if self.proc is not None and self.proc.poll() is not None:
-                log.warning("worker exited with %s; starting a new one", self.proc.returncode)
-                self._spawn()
-
-    def stop(self) -> None:
-        self.stopping.set()
-        _stop(self.proc, "worker")
 
 
 def _exit_on_signal(signum: int, _frame: object) -> None:
