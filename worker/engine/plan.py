@@ -26,6 +26,7 @@ from .plate import Window, round_extent, round_picture, window
 from .printers import get_printer
 from .recipe import check_ior
 from .shapes import Shape
+from .tag import tag_params
 
 PRINTER_BED_MM = BED_MM  # the poster's Creality Ender-3 S1 Pro
 MIN_LEVEL_RENDER = 64  # a coarse level's caustic image, long side, px, at the least
@@ -54,6 +55,7 @@ def _image_hw(extent: tuple[float, float], long_side: int) -> tuple[int, int]:
 
 def plan(target: np.ndarray, params: DesignParams) -> Plan:
     """Validate a request and fix its geometry; raises ValueError with what is wrong."""
+    params = tag_params(params)  # a tag's coarse-to-fine levels (tag.py)
     target = np.asarray(target, np.float64)
     if target.ndim != 2 or min(target.shape) < 8:
         raise ValueError("the target must be a grayscale image of at least 8 x 8 pixels")

@@ -18,6 +18,8 @@ thinnest caustic line the printer's printed and finished top resolves
 H, Q, M (the largest modules: the jelly's blur, not damage, is what a reader fights), at
 the strongest of those levels that fits it; a text whose code breaks the limit is refused
 (``TagTooLong``, a ValueError whose message names the longest prefix of the text that fits).
+On the hemisphere a tag's design starts its coarse-to-fine levels where the optimiser's
+picture resolves the modules (``tag_params``, which ``plan.plan`` applies).
 
 Reading: ``read_code`` decodes an image with zxing-cpp (the image as it is, then upsampled
 to ``READ_PX_PER_MODULE`` pixels a module, then binarised); ``read_block`` is result.json's
@@ -52,6 +54,14 @@ DENOISE_MODULES = 0.2  # the denoising blur, in modules (reader_views)
 FLAT_MODULES = (2.0, 1.5)  # the flat fields' scales, in modules
 GAMMA = 2.2  # the tone curve of a render shown to a reader
 MIN_PICTURE_SHARE = 0.25  # with a picture, the picture's part of the extent's width
+# A tag's design on these shapes makes at most this many coarse-to-fine steps (tag_params):
+# below 128 px the optimiser's picture has under 2 px a module, so the coarse levels draw the
+# code as a grey square whose dark modules the finer levels never clear. Hemisphere,
+# standard, benchmarks/tags.py (dark/lit: mean light at dark over lit module centres,
+# exported): the URL 1/12 reads at 3 steps (dark/lit 0.23), 5/12 at 1 (0.10); the short
+# code 12/12 at both (0.03 / 0.04). The cube's URL read 9/12 at 3 steps and 1/12 at 1, so
+# it keeps the preset's.
+UPSAMPLING_STEPS_BY_SHAPE = {"hemisphere": 1}
 
 
 class TagTooLong(ValueError):
@@ -177,6 +187,16 @@ def _too_long(text: str, side: float, need: float, params: DesignParams,
             f"so a code of at most version {max_version} ({17 + 4 * max_version} modules, "
             f"error correction {level}); the longest start of this text that fits is "
             f"{lo} characters: {text[:lo]!r}")
+
+
+def tag_params(params: DesignParams) -> DesignParams:
+    """The parameters a tag's design runs with: ``params`` with at most the shape's
+    ``UPSAMPLING_STEPS_BY_SHAPE`` coarse-to-fine steps (the same iterations, over fewer
+    levels); ``params`` itself without a tag or on another shape."""
+    steps = UPSAMPLING_STEPS_BY_SHAPE.get(params.shape)
+    if not params.tag or steps is None or params.upsampling_steps <= steps:
+        return params
+    return params.model_copy(update={"upsampling_steps": steps})
 
 
 def plan_tag(params: DesignParams, picture_aspect: float | None = None) -> TagCode:
