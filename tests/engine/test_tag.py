@@ -71,6 +71,30 @@ def test_size_follows_jelly_lamp_and_printer():
         tag.plan_tag(DesignParams.from_preset("standard", tag="JELLY-7Q", printer="resin-0.05"))
 
 
+def test_hemisphere_tag_starts_where_the_modules_are_resolved():
+    """A tag's design on the hemisphere makes one coarse-to-fine step (its first level's
+    picture is 128 px, over 3 px a module of this URL's code), the same iterations; the cube,
+    a picture without a tag and a request of fewer steps keep theirs."""
+    from worker.engine.plan import plan
+
+    prm = DesignParams.from_preset("standard", tag=URL)
+    p = plan(tag.design_target(None, prm), prm)
+    assert (p.params.upsampling_steps, p.params.iterations) == (1, prm.iterations)
+    code = tag.choose_code(URL, p.params, p.extent_mm)
+    first_px = p.params.render_res / 2 ** p.params.upsampling_steps
+    assert code.module_mm / (max(p.extent_mm) / first_px) >= tag.MIN_PX_PER_MODULE
+    # the code the design draws is the one a reader reads, sized as before the change
+    assert tag.zxing_read(_u8(tag.code_image(code, 8 * (code.modules + 2 * tag.QUIET)))) \
+        == [URL]
+    assert code.module_mm == pytest.approx(1.749, abs=1e-3)
+    cube = prm.model_copy(update={"shape": "cube"})
+    assert plan(tag.design_target(None, cube), cube).params.upsampling_steps == 3
+    picture = DesignParams.from_preset("standard")
+    assert plan(np.ones((64, 64)), picture).params.upsampling_steps == 3
+    fewer = prm.model_copy(update={"upsampling_steps": 0})
+    assert plan(tag.design_target(None, fewer), fewer).params == fewer
+
+
 def test_too_long_names_the_longest_text_that_fits():
     text = "https://shop.example.org/menus/" + "abcdefghij" * 30
     prm = DesignParams.from_preset("standard", tag=text, shape="cube")
