@@ -16,6 +16,7 @@ from ..fabrication.printers import get_printer
 from ..fabrication.recipe import check_ior
 from ..geometry.shapes import Shape
 from ..params import DesignParams
+from ..tag import tag_params
 from .auto import (
     margin_density,
     picture_fill,
@@ -54,6 +55,7 @@ def _image_hw(extent: tuple[float, float], long_side: int) -> tuple[int, int]:
 
 def plan(target: np.ndarray, params: DesignParams) -> Plan:
     """Validate a request and fix its geometry; raises ValueError with what is wrong."""
+    params = tag_params(params)  # a tag's coarse-to-fine levels (tag.py)
     target = np.asarray(target, np.float64)
     if target.ndim != 2 or min(target.shape) < 8:
         raise ValueError("the target must be a grayscale image of at least 8 x 8 pixels")
