@@ -1,8 +1,9 @@
-"""Mutation testing of the engine's figures and alignment (``make mutate``).
+"""Mutation testing of the engine's figures and alignment and of the job contract
+(``make mutate``).
 
-Runs mutmut (its settings: ``[tool.mutmut]`` in pyproject.toml: the mutants of
-worker/engine/checks/metrics.py and worker/engine/checks/align.py, against
-tests/engine/checks/test_metrics.py and tests/engine/checks/test_align.py) from a clean
+Runs mutmut (its settings: ``[tool.mutmut]`` in pyproject.toml, the one place that names
+the modules mutated and the tests run against them: worker/engine/checks/metrics.py and
+align.py, core/contract.py, whose tests need the Redis of tests/conftest.py) from a clean
 ``mutants/`` folder, prints the score, and writes it with the surviving mutants to
 benchmarks/results-mutation/README.md.
 
@@ -67,12 +68,19 @@ def main() -> int:
         by_function[fn] = by_function.get(fn, 0) + 1
     version = subprocess.run([*MUTMUT, "--version"], cwd=ROOT, capture_output=True, text=True,
                              timeout=60).stdout.strip()
+    try:
+        import tomllib  # Python 3.11+
+    except ModuleNotFoundError:  # 3.10: the settings' own words
+        conf = {"only_mutate": ["the modules [tool.mutmut] names"],
+                "pytest_add_cli_args_test_selection": ["its tests"]}
+    else:
+        conf = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["mutmut"]
     lines = [
-        "# Mutation testing: the engine's figures and alignment",
+        "# Mutation testing: the engine's figures and alignment, and the job contract",
         "",
         "`make mutate` (benchmarks/mutation.py): mutmut's mutants of "
-        "worker/engine/checks/metrics.py and worker/engine/checks/align.py, each run against "
-        "tests/engine/checks/test_metrics.py and tests/engine/checks/test_align.py "
+        f"{', '.join(conf['only_mutate'])}, each run against "
+        f"{', '.join(conf['pytest_add_cli_args_test_selection'])} "
         "(`[tool.mutmut]` in pyproject.toml).",
         "",
         f"**Score: {killed} of {total} mutants killed, {100 * score:.1f} %** "
