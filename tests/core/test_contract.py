@@ -92,4 +92,24 @@ def test_record_end_with_redis_down_neither_raises_nor_hangs(storage, caplog):
     down = Redis(host="127.0.0.1", port=1, socket_connect_timeout=0.2)
     with caplog.at_level(logging.WARNING, logger="core.contract"):
         contract.record_end(down, storage, "j5", {"owner": "key:a"}, "succeeded", None, 5.0)
-    assert "could not record its end in Redis" in caplog.text
+    assert [r.getMessage().split(": ")[0] for r in caplog.records] == [
+        "job j5"]
+    assert caplog.records[0].getMessage().startswith(
+        "job j5: could not record its end in Redis: Error ")
+
+
+def test_a_webhook_is_tried_four_times_while_redis_is_down(storage, caplog):
+    """A Redis blip must not lose the only notice: four tries (0, 1, 2 and 4 s apart), each
+    one logged, then the end goes on without it."""
+    from redis import Redis
+
+    storage.put_json("j6", contract.WEBHOOK_FILE, {"url": "https://h.example/cb",
+                                                   "secret": "whsec_x"})
+    down = Redis(host="127.0.0.1", port=1, socket_connect_timeout=0.2)
+    with caplog.at_level(logging.WARNING, logger="core.contract"):
+        contract.record_end(down, storage, "j6", {}, "failed", "x", None)
+    said = [r.getMessage() for r in caplog.records]
+    assert said[0].startswith("job j6: could not record its end in Redis: Error ")
+    assert [m.split(": Error ")[0] for m in said[1:]] == [
+        "job j6: webhook not queued yet"] * 4
+
