@@ -27,9 +27,9 @@ from .files import FILES, atomic_write
 from .geometry.shapes import resample_heightmap
 from .params import DesignParams
 from .pipeline.auto import (
-    PLATE_REACH_MM,
     line_art_share,
     margin_density,
+    plate_reach_mm,
     resolved_crease,
     resolved_haze_weight,
     resolved_plate_weight,
@@ -266,7 +266,7 @@ def _ot_start(run: _Run, start: Start) -> Start:
     h = ot_initial_heightmap(p.shape, prm.light_height_mm, prm.ior, p.extent_mm, p.target,
                              ot_grid, max_abs_mm=prm.max_displacement_mm,
                              margin=margin_density(p.target, p.shape.kind, plate),
-                             reach_mm=PLATE_REACH_MM if plate else 0.0)
+                             reach_mm=plate_reach_mm(p.target) if plate else 0.0)
     detail = resample_heightmap(np.asarray(h, np.float64), *start.levels[-1])
     state = start.state if start.resumed_from is not None else State(detail)
     return Start(start.levels, state, start.resumed_from, detail)

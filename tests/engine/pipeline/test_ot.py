@@ -104,3 +104,30 @@ def test_the_device_flow_moves_points_as_scipy_interpolation_would():
     assert np.abs(r - r0).max() > 1.0  # the points did move
     np.testing.assert_allclose(got_r, r, atol=1e-9)
     np.testing.assert_allclose(got_c, c, atol=1e-9)
+
+
+def test_a_photographs_start_sends_the_hemispheres_caps_into_the_picture():
+    """With the whole plate, a photograph's start (auto.plate_reach_mm) sends the light of
+    the hemisphere's caps beside a 3:2 picture into it: more of the start's light lands in
+    the picture than with line art's reach (0.82 against 0.70 here)."""
+    from worker.engine.pipeline import auto
+    from worker.engine.pipeline.plate import window
+
+    sh = Shape.make("hemisphere")
+    H, W = 32, 48
+    yy, xx = np.mgrid[0:H, 0:W]
+    photo = 0.25 + 0.5 * (0.5 + 0.5 * np.sin(5 * xx / (W - 1)) * np.cos(3 * yy / (H - 1)))
+    ext = sh.default_extent(W / H)
+    win = window(sh, ext, (H, W))
+    grid = sh.grid_shape(64)
+    reach = auto.plate_reach_mm(photo)
+    assert reach == auto.PHOTO_PLATE_REACH_MM > auto.PLATE_REACH_MM
+    shares = {}
+    for r in (auto.PLATE_REACH_MM, reach):
+        h = ot_initial_heightmap(sh, LIGHT, IOR, ext, photo, grid,
+                                 margin=auto.margin_density(photo, "hemisphere", True),
+                                 reach_mm=r)
+        img = FastRenderer(sh, LIGHT, IOR, win.extent_mm, win.image_hw, 16).render(
+            mi.TensorXf(h.astype(np.float32))).numpy()
+        shares[r] = float(win.crop(img).sum() / img.sum())
+    assert shares[reach] > shares[auto.PLATE_REACH_MM] + 0.06, shares

@@ -119,3 +119,32 @@ def test_a_photograph_fills_a_box_shape_and_line_art_keeps_its_margin():
     assert line == pytest.approx(cube.default_extent(1.0)) and line[0] < 0.8 * cube.width_mm
     hemi = DesignParams.from_preset("draft")
     assert plan(photo, hemi).extent_mm == pytest.approx(plan(ring(40), hemi).extent_mm)
+
+
+class _Started(Exception):
+    pass
+
+
+@pytest.mark.parametrize("kind", ["photo", "line art"])
+def test_the_designs_start_takes_the_pictures_plate_reach(tmp_path, monkeypatch, kind):
+    """design() gives the optimal-transport start auto.plate_reach_mm's reach with the whole
+    plate (30 mm for a photograph, 15 for line art) and none without it."""
+    from worker.engine.pipeline import ot
+
+    picture = (np.random.default_rng(4).random((40, 40)) * 0.8 + 0.1 if kind == "photo"
+               else ring(40))
+    seen = []
+
+    def spy(*args, **kw):
+        seen.append(kw["reach_mm"])
+        raise _Started
+
+    monkeypatch.setattr(ot, "ot_initial_heightmap", spy)
+    for whole in (True, False):
+        prm = DesignParams.from_preset("draft", whole_plate=whole, dessert_px=0,
+                                       verify_printed=False, printer="ideal")
+        with pytest.raises(_Started):
+            design(picture, prm, tmp_path / str(whole))
+    want = auto.PHOTO_PLATE_REACH_MM if kind == "photo" else auto.PLATE_REACH_MM
+    assert want == auto.plate_reach_mm(picture)
+    assert seen == [want, 0.0]

@@ -227,3 +227,21 @@ def test_a_photographs_start_on_the_cube_brings_more_light_into_the_picture():
         inside = (np.abs(X) <= ext[0] / 2) & (np.abs(Y) <= ext[1] / 2)
         share[m] = inside.mean()
     assert share[0.3] > share[1.0] + 0.1, share
+
+
+def test_a_photographs_plate_reach_is_longer_than_line_arts():
+    """auto.plate_reach_mm: line art keeps PLATE_REACH_MM, a photograph reaches
+    PHOTO_PLATE_REACH_MM, so the start's density 18 mm beside a photograph is still well
+    under the flat top's while line art's is back to it."""
+    assert auto.plate_reach_mm(text_like()) == auto.PLATE_REACH_MM
+    assert auto.plate_reach_mm(photo_like()) == auto.PHOTO_PLATE_REACH_MM > 20.0
+    sh = Shape.make("hemisphere")
+    t = photo_like()
+    ext = sh.default_extent(1.5)
+    dens = {}
+    for r in (auto.PLATE_REACH_MM, auto.PHOTO_PLATE_REACH_MM):
+        tau, (hx, hy) = _canvas_density(sh, ext, t, 0.02, auto.PLATE_MARGIN_DENSITY, r)
+        row = int(round((hy - ext[1] / 2 - 18.0) / (2 * hy) * tau.shape[0]))  # 18 mm above
+        dens[r] = float(tau[row, tau.shape[1] // 2])
+    assert dens[auto.PLATE_REACH_MM] == pytest.approx(1.0)
+    assert dens[auto.PHOTO_PLATE_REACH_MM] < 0.9

@@ -64,8 +64,19 @@ PHOTO_MARGIN_DENSITY_BY_SHAPE = {"cube": 0.3, "half_cylinder": 0.3}
 # The optimal-transport start's density beside the picture when the design sees the whole
 # plate: next to none of the light is meant to land there (0 would tear the map).
 PLATE_MARGIN_DENSITY = 0.05
-# ... rising to the flat top's own at this distance from the picture (ot._canvas_density)
+# ... rising to the flat top's own at this distance from the picture (ot._canvas_density),
+# for line art (its black background takes light that cannot reach its strokes) ...
 PLATE_REACH_MM = 15.0
+# ... and for a photograph, which has no black to spare: its start sends the light of the
+# hemisphere's caps beside a rectangular picture (up to 20 mm deep beside the cat's 3:2) into
+# the picture, where the optimiser alone only piles it along the picture's edge. Standard,
+# the judge (benchmarks/results-plate/photos.md), cat / camera on the hemisphere, in the
+# picture, around, SSIM / r: reach 15: 0.73 / 0.76, 0.801 / 0.913 and 0.77 / 0.56, 0.565 /
+# 0.956; 30: 0.82 / 0.50, 0.811 / 0.947 and 0.79 / 0.51, 0.567 / 0.966; 40: 0.86 / 0.41,
+# 0.804 / 0.935 and 0.79 / 0.48, 0.564 / 0.965; 80: 0.84 / 0.52, 0.806 / 0.922. At 30 the
+# coffee 0.75 / 0.49, 0.771 / 0.961 -> 0.83 / 0.36, 0.792 / 0.968; the cat on the cube 0.89
+# / 0.53, 0.797 / 0.885 -> 0.91 / 0.49, 0.794 / 0.891; on the prism unchanged (0.94 / 0.59).
+PHOTO_PLATE_REACH_MM = 30.0
 # The squared errors' weight beside the picture (resolved_outside_weight).
 OUTSIDE_WEIGHT_LINE_ART = 0.2
 OUTSIDE_WEIGHT_PHOTO = 0.5
@@ -154,6 +165,15 @@ def resolved_outside_weight(target: np.ndarray) -> float:
     w = line_art_share(target)
     return float(math.exp((1.0 - w) * math.log(OUTSIDE_WEIGHT_PHOTO)
                           + w * math.log(OUTSIDE_WEIGHT_LINE_ART)))
+
+
+def plate_reach_mm(target: np.ndarray) -> float:
+    """The distance (mm) from the picture over which the optimal-transport start's density
+    beside it rises from ``PLATE_MARGIN_DENSITY`` to the flat top's (``ot._canvas_density``
+    ``reach_mm``), with the whole plate: ``PHOTO_PLATE_REACH_MM`` for a photograph,
+    ``PLATE_REACH_MM`` for line art, linear between them by ``line_art_share``."""
+    w = line_art_share(target)
+    return float((1.0 - w) * PHOTO_PLATE_REACH_MM + w * PLATE_REACH_MM)
 
 
 def margin_density(target: np.ndarray, shape_kind: str | None = None,

@@ -19,6 +19,7 @@ from ..params import DesignParams
 from .auto import (
     margin_density,
     picture_fill,
+    plate_reach_mm,
     resolved_crease,
     resolved_dark_weight,
     resolved_haze_weight,
@@ -105,6 +106,7 @@ def plan(target: np.ndarray, params: DesignParams) -> Plan:
                         resolved_crease(params.crease, shape.kind),
                         resolved_haze_weight(params.haze_weight, tgt, shape.kind),
                         margin_density(tgt, shape.kind, params.whole_plate),
+                        plate_reach_mm(tgt) if params.whole_plate else 0.0,
                         resolved_plate_weight(params.plate_weight, tgt))).encode())
     print_block = get_printer(params.printer).print_block(shape)
     return Plan(params, shape, (ex, ey), image_hw, tgt, digest.hexdigest()[:16], print_block,
