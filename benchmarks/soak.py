@@ -4,8 +4,9 @@ The set-up is the one a bakery runs on several machines, here as processes: one
 redis-server with its append-only file on (a free port), SeaweedFS as S3 with signed
 requests, one API (uvicorn), two workers (``python -m worker.service worker``, each with
 its own storage and scratch folder) and an API key. N drafts are sent at once, 8 clients
-poll every job in turn (about 27 requests a second), and five faults are injected once
-each, while a job runs, in an order and at moments drawn from ``--seed``:
+(each a process of its own, as phones are) poll every job in turn (about 26 requests a
+second), and five faults are injected once each, while a job runs, in an order and at
+moments drawn from ``--seed``:
 
 - ``horse``: SIGKILL of a busy work horse;
 - ``worker``: SIGKILL of a busy worker and its horse, the worker restarted after 5 s;
@@ -14,8 +15,10 @@ each, while a job runs, in an order and at moments drawn from ``--seed``:
 - ``sigterm``: SIGTERM of a busy worker (it finishes its job and leaves; restarted then).
 
 A fault's window runs from its injection until /api/health says ``ok`` with both workers
-again. The report gives throughput, the jobs' ends and failures, the polls' codes and
-percentiles outside and inside the windows, connection errors, each fault's effect (the
+again; a poll that overlaps it counts inside. Each client's first request (its connection
+set-up) is not counted. The report gives throughput, the jobs' ends and failures, the
+polls' codes and percentiles outside and inside the windows (and the slowest outside),
+connection errors, each fault's effect (the
 jobs it touched, how they ended, the time until such a job ran again, until health said
 ok), and, after every job is deleted, the objects and bytes left in the bucket and in the
 workers' scratch folders. ``--out`` writes it as JSON.
@@ -99,7 +102,8 @@ class Soak:
         self.redis = Redis(self.tmp / "redis", free_port())
         self.c = Cluster(self.tmp, self.redis.url, extra_env={
             "EDIBLE_CAUSTICS_WORKER_NICE": str(args.worker_nice)})
-        self.t0 = time.monotonic()
+        self.t0 = time.time()
+        self.poll_procs: list[subprocess.Popen] = []
         self.jobs: dict[str, dict] = {}  # id -> {"auth":..., "states": [...], ...}
         self.polls: list[tuple[float, float, int, str]] = []  # (t, ms, code, what)
         self.health: list[tuple[float, int, dict]] = []
@@ -140,7 +144,7 @@ class Soak:
         raise RuntimeError(f"timed out after {timeout_s:g} s waiting for {what}")
 
     def now(self) -> float:
-        return time.monotonic() - self.t0
+        return time.time() - self.t0  # the wall clock: the pollers' processes share it
 
     # ---- load ---------------------------------------------------------------------------
     def submit_all(self) -> None:
@@ -164,9 +168,12 @@ class Soak:
                     time.sleep(1)
                     continue
                 if r.status_code == 202:
+                    job_id = r.json()["id"]
                     with self.lock:
-                        self.jobs[r.json()["id"]] = {"submitted": self.now(), "states": {},
-                                                     "attempts": 1, "last": None}
+                        self.jobs[job_id] = {"submitted": self.now(), "states": {},
+                                             "attempts": 1, "last": None}
+                        with (self.tmp / "ids.txt").open("a") as fh:
+                            fh.write(job_id + "\n")
                     return
                 time.sleep(float(r.headers.get("retry-after", 1)))
             raise RuntimeError(f"submission {i} refused: {r.status_code} {r.text}")
@@ -177,40 +184,43 @@ class Soak:
         for t in threads:
             t.join()
 
-    def poller(self, k: int) -> None:
-        import httpx
+    def start_pollers(self) -> None:
+        """The polling clients, each a process of its own (as the phones of real users are):
+        their timings are not held up by this process's submissions and fault injection,
+        which share one interpreter lock. Each writes a line a poll; ``tail_polls`` reads
+        them back."""
+        self.poll_procs = [
+            subprocess.Popen([sys.executable, __file__, "--poller", str(k), self.c.base,
+                              str(self.tmp / "ids.txt"), str(self.tmp / f"polls-{k}.jsonl"),
+                              str(self.args.poll_interval)],
+                             env={**os.environ, "SOAK_KEY": self.key, "SOAK_T0": repr(self.t0)})
+            for k in range(self.args.clients)]
 
-        headers = {"Authorization": f"Bearer {self.key}"}
-        with httpx.Client(timeout=30, headers=headers) as http:
-            i = k
-            while not self.stop.is_set():
-                ids = list(self.jobs)
-                if not ids:
-                    time.sleep(0.1)
+    def tail_polls(self) -> None:
+        offsets = dict.fromkeys(range(self.args.clients), 0)
+        while True:
+            stopping = self.stop.is_set()
+            for k in offsets:
+                path = self.tmp / f"polls-{k}.jsonl"
+                if not path.exists():
                     continue
-                job_id = ids[i % len(ids)]
-                i += 1
-                t = self.now()
-                t1 = time.perf_counter()
-                try:
-                    r = http.get(f"{self.c.base}/api/jobs/{job_id}")
-                    code, what = r.status_code, ""
-                    if code == 200:
-                        info = r.json()
+                with path.open("rb") as fh:
+                    fh.seek(offsets[k])
+                    chunk = fh.read()
+                end = chunk.rfind(b"\n") + 1
+                offsets[k] += end
+                for line in chunk[:end].splitlines():
+                    t, ms, code, what, job_id, info = json.loads(line)
+                    if info is not None:
                         rec = self.jobs[job_id]
                         rec["last"] = info
                         rec["states"].setdefault(info["status"], t)
                         rec["attempts"] = max(rec["attempts"], int(info.get("attempt") or 1))
-                    elif code >= 500:
-                        what = r.text[:200]
-                        if code == 503 and not r.headers.get("retry-after"):
-                            what = "503 without Retry-After: " + what
-                except httpx.HTTPError as exc:
-                    code, what = 0, f"{type(exc).__name__}: {exc}"[:200]
-                ms = 1000 * (time.perf_counter() - t1)
-                with self.lock:
-                    self.polls.append((t, ms, code, what))
-                time.sleep(max(0.0, self.args.poll_interval - ms / 1000))
+                    with self.lock:
+                        self.polls.append((t, ms, code, what))
+            if stopping:
+                return
+            time.sleep(0.2)
 
     def health_watch(self) -> None:
         import httpx
@@ -253,6 +263,8 @@ class Soak:
         return h.get("status") == "ok" and h.get("workers") == 2
 
     def inject(self, fault: str) -> dict:
+        import httpx
+
         from tests.api.cluster import alive
 
         def running():
@@ -298,7 +310,17 @@ class Soak:
             killed = w["at"]
 
             def again():
+                # The job itself, asked every quarter second: the pollers walk every job in
+                # turn, so with 200 jobs they see this one only about once a minute.
                 rec = self.jobs[job_id]
+                try:
+                    r = httpx.get(f"{self.c.base}/api/jobs/{job_id}", timeout=5,
+                                  headers={"Authorization": f"Bearer {self.key}"})
+                    if r.status_code == 200:
+                        rec["attempts"] = max(rec["attempts"], int(r.json().get("attempt") or 1))
+                        rec["last"] = r.json()
+                except httpx.HTTPError:
+                    pass
                 info = rec["last"] or {}
                 return (info.get("status") == "running" and rec["attempts"] > before[job_id]) \
                     or info.get("status") in ENDED
@@ -328,13 +350,14 @@ class Soak:
         import httpx
 
         self.start()
-        threads = [threading.Thread(target=self.poller, args=(k,), daemon=True)
-                   for k in range(self.args.clients)]
-        threads.append(threading.Thread(target=self.health_watch, daemon=True))
+        self.start_pollers()
+        threads = [threading.Thread(target=self.tail_polls, daemon=True),
+                   threading.Thread(target=self.health_watch, daemon=True)]
         started = self.now()
         for t in threads:
             t.start()
         self.submit_all()
+        self.submitted_at = self.now()
         faults = threading.Thread(target=self.run_faults)
         faults.start()
 
@@ -345,6 +368,9 @@ class Soak:
         faults.join(timeout=900)
         self._wait(all_ended, 600, "every job to end")
         ended_at = self.now()
+        for p in self.poll_procs:
+            p.terminate()
+            p.wait(30)
         self.stop.set()
         for t in threads:
             t.join(timeout=30)
@@ -369,11 +395,15 @@ class Soak:
         return self.report(started, ended_at, downloads_ok, left)
 
     def report(self, started: float, ended_at: float, downloads_ok: int, left: list) -> dict:
-        def in_window(t: float) -> dict | None:
-            return next((w for w in self.windows if w["at"] <= t <= w["end"]), None)
+        def in_window(t: float, ms: float = 0.0) -> dict | None:
+            """The fault window a poll overlaps (one sent just before a kill is inside)."""
+            return next((w for w in self.windows if w["at"] <= t + ms / 1000 and t <= w["end"]),
+                        None)
 
-        outside = [ms for t, ms, code, _ in self.polls if in_window(t) is None and code]
-        inside = [ms for t, ms, code, _ in self.polls if in_window(t) is not None and code]
+        outside = [ms for t, ms, code, _ in self.polls if in_window(t, ms) is None and code]
+        inside = [ms for t, ms, code, _ in self.polls if in_window(t, ms) is not None and code]
+        slowest_outside = sorted(((t, ms, code) for t, ms, code, _ in self.polls
+                                  if in_window(t, ms) is None and code), key=lambda p: -p[1])[:10]
         codes: dict[str, int] = {}
         bad = []
         for t, _ms, code, what in self.polls:
@@ -412,6 +442,9 @@ class Soak:
             "polls_outside_ms": {"n": len(outside), "p50": _pct(outside, 0.5),
                                  "p99": _pct(outside, 0.99),
                                  "max": _pct(outside, 1.0)},
+            "slowest_outside": [{"t": round(t, 1), "ms": round(ms, 1), "code": code}
+                                for t, ms, code in slowest_outside],
+            "submitted_s": round(self.submitted_at - started, 1),
             "polls_inside_ms": {"n": len(inside), "p50": _pct(inside, 0.5),
                                 "p99": _pct(inside, 0.99), "max": _pct(inside, 1.0)},
             "faults": self.windows,
@@ -423,6 +456,9 @@ class Soak:
 
     def close(self) -> None:
         self.stop.set()
+        for p in self.poll_procs:
+            if p.poll() is None:
+                p.kill()
         self.c.stop()
         if self.redis.proc is not None and self.redis.proc.poll() is None:
             self.redis.kill()
@@ -430,7 +466,59 @@ class Soak:
             shutil.rmtree(self.tmp, ignore_errors=True)
 
 
+def poller_main(k: int, base: str, ids_file: str, out_file: str, interval: float) -> int:
+    """One polling client: every job in turn (client k starts at the k-th), one line a poll:
+    [t, ms, code, what, job id, the answer (200) or null]."""
+    import httpx
+
+    t0 = float(os.environ["SOAK_T0"])
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+    ids: list[str] = []
+    read_at = 0.0
+    i = k
+    with httpx.Client(timeout=30, headers={"Authorization": f"Bearer {os.environ['SOAK_KEY']}"}
+                      ) as http, open(out_file, "w", buffering=1) as out:
+        # One request first, not counted: the client's connection and httpx's own first-call
+        # set-up (20-40 ms each, seen in every client's first poll).
+        try:
+            http.get(f"{base}/api/health")
+        except httpx.HTTPError:
+            pass
+        while True:
+            if time.monotonic() - read_at > 1.0:
+                try:
+                    ids = Path(ids_file).read_text().split()
+                except OSError:
+                    pass
+                read_at = time.monotonic()
+            if not ids:
+                time.sleep(0.1)
+                continue
+            job_id = ids[i % len(ids)]
+            i += 1
+            t = time.time() - t0
+            t1 = time.perf_counter()
+            info = None
+            try:
+                r = http.get(f"{base}/api/jobs/{job_id}")
+                code, what = r.status_code, ""
+                if code == 200:
+                    info = r.json()
+                elif code >= 500:
+                    what = r.text[:200]
+                    if code == 503 and not r.headers.get("retry-after"):
+                        what = "503 without Retry-After: " + what
+            except httpx.HTTPError as exc:
+                code, what = 0, f"{type(exc).__name__}: {exc}"[:200]
+            ms = 1000 * (time.perf_counter() - t1)
+            out.write(json.dumps([round(t, 3), round(ms, 2), code, what, job_id, info]) + "\n")
+            time.sleep(max(0.0, interval - ms / 1000))
+
+
 def main() -> int:
+    if len(sys.argv) > 1 and sys.argv[1] == "--poller":
+        k, base, ids_file, out_file, interval = sys.argv[2:7]
+        return poller_main(int(k), base, ids_file, out_file, float(interval))
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--jobs", type=int, default=30)
     ap.add_argument("--clients", type=int, default=8)
