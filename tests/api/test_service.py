@@ -154,10 +154,15 @@ def _health(base):
     return h if h["redis"] == "ok" and h["workers"] == 1 else None
 
 
+LONG_DRAFT = 20000  # iterations: longer than serve's warm shutdown on an idle machine
+
+
 def test_restart_serve_with_jobs_queued_and_running(tmp_path):
     """SIGTERM serve while one design runs and another waits: after the restart both end
-    succeeded, none is lost or stuck, and the running one resumed from its checkpoint (it is
-    long enough, 8000 iterations of about 4 ms, to outlast serve's 10 s warm shutdown)."""
+    succeeded, none is lost or stuck, and the running one resumed from its checkpoint. It is
+    20000 draft iterations, 1.1 ms each on an idle 2-core machine (22 s) and about 4 ms under
+    load, so it outlasts serve's 10 s warm shutdown either way (8000 did not on an idle
+    machine: the design finished inside the warm shutdown, and nothing resumed)."""
     import httpx
 
     storage = tmp_path / "storage"
@@ -168,7 +173,7 @@ def test_restart_serve_with_jobs_queued_and_running(tmp_path):
     jobs = {}
     try:
         wait_for(lambda: _health(base), 60, 0.5, what="serve to be up with one worker")
-        for iterations in ("8000", "40"):
+        for iterations in (str(LONG_DRAFT), "40"):
             r = httpx.post(f"{base}/api/jobs", data={"preset": "draft", "iterations": iterations},
                            files={"image": ("t.png", target_png(), "image/png")})
             assert r.status_code == 202, r.text
@@ -198,7 +203,7 @@ def test_restart_serve_with_jobs_queued_and_running(tmp_path):
         result = httpx.get(f"{base}/api/jobs/{first}/files/result.json",
                            headers=jobs[first]).json()
         assert result["resumed_from_iteration"] >= 30, result["resumed_from_iteration"]
-        assert result["iterations"] == 8000
+        assert result["iterations"] == LONG_DRAFT
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.wait(90)
