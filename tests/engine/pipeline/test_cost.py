@@ -57,7 +57,9 @@ def test_checkpoint_every_iteration_costs():
 def test_the_issues_attack_forms_are_costed_as_they_ran():
     hours = _cost(heightmap_res=2048, upsampling_steps=0, iterations=100_000, render_res=64,
                   spp=1)
-    assert hours.seconds > 4 * 3600  # it ran about 12 h on a loaded machine (issue 24)
+    # it ran about 12 h on a loaded machine (issue 24); idle, its iteration takes 0.14 s
+    # (benchmarks/results-security/admission-idle-2026-12-24.json, big-heightmap): 3.9 h
+    assert hours.seconds > 3.5 * 3600
     big = DesignParams.from_preset("standard", mesh_res=2048)
     assert big.budget["memory_gb"] > 7.0  # it peaked at 8.7 GB (issue 24), not 5.8 GB
     assert estimate(plan(TARGET, big)).stored_bytes > 1.0e9  # 1.26 GB of STLs

@@ -15,9 +15,9 @@ from .eta import stage_estimates
 from .optimize import level_resolutions
 from .plan import Plan
 
-PROCESS_S = 2.0  # the work horse's Python, numpy and Mitsuba imports, before the stages
+PROCESS_S = 0.6  # the work horse's Python, numpy and Mitsuba imports, before the stages
 CHECKPOINT_BYTES_PER_CELL = 8.0  # checkpoint.npz: the heightmap as float64
-CHECKPOINT_S_PER_BYTE = 2.0e-9  # written through a temporary file and a rename (~500 MB/s)
+CHECKPOINT_S_PER_BYTE = 5.0e-10  # written through a temporary file and a rename (~2 GB/s)
 # the files a job keeps (worker/engine/files.py): STLs of the jelly, mold and master (about
 # 100 bytes a vertex each), heightmap.npy / .png and checkpoint.npz (13 bytes a cell), the
 # caustic pictures and caustic.npy (10 bytes a pixel of the render), reports

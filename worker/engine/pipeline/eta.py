@@ -14,28 +14,32 @@ import time
 
 from .plan import MIN_LEVEL_RENDER, Plan
 
-# seconds per unit on an idle 2-core machine, fitted to the stage times of standard designs
-# (the ring on the hemisphere, the star on the cube; benchmarks/results-speed/README.md,
-# sessions 7 and 8); what matters is their proportions, Clock rescales
-START_S = 0.4  # Mitsuba's initialisation, target.png
-OT_S_PER_CELL = 4.6e-5  # the optimal-transport solve, per cell of its grid (at most 128^2)
-OPT_S_PER_RAY = 2.4e-8  # one ray of one coarse iteration (forward and backward, frozen)
+# seconds per unit on an idle 2-core machine, fitted to the stage times of whole CLI designs
+# on this machine with nothing else running (benchmarks/admission.py, 2026-12-24:
+# benchmarks/results-security/admission-idle-2026-12-24.json: draft, standard, fine and the
+# four extreme forms); Clock rescales them by the speed a running design measures
+START_S = 0.15  # Mitsuba's initialisation, target.png
+OT_S = 0.25  # the optimal-transport start's fixed part (its grids, the solver's set-up)
+OT_S_PER_CELL = 1.3e-5  # ... per cell of its grid (at most 128^2)
+OPT_S_PER_RAY = 1.45e-8  # one ray of one coarse iteration (forward and backward, frozen)
 OPT_LAST_LEVEL_RAY_FACTOR = 2.0  # the last level's rays: the printed grid and the facets, traced
-OPT_S_PER_ITERATION = 2.7e-3  # an iteration's fixed part (kernel launches, Adam, Python)
-OPT_S_PER_CELL = 6.0e-8  # one heightmap cell of one iteration (Adam, bounds, smoothing):
-# a 2048^2 heightmap, 0.52 s an iteration on a machine running standard at 0.47x its idle
-# speed (benchmarks/results-security: big-heightmap against standard in the same run)
+OPT_S_PER_ITERATION = 1.6e-3  # an iteration's fixed part (kernel launches, Adam, Python)
+OPT_S_PER_CELL = 3.2e-8  # one heightmap cell of one iteration (Adam, bounds, smoothing): a
+# 2048^2 heightmap, 0.14 s an iteration
+OPT_S_PER_MESH_VERTEX = 1.2e-6  # the fast renderer's facets and printed grid at mesh_res, built
+# once (draft at mesh_res 1024 against 96: +1.3 s)
 GRID_MODEL_S = 0.3  # the printed grid's build (cached on disk, built beside the OT start)
-EXPORT_S_PER_VERTEX = 7.5e-6  # jelly, mold, master, pour box and their files, per mesh vertex
+EXPORT_S_PER_VERTEX = 5.8e-6  # jelly, mold, master, pour box and their files, per mesh vertex
 EXPORT_VERTICES = 512**2  # ... at standard's mesh; beyond it the export grows faster,
-EXPORT_GROWTH = 0.69  # as vertices^1.69 (mesh_res 1024 against 512: 10.4x the time)
-VERIFY_S_PER_RAY = 1.5e-7  # a Mitsuba light path through the jelly
-VERIFY_S_PER_RENDER = 0.1  # a Mitsuba render's fixed part (its kernels compiled already)
-BVH_S_PER_TRIANGLE = 7.0e-7  # Embree's build
-DESSERT_S_PER_SAMPLE = 6.0e-7  # one camera sample of the dessert's path tracer (depth 8)
+EXPORT_GROWTH = 0.26  # as vertices^1.26 (mesh_res 1024 against 512: 5.7x the time)
+EXPORT_S_PER_PIXEL = 8.8e-7  # the pictures written beside the meshes, per pixel of the render
+VERIFY_S_PER_RAY = 1.1e-7  # a Mitsuba light path through the jelly
+VERIFY_S_PER_RENDER = 0.02  # a Mitsuba render's fixed part (its kernels compiled already)
+BVH_S_PER_TRIANGLE = 4.6e-7  # Embree's build
+DESSERT_S = 0.08  # the dessert's scene and its picture's files
+DESSERT_S_PER_SAMPLE = 1.58e-7  # one camera sample of the dessert's path tracer (depth 8)
 MITSUBA_FACTOR = 15.0  # the paper preset's differentiable Mitsuba renderer, per ray (6 s an
 # iteration at 256^2 and 256 rays)
-
 
 def stage_estimates(p: Plan) -> dict[str, float]:
     """Seconds per stage (``design.STAGES`` that this plan runs, ``done`` excluded)."""
@@ -46,14 +50,16 @@ def stage_estimates(p: Plan) -> dict[str, float]:
     est = {"start": START_S}
     if prm.init == "ot":
         n = min(128, prm.heightmap_res)
-        est["init"] = OT_S_PER_CELL * n * n
+        est["init"] = OT_S + OT_S_PER_CELL * n * n
     opt = sum(len(its) * cost for its, cost in _level_costs(p))
-    if prm.renderer == "fast" and prm.print_aware:
-        opt += GRID_MODEL_S
+    if prm.renderer == "fast":
+        opt += OPT_S_PER_MESH_VERTEX * prm.mesh_res**2
+        if prm.print_aware:
+            opt += GRID_MODEL_S
     est["optimize"] = opt
     mesh_vertices = prm.mesh_res**2
     est["export"] = EXPORT_S_PER_VERTEX * mesh_vertices * max(
-        1.0, mesh_vertices / EXPORT_VERTICES) ** EXPORT_GROWTH
+        1.0, mesh_vertices / EXPORT_VERTICES) ** EXPORT_GROWTH + EXPORT_S_PER_PIXEL * px
     jelly_tris = 2.2 * mesh_vertices
     def render(rays_per_pixel: float, pixels: float = px) -> float:
         return VERIFY_S_PER_RENDER + VERIFY_S_PER_RAY * rays_per_pixel * pixels
@@ -67,7 +73,7 @@ def stage_estimates(p: Plan) -> dict[str, float]:
         spp = 16 if w >= 480 else 4  # as design._dessert asks
         # its light pass is the verification render's under a point lamp (design._verify)
         light_pass = render(8, 512**2) if prm.lamp_diameter_mm > 0 else 0.0
-        est["dessert"] = (BVH_S_PER_TRIANGLE * jelly_tris + light_pass
+        est["dessert"] = (DESSERT_S + BVH_S_PER_TRIANGLE * jelly_tris + light_pass
                           + DESSERT_S_PER_SAMPLE * w * (w * 3 // 4) * spp)
     from ..checks.verify import LAMP_SIZES_MM, TOLERANCE_CASES
 
