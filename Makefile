@@ -36,7 +36,6 @@ bench: setup
 	$(PY) benchmarks/printed_judge.py
 	$(PY) benchmarks/lamp.py
 	$(PY) benchmarks/plate.py --printed
-	@scripts/setup.sh --test  # the test extra has OpenCV, the tag judge's second reader
 	nice -n 5 $(PY) benchmarks/tags.py
 
 ## Status polls while a design runs: p50/p99 and req/s at 200 polls/s from 50 clients.

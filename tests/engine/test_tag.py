@@ -42,6 +42,48 @@ def test_code_image_reads_exactly_with_two_readers(text):
     assert img[q:q + 8, q:q + 8].max() == 0.0  # the finder's dark corner module
 
 
+JUDGE_URL = "https://pati.example.eu/t/9fQ2"  # benchmarks/tags.py's: segno's mask 5 defeats OpenCV
+
+
+def _plate(code, ppm: int, pad: int) -> np.ndarray:
+    """The code as a perfect caustic draws it at ``ppm`` px a module, dark plate around."""
+    img = tag.code_image(code, ppm * (code.modules + 2 * tag.QUIET))
+    return np.pad(_u8(img), pad, constant_values=0)
+
+
+def test_mask_is_one_both_readers_read():
+    """The code's mask is chosen so that zxing-cpp and OpenCV both read it drawn perfectly.
+    For the judge's URL segno's own mask (5) is one that OpenCV's QRCodeDetector misses on
+    a dark plate at many scales; the chosen mask reads at each scale and margin tried here,
+    none of them the ones readable_mask checks. Other texts keep segno's own mask."""
+    import segno
+
+    prm = DesignParams.from_preset("standard", shape="hemisphere", tag=JUDGE_URL)
+    code = tag.plan_tag(prm)
+    default = segno.make(JUDGE_URL, error=code.error.lower(), version=code.version, micro=False,
+                         boost_error=False)
+    assert default.mask == 5
+    chosen = tag.readable_mask(JUDGE_URL, code.error, code.version)
+    assert chosen != default.mask
+    assert np.array_equal(code.matrix, np.array(
+        [[bool(v) for v in row] for row in tag._symbol(JUDGE_URL, code.error, code.version,
+                                                       chosen).matrix]))
+    scales = [(ppm, pad) for ppm in (5, 7, 8, 10, 12) for pad in (10, 50, 100)]
+    for ppm, pad in scales:
+        u8 = _plate(code, ppm, pad)
+        assert tag.zxing_read(u8) == [JUDGE_URL], (ppm, pad)
+        assert _opencv(u8) == [JUDGE_URL], (ppm, pad)
+    # what segno's mask would have given: OpenCV misses some of the same renders
+    old = tag.TagCode(JUDGE_URL, code.version, code.error, np.array(
+        [[bool(v) for v in row] for row in default.matrix]), code.side_mm, code.box_mm)
+    misses = [s for s in scales if _opencv(_plate(old, *s)) != [JUDGE_URL]]
+    assert len(misses) >= 3, misses
+    other = tag.plan_tag(DesignParams.from_preset("standard", tag=URL))
+    assert tag.readable_mask(URL, other.error, other.version) == segno.make(
+        URL, error=other.error.lower(), version=other.version, micro=False,
+        boost_error=False).mask
+
+
 def test_inverted_code_is_not_read_by_opencv():
     """Why the code is drawn dark on lit: the inverse is what OpenCV does not read (the
     issue's first finding), so a test of the drawing above can fail."""

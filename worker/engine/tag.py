@@ -1,8 +1,10 @@
 """Edible tags: a QR code in the caustic, made from text and read back from the renders.
 
 The code is made by segno (every QR version and error-correction level, exact to ISO/IEC
-18004) and drawn as a phone expects it: dark modules on a lit ground, with a lit quiet zone
-of ``QUIET`` modules (readers, OpenCV's among them, do not read a code drawn inverted).
+18004), with the mask pattern that zxing-cpp and OpenCV both read when drawn perfectly
+(``readable_mask``: segno's own when they do), and drawn as a phone expects it: dark
+modules on a lit ground, with a lit quiet zone of ``QUIET`` modules (readers, OpenCV's among
+them, do not read a code drawn inverted).
 
 Where the code lies: a square of side ``min(ex, ey)`` of the extent, at its +x end when the
 extent is wider than tall (at its -y end otherwise). ``--tag TEXT`` alone makes the extent
@@ -23,11 +25,13 @@ picture resolves the modules (``tag_params``, which ``plan.plan`` applies).
 
 Reading: ``read_code`` decodes an image with zxing-cpp (the image as it is, then upsampled
 to ``READ_PX_PER_MODULE`` pixels a module, then binarised); ``read_block`` is result.json's
-``tag`` block. Mitsuba-free (numpy, Pillow, segno, zxing-cpp): the API imports it.
+``tag`` block. Mitsuba-free (numpy, Pillow, segno, zxing-cpp, OpenCV for the mask): the API
+imports it.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -53,6 +57,12 @@ READ_PX_PER_MODULE = 8  # readers want a few px a module: renders are upsampled 
 DENOISE_MODULES = 0.2  # the denoising blur, in modules (reader_views)
 FLAT_MODULES = (2.0, 1.5)  # the flat fields' scales, in modules
 GAMMA = 2.2  # the tone curve of a render shown to a reader
+# The mask (readable_mask): both readers must read the code drawn perfectly at these pixels
+# a module, with this many dark pixels around it. OpenCV's QRCodeDetector (5.1) misses some
+# masks of some texts: tags.py's 30-character URL at version 3-Q reads 18 of 40 clean
+# renders with segno's mask 5 and 9/40 with mask 6, 40/40 with each of the other six.
+MASK_CHECK_PX = (4, 6, 9)
+MASK_CHECK_PAD_PX = 20
 MIN_PICTURE_SHARE = 0.25  # with a picture, the picture's part of the extent's width
 # A tag's design on these shapes makes at most this many coarse-to-fine steps (tag_params):
 # below 128 px the optimiser's picture has under 2 px a module, so the coarse levels draw the
@@ -128,15 +138,56 @@ def min_module_mm(params: DesignParams, extent_mm: tuple[float, float]) -> dict[
     return {**{k: round(v, 3) for k, v in limits.items()}, "module": max(limits.values())}
 
 
-def _symbol(text: str, error: str, version: int | None = None) -> Any:
+def _symbol(text: str, error: str, version: int | None = None, mask: int | None = None
+            ) -> Any:
     """segno's QR code of ``text`` (never a Micro QR), or None when it does not fit."""
     import segno
 
     try:
-        return segno.make(text, error=error.lower(), version=version, micro=False,
+        return segno.make(text, error=error.lower(), version=version, mask=mask, micro=False,
                           boost_error=False)
     except segno.DataOverflowError:
         return None
+
+
+def _clean_image(matrix: np.ndarray, px_per_module: int) -> np.ndarray:
+    """uint8: the code drawn perfectly (dark modules 0 on 255, its quiet zone) at
+    ``px_per_module``, on a dark plate of MASK_CHECK_PAD_PX around it."""
+    n = matrix.shape[0] + 2 * QUIET
+    grid = np.full((n, n), 255, np.uint8)
+    grid[QUIET:-QUIET, QUIET:-QUIET] = np.where(matrix, 0, 255)
+    img = np.kron(grid, np.ones((px_per_module, px_per_module), np.uint8))
+    return np.pad(img, MASK_CHECK_PAD_PX, constant_values=0)
+
+
+def _both_read(sym: Any, text: str) -> bool:
+    """zxing-cpp and OpenCV's QRCodeDetector each read ``text`` from the clean code at every
+    one of MASK_CHECK_PX pixels a module."""
+    import cv2
+    import zxingcpp
+
+    matrix = np.array([[bool(v) for v in row] for row in sym.matrix], bool)
+    for ppm in MASK_CHECK_PX:
+        img = _clean_image(matrix, ppm)
+        found = zxingcpp.read_barcodes(img, formats=zxingcpp.BarcodeFormat.QRCode)
+        if not found or found[0].text != text:
+            return False
+        if cv2.QRCodeDetector().detectAndDecode(img)[0] != text:
+            return False
+    return True
+
+
+@functools.lru_cache(maxsize=256)
+def readable_mask(text: str, error: str, version: int) -> int:
+    """The mask pattern the code of ``text`` is drawn with: segno's own choice (ISO 18004's
+    penalty rule) when both readers read it drawn perfectly, else the first of the other
+    seven that both read, else segno's. The mask changes which modules are dark, never the
+    version or the module size."""
+    default = _symbol(text, error, version)
+    for mask in [default.mask] + [m for m in range(8) if m != default.mask]:
+        if _both_read(_symbol(text, error, version, mask), text):
+            return mask
+    return int(default.mask)
 
 
 def choose_code(text: str, params: DesignParams, extent_mm: tuple[float, float]) -> TagCode:
@@ -154,6 +205,8 @@ def choose_code(text: str, params: DesignParams, extent_mm: tuple[float, float])
         if sym is not None and (best is None or sym.version < best.version):
             best = sym
     if best is not None and side / (best.symbol_size(border=0)[0] + 2 * QUIET) >= need:
+        best = _symbol(text, best.error, best.version,
+                       readable_mask(text, best.error, int(best.version)))
         matrix = np.array([[bool(v) for v in row] for row in best.matrix], bool)
         return TagCode(text, int(best.version), best.error, matrix, side, box)
     raise TagTooLong(_too_long(text, side, need, params, extent_mm))
