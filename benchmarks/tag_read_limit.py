@@ -22,9 +22,8 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-for p in (ROOT, ROOT / "benchmarks"):
-    if str(p) not in sys.path:
-        sys.path.insert(0, str(p))
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
 
 DARK_LEVELS = (0.0, 0.10, 0.25)
 
@@ -51,8 +50,16 @@ def plate_image(code, plate_mm, hw, dark: float):
 def main(argv: list[str] | None = None) -> int:
     import numpy as np
 
-    from tags import (CASES, JUDGE_MAX_PX, JUDGE_PX_PER_MODULE, phone, plate_of, read_opencv,
-                      read_zxing, tone)
+    from benchmarks.tags import (
+        CASES,
+        JUDGE_MAX_PX,
+        JUDGE_PX_PER_MODULE,
+        phone,
+        plate_of,
+        read_opencv,
+        read_zxing,
+        tone,
+    )
     from worker.engine.design import plan
     from worker.engine.params import DesignParams
     from worker.engine.tag import choose_code, design_target
