@@ -160,9 +160,8 @@ LONG_DRAFT = 20000  # iterations: longer than serve's warm shutdown on an idle m
 def test_restart_serve_with_jobs_queued_and_running(tmp_path):
     """SIGTERM serve while one design runs and another waits: after the restart both end
     succeeded, none is lost or stuck, and the running one resumed from its checkpoint. It is
-    20000 draft iterations, 1.1 ms each on an idle 2-core machine (22 s) and about 4 ms under
-    load, so it outlasts serve's 10 s warm shutdown either way (8000 did not on an idle
-    machine: the design finished inside the warm shutdown, and nothing resumed)."""
+    LONG_DRAFT draft iterations, 1.1 ms each on an idle 2-core machine (22 s) and about 4 ms
+    under load, so it outlasts serve's 10 s warm shutdown either way."""
     import httpx
 
     storage = tmp_path / "storage"

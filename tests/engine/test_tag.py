@@ -65,17 +65,16 @@ def test_mask_is_one_both_readers_read():
     assert default.mask == 5
     chosen = tag.readable_mask(JUDGE_URL, code.error, code.version)
     assert chosen != default.mask
-    assert np.array_equal(code.matrix, np.array(
-        [[bool(v) for v in row] for row in tag._symbol(JUDGE_URL, code.error, code.version,
-                                                       chosen).matrix]))
+    assert np.array_equal(code.matrix,
+                          tag._matrix(tag._symbol(JUDGE_URL, code.error, code.version, chosen)))
     scales = [(ppm, pad) for ppm in (5, 7, 8, 10, 12) for pad in (10, 50, 100)]
     for ppm, pad in scales:
         u8 = _plate(code, ppm, pad)
         assert tag.zxing_read(u8) == [JUDGE_URL], (ppm, pad)
         assert _opencv(u8) == [JUDGE_URL], (ppm, pad)
     # what segno's mask would have given: OpenCV misses some of the same renders
-    old = tag.TagCode(JUDGE_URL, code.version, code.error, np.array(
-        [[bool(v) for v in row] for row in default.matrix]), code.side_mm, code.box_mm)
+    old = tag.TagCode(JUDGE_URL, code.version, code.error, tag._matrix(default), code.side_mm,
+                      code.box_mm)
     misses = [s for s in scales if _opencv(_plate(old, *s)) != [JUDGE_URL]]
     assert len(misses) >= 3, misses
     other = tag.plan_tag(DesignParams.from_preset("standard", tag=URL))

@@ -58,9 +58,8 @@ DENOISE_MODULES = 0.2  # the denoising blur, in modules (reader_views)
 FLAT_MODULES = (2.0, 1.5)  # the flat fields' scales, in modules
 GAMMA = 2.2  # the tone curve of a render shown to a reader
 # The mask (readable_mask): both readers must read the code drawn perfectly at these pixels
-# a module, with this many dark pixels around it. OpenCV's QRCodeDetector (5.1) misses some
-# masks of some texts: tags.py's 30-character URL at version 3-Q reads 18 of 40 clean
-# renders with segno's mask 5 and 9/40 with mask 6, 40/40 with each of the other six.
+# a module, with this many dark pixels around it (OpenCV's QRCodeDetector misses some masks
+# of some texts; benchmarks/results-tags/after-mask).
 MASK_CHECK_PX = (4, 6, 9)
 MASK_CHECK_PAD_PX = 20
 MIN_PICTURE_SHARE = 0.25  # with a picture, the picture's part of the extent's width
@@ -150,29 +149,28 @@ def _symbol(text: str, error: str, version: int | None = None, mask: int | None 
         return None
 
 
-def _clean_image(matrix: np.ndarray, px_per_module: int) -> np.ndarray:
-    """uint8: the code drawn perfectly (dark modules 0 on 255, its quiet zone) at
-    ``px_per_module``, on a dark plate of MASK_CHECK_PAD_PX around it."""
+def _matrix(sym: Any) -> np.ndarray:
+    """segno's symbol as an (n, n) bool array, True = dark, without the quiet zone."""
+    return np.array([[bool(v) for v in row] for row in sym.matrix], bool)
+
+
+def _lit_grid(matrix: np.ndarray) -> np.ndarray:
+    """(n + 2 QUIET)^2 float32, one value a module: 1 lit, 0 dark, the quiet zone lit."""
     n = matrix.shape[0] + 2 * QUIET
-    grid = np.full((n, n), 255, np.uint8)
-    grid[QUIET:-QUIET, QUIET:-QUIET] = np.where(matrix, 0, 255)
-    img = np.kron(grid, np.ones((px_per_module, px_per_module), np.uint8))
-    return np.pad(img, MASK_CHECK_PAD_PX, constant_values=0)
+    grid = np.ones((n, n), np.float32)
+    grid[QUIET:-QUIET, QUIET:-QUIET] = ~matrix
+    return grid
 
 
 def _both_read(sym: Any, text: str) -> bool:
-    """zxing-cpp and OpenCV's QRCodeDetector each read ``text`` from the clean code at every
-    one of MASK_CHECK_PX pixels a module."""
+    """zxing-cpp and OpenCV's QRCodeDetector each read ``text`` from the code drawn perfectly
+    at every one of MASK_CHECK_PX pixels a module, on MASK_CHECK_PAD_PX of dark plate."""
     import cv2
-    import zxingcpp
 
-    matrix = np.array([[bool(v) for v in row] for row in sym.matrix], bool)
+    grid = (_lit_grid(_matrix(sym)) * 255).astype(np.uint8)
     for ppm in MASK_CHECK_PX:
-        img = _clean_image(matrix, ppm)
-        found = zxingcpp.read_barcodes(img, formats=zxingcpp.BarcodeFormat.QRCode)
-        if not found or found[0].text != text:
-            return False
-        if cv2.QRCodeDetector().detectAndDecode(img)[0] != text:
+        img = np.pad(np.kron(grid, np.ones((ppm, ppm), np.uint8)), MASK_CHECK_PAD_PX)
+        if zxing_read(img) != [text] or cv2.QRCodeDetector().detectAndDecode(img)[0] != text:
             return False
     return True
 
@@ -185,8 +183,9 @@ def readable_mask(text: str, error: str, version: int) -> int:
     version or the module size."""
     default = _symbol(text, error, version)
     for mask in [default.mask] + [m for m in range(8) if m != default.mask]:
-        if _both_read(_symbol(text, error, version, mask), text):
-            return mask
+        sym = default if mask == default.mask else _symbol(text, error, version, mask)
+        if _both_read(sym, text):
+            return int(mask)
     return int(default.mask)
 
 
@@ -205,10 +204,10 @@ def choose_code(text: str, params: DesignParams, extent_mm: tuple[float, float])
         if sym is not None and (best is None or sym.version < best.version):
             best = sym
     if best is not None and side / (best.symbol_size(border=0)[0] + 2 * QUIET) >= need:
-        best = _symbol(text, best.error, best.version,
-                       readable_mask(text, best.error, int(best.version)))
-        matrix = np.array([[bool(v) for v in row] for row in best.matrix], bool)
-        return TagCode(text, int(best.version), best.error, matrix, side, box)
+        mask = readable_mask(text, best.error, int(best.version))
+        if mask != best.mask:
+            best = _symbol(text, best.error, best.version, mask)
+        return TagCode(text, int(best.version), best.error, _matrix(best), side, box)
     raise TagTooLong(_too_long(text, side, need, params, extent_mm))
 
 
@@ -271,9 +270,8 @@ def code_image(code: TagCode, size_px: int) -> np.ndarray:
     each pixel the share of it that is lit (module edges area-averaged)."""
     from PIL import Image
 
-    n = code.modules + 2 * QUIET
-    grid = np.ones((n, n), np.float32)
-    grid[QUIET:-QUIET, QUIET:-QUIET] = ~code.matrix
+    grid = _lit_grid(code.matrix)
+    n = grid.shape[0]
     k = max(1, math.ceil(4 * size_px / n))
     fine = np.kron(grid, np.ones((k, k), np.float32))
     img = Image.fromarray(fine).resize((size_px, size_px), Image.Resampling.BOX)

@@ -26,8 +26,8 @@ OPT_LAST_LEVEL_RAY_FACTOR = 2.0  # the last level's rays: the printed grid and t
 OPT_S_PER_ITERATION = 1.6e-3  # an iteration's fixed part (kernel launches, Adam, Python)
 OPT_S_PER_CELL = 3.2e-8  # one heightmap cell of one iteration (Adam, bounds, smoothing): a
 # 2048^2 heightmap, 0.14 s an iteration
-OPT_S_PER_MESH_VERTEX = 1.2e-6  # the fast renderer's facets and printed grid at mesh_res, built
-# once (draft at mesh_res 1024 against 96: +1.3 s)
+OPT_S_PER_MESH_VERTEX = 1.2e-6  # the fast renderer's facets and printed grid at mesh_res,
+# built once a design
 GRID_MODEL_S = 0.3  # the printed grid's build (cached on disk, built beside the OT start)
 EXPORT_S_PER_VERTEX = 5.8e-6  # jelly, mold, master, pour box and their files, per mesh vertex
 EXPORT_VERTICES = 512**2  # ... at standard's mesh; beyond it the export grows faster,
@@ -40,6 +40,7 @@ DESSERT_S = 0.08  # the dessert's scene and its picture's files
 DESSERT_S_PER_SAMPLE = 1.58e-7  # one camera sample of the dessert's path tracer (depth 8)
 MITSUBA_FACTOR = 15.0  # the paper preset's differentiable Mitsuba renderer, per ray (6 s an
 # iteration at 256^2 and 256 rays)
+
 
 def stage_estimates(p: Plan) -> dict[str, float]:
     """Seconds per stage (``design.STAGES`` that this plan runs, ``done`` excluded)."""
