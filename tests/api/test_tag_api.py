@@ -32,6 +32,19 @@ def test_too_long_tag_is_refused_and_nothing_queued(client, settings, redis_conn
         assert _nothing_queued(settings, redis_conn)
 
 
+def test_unreadable_tag_mask_is_refused_and_nothing_queued(client, settings, redis_conn):
+    """segno's mask 5 of this URL is one OpenCV misses drawn perfectly (test_tag.py)."""
+    r = client.post("/api/jobs", data={"tag": "https://pati.example.eu/t/9fQ2",
+                                       "shape": "hemisphere", "tag_mask": "5"})
+    assert r.status_code == 422, r.text
+    (err,) = r.json()["detail"]
+    assert err["loc"] == ["body", "tag"] and "tag_mask" in err["msg"] and "mask 5" in err["msg"]
+    assert _nothing_queued(settings, redis_conn)
+    r = client.post("/api/jobs", data={"tag": "JELLY-7Q", "tag_mask": "8"})
+    assert r.status_code == 422 and "tag_mask" in r.text
+    assert _nothing_queued(settings, redis_conn)
+
+
 def test_tag_field_is_bounded_and_listed(client, settings, redis_conn):
     r = client.post("/api/jobs", data={"tag": "x" * 401})
     assert r.status_code == 422 and "too long" in r.text

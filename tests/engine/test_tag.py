@@ -234,3 +234,67 @@ def test_small_design_reads_its_own_code(tmp_path):
 
     assert _opencv(np.asarray(Image.open(out / "target.png").convert("L"))) == ["EC-25"]
     assert "Scanning the code" in (out / "recipe.md").read_text()
+
+
+def test_tag_mask_is_honoured_and_an_unreadable_one_refused():
+    """A request may name the mask: the code keeps its text, version and module size, with
+    that mask's dark modules; a mask a reader misses drawn perfectly (segno's 5 for the
+    judge's URL, which OpenCV misses) is refused with a message naming the field."""
+    base = DesignParams.from_preset("standard", shape="hemisphere", tag=JUDGE_URL)
+    auto = tag.plan_tag(base)
+    three = tag.plan_tag(base.model_copy(update={"tag_mask": 3}))
+    assert three.mask == 3 and auto.mask != 3
+    assert (three.version, three.error, three.module_mm) == (auto.version, auto.error,
+                                                             auto.module_mm)
+    assert np.array_equal(three.matrix, tag._matrix(tag._symbol(JUDGE_URL, auto.error,
+                                                                auto.version, 3)))
+    assert not np.array_equal(three.matrix, auto.matrix)
+    img = tag.code_image(three, 8 * (three.modules + 2 * tag.QUIET))
+    assert _opencv(_u8(img)) == [JUDGE_URL]
+    with pytest.raises(ValueError, match="tag_mask: .*mask 5"):
+        tag.plan_tag(base.model_copy(update={"tag_mask": 5}))
+    assert tag.next_readable_mask(JUDGE_URL, auto.error, auto.version, (auto.mask,)) not in (
+        None, auto.mask, 5)
+
+
+def _over_extent(code, extent_mm, levels: np.ndarray, px: int = 9) -> np.ndarray:
+    """A render over ``extent_mm`` whose code square has each module at ``levels`` (n, n)."""
+    n = code.modules + 2 * tag.QUIET
+    sq = np.kron(levels, np.ones((px, px)))
+    ex, ey = extent_mm
+    h, w = round(ey / code.side_mm * n * px), round(ex / code.side_mm * n * px)
+    img = np.zeros((h, w))
+    r0, c0, side = tag._code_slot((h, w), extent_mm, code)
+    img[r0:r0 + side, c0:c0 + side] = sq[:side, :side]
+    return img
+
+
+def test_faint_modules_are_counted_and_warned_of():
+    """faint_modules counts the lit modules a render leaves dim and the dark ones it leaves
+    bright, on the module grid of the code's own square (beside a picture too); the tag
+    block's summary warns of them beyond FAINT_SHARE and names another mask to try."""
+    for picture_aspect in (None, 1.0):
+        prm = DesignParams.from_preset("standard", shape="hemisphere", tag=URL)
+        code = tag.plan_tag(prm, picture_aspect)
+        extent = tag.tag_extent(prm, picture_aspect)
+        grid = tag._lit_grid(code.matrix).astype(np.float64)
+        levels = 0.03 + 0.97 * grid
+        assert tag.faint_modules(_over_extent(code, extent, levels), extent, code) == 0
+        rng = np.random.default_rng(1)
+        lit = np.argwhere(grid[tag.QUIET:-tag.QUIET, tag.QUIET:-tag.QUIET] > 0) + tag.QUIET
+        dark = np.argwhere(grid == 0)
+        dim = lit[rng.choice(len(lit), 12, replace=False)]
+        bright = dark[rng.choice(len(dark), 5, replace=False)]
+        levels[tuple(dim.T)] = 0.4
+        levels[tuple(bright.T)] = 0.55
+        img = _over_extent(code, extent, levels)
+        assert tag.faint_modules(img, extent, code) == 17
+        r = tag.read_render(img, extent, code)
+        assert r["faint_modules"] == 17
+        warned = tag.read_block(code, prm, {"exported": r}, tag.min_module_mm(prm, extent))
+        assert tag.too_faint(17, code) == (17 > tag.FAINT_SHARE * code.modules ** 2)
+        if tag.too_faint(17, code):
+            assert "17 of its" in warned["summary"] and "tag_mask" in warned["summary"]
+        clean = tag.read_render(_over_extent(code, extent, 0.03 + 0.97 * grid), extent, code)
+        block = tag.read_block(code, prm, {"exported": clean}, tag.min_module_mm(prm, extent))
+        assert "faint" not in block["summary"] and block["mask"] == code.mask

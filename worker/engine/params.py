@@ -153,6 +153,13 @@ class DesignParams(BaseModel):
         "module size are chosen for this jelly, printer and lamp; a text too long for it is "
         "refused, naming the longest that fits. The design reads its own code back.",
     )
+    tag_mask: int | None = Field(
+        default=None, ge=0, le=7, description="The QR mask pattern (0-7) the tag's code is "
+        "drawn with: the same text, version and module size, other modules dark. Empty: "
+        "chosen (segno's, or the first that zxing-cpp and OpenCV both read). A mask that "
+        "either reader misses drawn perfectly is refused. When a design leaves many modules "
+        "faint, its tag summary names the next mask to try.",
+    )
     printer: PrinterName = Field(
         "fdm-0.1", description="Printer profile of the master (see printers.py): its layers "
         "and finish are modelled in the design's last level and in its verification.",

@@ -62,6 +62,16 @@ GAMMA = 2.2  # the tone curve of a render shown to a reader
 # of some texts; benchmarks/results-tags/after-mask).
 MASK_CHECK_PX = (4, 6, 9)
 MASK_CHECK_PAD_PX = 20
+# A module is faint in a render (``faint_modules``) when its centre's light, the render
+# blurred as every figure is (checks.metrics.JUDGE_BLUR_PX), is on the wrong side of these
+# shares of the lit modules' median; more than FAINT_SHARE of the symbol's modules faint in
+# a render is a warning in the tag block's summary, which names the next mask to try.
+# Hemisphere, the judge's URL, standard (results-tags/after-faint): mask 0's designs left 18
+# and 25 of 841 faint in the product's own render and read 4-5 of the judge's 12; every
+# other mask and text tried left 0-2 faint and read 8-12.
+FAINT_LIT = 0.6
+FAINT_DARK = 0.35
+FAINT_SHARE = 0.01
 MIN_PICTURE_SHARE = 0.25  # with a picture, the picture's part of the extent's width
 # A tag's design on these shapes makes at most this many coarse-to-fine steps (tag_params):
 # below 128 px the optimiser's picture has under 2 px a module, so the coarse levels draw the
@@ -87,6 +97,7 @@ class TagCode:
     matrix: np.ndarray  # (n, n) bool, True = dark module, without the quiet zone
     side_mm: float  # the code's square with its quiet zone
     box_mm: tuple[float, float, float, float]  # (x0, y0, x1, y1) of that square, plate mm
+    mask: int = 0  # the mask pattern it is drawn with (0-7)
 
     @property
     def modules(self) -> int:
@@ -175,24 +186,38 @@ def _both_read(sym: Any, text: str) -> bool:
     return True
 
 
+@functools.lru_cache(maxsize=1024)
+def mask_readable(text: str, error: str, version: int, mask: int) -> bool:
+    """Whether both readers read the code of ``text`` drawn perfectly with ``mask``."""
+    return _both_read(_symbol(text, error, version, mask), text)
+
+
+def next_readable_mask(text: str, error: str, version: int, tried: tuple[int, ...] = ()
+                       ) -> int | None:
+    """The first mask not in ``tried`` that both readers read drawn perfectly, in the order
+    segno's own choice (ISO 18004's penalty rule), then 0 to 7; None when none is left."""
+    default = int(_symbol(text, error, version).mask)
+    for mask in [default] + [m for m in range(8) if m != default]:
+        if mask not in tried and mask_readable(text, error, version, mask):
+            return mask
+    return None
+
+
 @functools.lru_cache(maxsize=256)
 def readable_mask(text: str, error: str, version: int) -> int:
-    """The mask pattern the code of ``text`` is drawn with: segno's own choice (ISO 18004's
-    penalty rule) when both readers read it drawn perfectly, else the first of the other
-    seven that both read, else segno's. The mask changes which modules are dark, never the
-    version or the module size."""
-    default = _symbol(text, error, version)
-    for mask in [default.mask] + [m for m in range(8) if m != default.mask]:
-        sym = default if mask == default.mask else _symbol(text, error, version, mask)
-        if _both_read(sym, text):
-            return int(mask)
-    return int(default.mask)
+    """The mask pattern the code of ``text`` is drawn with when the request names none:
+    segno's own choice when both readers read it drawn perfectly, else the first of the
+    other seven that both read (``next_readable_mask``), else segno's. The mask changes
+    which modules are dark, never the version or the module size."""
+    mask = next_readable_mask(text, error, version)
+    return int(_symbol(text, error, version).mask) if mask is None else mask
 
 
 def choose_code(text: str, params: DesignParams, extent_mm: tuple[float, float]) -> TagCode:
     """The code for ``text`` on this jelly: the first of LEVELS whose smallest version keeps
-    the modules at least ``min_module_mm``; raises TagTooLong (naming the longest prefix of
-    ``text`` that fits) when none does, ValueError for an empty text."""
+    the modules at least ``min_module_mm``, drawn with ``params.tag_mask`` or, without it,
+    ``readable_mask``'s; raises TagTooLong (naming the longest prefix of ``text`` that fits)
+    when none does, ValueError for an empty text or a mask a reader misses."""
     if not text:
         raise ValueError("tag: the text is empty; give the text the code should carry")
     box = code_box(extent_mm)
@@ -204,10 +229,19 @@ def choose_code(text: str, params: DesignParams, extent_mm: tuple[float, float])
         if sym is not None and (best is None or sym.version < best.version):
             best = sym
     if best is not None and side / (best.symbol_size(border=0)[0] + 2 * QUIET) >= need:
-        mask = readable_mask(text, best.error, int(best.version))
+        if params.tag_mask is None:
+            mask = readable_mask(text, best.error, int(best.version))
+        elif mask_readable(text, best.error, int(best.version), params.tag_mask):
+            mask = params.tag_mask
+        else:
+            raise ValueError(
+                f"tag_mask: zxing-cpp or OpenCV misses this code drawn perfectly with mask "
+                f"{params.tag_mask}; choose another mask (0-7) or leave it empty to have one "
+                "chosen")
         if mask != best.mask:
             best = _symbol(text, best.error, best.version, mask)
-        return TagCode(text, int(best.version), best.error, _matrix(best), side, box)
+        return TagCode(text, int(best.version), best.error, _matrix(best), side, box,
+                       int(best.mask))
     raise TagTooLong(_too_long(text, side, need, params, extent_mm))
 
 
@@ -288,10 +322,7 @@ def tag_target(picture: np.ndarray | None, params: DesignParams) -> np.ndarray:
     h = TARGET_PX
     w = max(8, round(h * ex / ey))
     out = np.zeros((h, w), np.float64)
-    x0, y0, x1, y1 = code.box_mm
-    c0 = round((x0 + ex / 2) / ex * w)
-    r0 = round((ey / 2 - y1) / ey * h)  # row 0 is the +y edge
-    side = min(w - c0, h - r0, round((x1 - x0) / ex * w))
+    r0, c0, side = _code_slot((h, w), (ex, ey), code)
     out[r0:r0 + side, c0:c0 + side] = code_image(code, side)
     if picture is not None:
         from .images import resize_to
@@ -304,6 +335,18 @@ def tag_target(picture: np.ndarray | None, params: DesignParams) -> np.ndarray:
         oy, ox = (ph - fh) // 2, (pw - fw) // 2
         out[oy:oy + fh, ox:ox + fw] = pic
     return out
+
+
+def _code_slot(hw: tuple[int, int], extent_mm: tuple[float, float], code: TagCode
+               ) -> tuple[int, int, int]:
+    """(row, column, side) in px of the code's square in a target of ``hw`` pixels over
+    ``extent_mm`` (row 0 is the +y edge)."""
+    h, w = hw
+    ex, ey = extent_mm
+    x0, y0, x1, y1 = code.box_mm
+    c0 = round((x0 + ex / 2) / ex * w)
+    r0 = round((ey / 2 - y1) / ey * h)
+    return r0, c0, min(w - c0, h - r0, round((x1 - x0) / ex * w))
 
 
 def design_target(picture: np.ndarray | None, params: DesignParams) -> np.ndarray:
@@ -402,13 +445,52 @@ def crop_code(img: np.ndarray, extent_mm: tuple[float, float], code: TagCode,
     return img[r0:r1, c0:c1], code.module_mm * w / ex
 
 
+def module_levels(img: np.ndarray, extent_mm: tuple[float, float], code: TagCode
+                  ) -> np.ndarray:
+    """(n + 2 QUIET)^2: the light at each module's centre (the quiet zone's included) of a
+    render over ``extent_mm``, blurred as every figure is (``metrics.judged``), over the lit
+    modules' median."""
+    from scipy import ndimage
+
+    from .checks.metrics import judged
+
+    a = judged(np.asarray(img, np.float64))
+    h, w = a.shape
+    ex, ey = extent_mm
+    x0, y0, x1, y1 = code.box_mm
+    n = code.modules + 2 * QUIET
+    t = (np.arange(n) + 0.5) / n
+    cols = (x0 + t * (x1 - x0) + ex / 2) / ex * w - 0.5
+    rows = (ey / 2 - (y1 - t * (y1 - y0))) / ey * h - 0.5
+    rr, cc = np.meshgrid(rows, cols, indexing="ij")
+    v = ndimage.map_coordinates(a, [rr, cc], order=1, mode="nearest")
+    lit = float(np.median(v[_lit_grid(code.matrix) > 0.5]))
+    return v / lit if lit > 0 else np.zeros_like(v)
+
+
+def faint_modules(img: np.ndarray, extent_mm: tuple[float, float], code: TagCode) -> int:
+    """How many modules of a render are faint: lit ones under FAINT_LIT of the lit modules'
+    median, dark ones over FAINT_DARK of it (``module_levels``)."""
+    v = module_levels(img, extent_mm, code)
+    lit = _lit_grid(code.matrix) > 0.5
+    return int(((lit & (v < FAINT_LIT)) | (~lit & (v > FAINT_DARK))).sum())
+
+
+def too_faint(faint: int, code: TagCode) -> bool:
+    """Whether ``faint`` modules are more than FAINT_SHARE of the code's symbol."""
+    return faint > FAINT_SHARE * code.modules ** 2
+
+
 def read_render(img: np.ndarray, extent_mm: tuple[float, float], code: TagCode
                 ) -> dict[str, Any]:
     """One render's read by zxing-cpp: ``text`` read (None: nothing read), ``exact`` (the
-    tag's text exactly) and the ``view`` it was read from (``reader_views``)."""
-    crop, ppm = crop_code(np.asarray(img, np.float64), extent_mm, code)
+    tag's text exactly), the ``view`` it was read from (``reader_views``) and its
+    ``faint_modules``."""
+    img = np.asarray(img, np.float64)
+    crop, ppm = crop_code(img, extent_mm, code)
     r = read_code(crop, ppm)
-    return {**r, "exact": r["text"] == code.text, "px_per_module": round(ppm, 2)}
+    return {**r, "exact": r["text"] == code.text, "px_per_module": round(ppm, 2),
+            "faint_modules": faint_modules(img, extent_mm, code)}
 
 
 def add_read(block: dict[str, Any] | None, p: Any, name: str, img: np.ndarray,
@@ -455,6 +537,16 @@ def read_block(code: TagCode, params: DesignParams, reads: dict[str, dict[str, A
                    + (f". It read exactly from {', '.join(k for k in reads if k not in failed)}."
                       if len(failed) < len(reads) else ".")
                    + " Test it with a phone before serving it.")
+    faint = {k: r["faint_modules"] for k, r in reads.items()
+             if too_faint(r.get("faint_modules", 0), code)}
+    if faint:
+        other = next_readable_mask(code.text, code.error, code.version, (code.mask,))
+        summary += (" WARNING: " + "; ".join(f"{n} of its {code.modules ** 2} modules are faint "
+                                           f"in the {k} render" for k, n in faint.items())
+                    + ": a phone may miss them."
+                    + (f" Design it again with tag_mask {other} (another mask both readers "
+                       "read), or test it with a phone before serving it." if other is not None
+                       else " Test it with a phone before serving it."))
     if lamps:
         summary += (f" Under other lamps it reads up to {largest:g} mm." if largest is not None
                     else " Under the other lamps tried it does not read.")
@@ -464,7 +556,8 @@ def read_block(code: TagCode, params: DesignParams, reads: dict[str, dict[str, A
         "module_mm": round(code.module_mm, 3), "side_mm": round(code.side_mm, 2),
         "box_mm": [round(v, 2) for v in code.box_mm], "min_module_mm": limits,
         "declared_lamp_mm": params.lamp_diameter_mm, "reader": "zxing-cpp",
-        "reads": reads, "ok": bool(reads) and not failed, "summary": summary,
+        "mask": code.mask, "reads": reads, "ok": bool(reads) and not failed,
+        "summary": summary,
         "lamps": lamps, "largest_lamp_read_mm": largest,
     }
 
