@@ -427,3 +427,43 @@ def test_result_reports_the_molds_own_walls(finished):
     assert mold["wall_mm_p1"] == pytest.approx(again.p1_mm, rel=0.05)
     assert mold["thin_fraction"] == pytest.approx(again.thin_fraction, abs=2e-3)
     assert 0.0 <= mold["top_repair_mm"] and 0.0 <= mold["top_repair_fraction"] <= 1.0
+
+
+def test_a_faint_tag_is_drawn_again_with_the_next_mask(tmp_path, monkeypatch):
+    """A tag design whose code is too faint at the optimiser's check starts again with the
+    next mask both readers read: result.json's code, params and target.png are the new
+    mask's, its tag block says what the first mask left, and target.png is offered only once
+    the optimisation has kept its code. A request that names its mask keeps it. (Every lit
+    module is called faint here, FAINT_LIT above 1, so that the check fires at tiny
+    settings.)"""
+    from PIL import Image
+
+    from worker.engine import tag
+
+    monkeypatch.setattr(tag, "FAINT_LIT", 2.0)
+    params = tiny(tag="EC-25", render_res=96, heightmap_res=64, dessert_px=0,
+                  verify_printed=False)
+    first = tag.plan_tag(params).mask
+    events: list[Progress] = []
+    result = design(tag.design_target(None, params), params, tmp_path / "auto",
+                    on_progress=events.append)
+    t = result["tag"]
+    second = tag.next_readable_mask("EC-25", t["error_correction"], t["version"], (first,))
+    assert second is not None and second != first
+    assert (t["mask"], result["params"]["tag_mask"]) == (second, second)
+    assert t["redrawn"]["mask"] == first and t["redrawn"]["faint_modules"] > 0
+    assert t["summary"].startswith(f"Drawn with mask {second}: the first design, with mask "
+                                   f"{first}")
+    assert t["reads"]["exported"]["text"] == "EC-25"
+    again = tag.design_target(None, params.model_copy(update={"tag_mask": second}))
+    on_disk = np.asarray(Image.open(tmp_path / "auto" / "target.png").convert("L"), float)
+    from worker.engine.images import resize_to
+
+    assert np.abs(on_disk / 255 - resize_to(again, on_disk.shape)).max() < 0.02
+    # the first mask's target.png is never offered: only the one drawn again
+    assert all("tag_redrawn" in e.figures for e in events if "target" in e.files)
+    assert "target" in events[-1].files
+    assert any(e.figures.get("tag_redrawn", {}).get("mask") == first for e in events)
+    named = params.model_copy(update={"tag_mask": first})
+    kept = design(tag.design_target(None, named), named, tmp_path / "named")
+    assert kept["tag"]["mask"] == first and "redrawn" not in kept["tag"]

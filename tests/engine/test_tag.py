@@ -292,9 +292,79 @@ def test_faint_modules_are_counted_and_warned_of():
         r = tag.read_render(img, extent, code)
         assert r["faint_modules"] == 17
         warned = tag.read_block(code, prm, {"exported": r}, tag.min_module_mm(prm, extent))
-        assert tag.too_faint(17, code) == (17 > tag.FAINT_SHARE * code.modules ** 2)
+        assert tag.too_faint(17, code) == (17 > tag.FAINT_SHARE * tag.grid_modules(code))
         if tag.too_faint(17, code):
             assert "17 of its" in warned["summary"] and "tag_mask" in warned["summary"]
         clean = tag.read_render(_over_extent(code, extent, 0.03 + 0.97 * grid), extent, code)
         block = tag.read_block(code, prm, {"exported": clean}, tag.min_module_mm(prm, extent))
         assert "faint" not in block["summary"] and block["mask"] == code.mask
+
+
+@pytest.mark.parametrize("picture", [None, np.linspace(0, 1, 100 * 100).reshape(100, 100)])
+def test_redraw_code_is_the_target_of_that_mask(picture):
+    """redraw_code puts another mask's code in a target's code square and keeps the picture
+    beside it: the target design_target would make for that mask, at any size."""
+    prm = DesignParams.from_preset("standard", shape="hemisphere", tag=JUDGE_URL)
+    first = tag.design_target(picture, prm)
+    aspect = None if picture is None else picture.shape[1] / picture.shape[0]
+    extent = tag.tag_extent(prm, aspect)
+    three = prm.model_copy(update={"tag_mask": 3})
+    again = tag.redraw_code(first, three, extent)
+    assert np.array_equal(again, tag.design_target(picture, three))
+    assert not np.array_equal(again, first)
+    from worker.engine.images import resize_to
+
+    small = resize_to(first, (128, round(128 * first.shape[1] / first.shape[0])))
+    redrawn = tag.redraw_code(small, three, extent)
+    r0, c0, side = tag._code_slot(small.shape, extent, tag.plan_tag(three, aspect))
+    assert np.array_equal(redrawn[:, :c0], small[:, :c0])
+    assert tag.zxing_read(_u8(redrawn[r0:r0 + side, c0:c0 + side])) == [JUDGE_URL]
+
+
+def _step(iteration: int, image: np.ndarray):
+    from worker.engine.pipeline.optimize import Step
+
+    return Step(iteration, 600, 1, 0.0, 0.0, 0.0, 0.0, lambda: image)
+
+
+def test_faint_check_redraws_only_a_faint_code_with_its_mask_chosen():
+    """The optimiser's check (design._faint_check) raises _FaintCode at FAINT_CHECK of the
+    way into the last level when the code is too faint in the optimiser's picture, naming
+    the next readable mask; not at other iterations, not for a clean picture, and never for
+    a request that names its mask or has no tag."""
+    from worker.engine import design as d
+    from worker.engine.pipeline.optimize import level_iterations
+
+    prm = DesignParams.from_preset("standard", shape="hemisphere", tag=JUDGE_URL)
+    p = d.plan(tag.design_target(None, prm), prm)
+    code = tag.choose_code(JUDGE_URL, p.params, p.extent_mm)
+    last = level_iterations(p.params.upsampling_steps, p.params)
+    at = last.start + max(1, round(tag.FAINT_CHECK * len(last)))
+    grid = tag._lit_grid(code.matrix).astype(np.float64)
+    clean = 0.03 + 0.97 * grid
+    faint = clean.copy()
+    lit = np.argwhere(grid[tag.QUIET:-tag.QUIET, tag.QUIET:-tag.QUIET] > 0) + tag.QUIET
+    faint[tuple(lit[:40].T)] = 0.3
+    clean_img = _over_extent(code, p.extent_mm, clean, px=7)
+    faint_img = _over_extent(code, p.extent_mm, faint, px=7)
+    check = d._faint_check(p)
+    check(_step(at, clean_img))
+    check(_step(at - 1, faint_img))
+    check(_step(at + 1, faint_img))
+    with pytest.raises(d._FaintCode) as err:
+        check(_step(at, faint_img))
+    e = err.value
+    assert (e.mask, e.faint, e.modules, e.iteration) == (code.mask, 40, tag.grid_modules(code),
+                                                         at)
+    assert e.next_mask == tag.next_readable_mask(JUDGE_URL, code.error, code.version,
+                                                 (code.mask,))
+    named = d.plan(tag.design_target(None, prm.model_copy(update={"tag_mask": 3})),
+                   prm.model_copy(update={"tag_mask": 3}))
+    d._faint_check(named)(_step(at, faint_img))  # the request's own mask is kept
+    assert not d._may_redraw(named)
+    block = tag.read_block(code, prm, {}, tag.min_module_mm(prm, p.extent_mm))
+    noted = tag.note_redraw(block, {"mask": 0, "faint_modules": 24, "modules": 841,
+                                    "at_iteration": at, "seconds": 9.0})
+    assert noted["summary"].startswith(f"Drawn with mask {code.mask}: the first design, with "
+                                       "mask 0, left 24 of 841 modules faint")
+    assert noted["redrawn"]["mask"] == 0

@@ -104,12 +104,16 @@ def design(
     result.json, which is written only when every stage has succeeded.
     """
     run = _Run(plan(target, params), Path(out_dir), on_progress, should_cancel)
-    prm = run.p.params
     start = run.stage("start", _start)
     if start.optimised is not None:  # resumed after its optimisation had ended
         opt = start.optimised
     else:
-        start, opt = _init_and_optimise(run, start)
+        try:
+            start, opt = _init_and_optimise(run, start)
+        except _FaintCode as faint:  # the tag's code, drawn with the next readable mask
+            start, opt = _redraw(run, target, faint)
+    run.made_final("target")
+    prm = run.p.params
     exported = run.stage("export", _export, opt)
     verified = run.stage("verify", _verify, exported)
     printed = (run.stage("verify_printed", _verify_printed, exported, verified)
@@ -117,6 +121,73 @@ def design(
     dessert = run.stage("dessert", _dessert, exported, verified) if prm.dessert_px else None
     tol = run.stage("tolerance", _tolerance, verified)
     return run.finish(_result(run, start, opt, exported, verified, printed, dessert, tol))
+
+
+class _FaintCode(Exception):
+    """The optimiser's picture leaves the tag's code too faint at its check (``_faint_check``)
+    and another mask both readers read is left: ``mask`` left ``faint`` modules faint at
+    ``iteration``, ``next_mask`` is the one to draw instead."""
+
+    def __init__(self, mask: int, next_mask: int, faint: int, modules: int, iteration: int):
+        super().__init__(f"mask {mask} left {faint} of {modules} modules faint")
+        self.mask, self.next_mask, self.faint = mask, next_mask, faint
+        self.modules, self.iteration = modules, iteration
+
+
+def _may_redraw(p: Plan) -> bool:
+    """Whether this design may draw its tag's code again with another mask: a tag whose
+    request names no mask."""
+    return bool(p.params.tag) and p.params.tag_mask is None
+
+
+def _faint_check(p: Plan) -> Callable[[Step], None]:
+    """What ``_optimise`` calls after each step: for a design that ``_may_redraw``, at
+    ``tag.FAINT_CHECK`` of the way into the last level, it counts the code's faint modules in
+    the optimiser's picture and raises _FaintCode when they are too many and another
+    readable mask is left (else the design goes on, and its tag block warns)."""
+    if not _may_redraw(p):
+        return lambda _s: None
+    from .pipeline.optimize import level_iterations
+    from .tag import (
+        FAINT_CHECK,
+        choose_code,
+        faint_modules,
+        grid_modules,
+        next_readable_mask,
+        too_faint,
+    )
+
+    last = level_iterations(p.params.upsampling_steps, p.params)
+    at = last.start + max(1, round(FAINT_CHECK * len(last)))
+
+    def check(s: Step) -> None:
+        if s.iteration != at:
+            return
+        code = choose_code(p.params.tag, p.params, p.extent_mm)
+        faint = faint_modules(s.image(), p.extent_mm, code)
+        if too_faint(faint, code):
+            nxt = next_readable_mask(code.text, code.error, code.version, (code.mask,))
+            if nxt is not None:
+                raise _FaintCode(code.mask, nxt, faint, grid_modules(code), s.iteration)
+
+    return check
+
+
+def _redraw(run: _Run, target: np.ndarray, faint: _FaintCode) -> tuple[Start, Optimised]:
+    """Start the design again with the tag's code drawn with ``faint.next_mask`` (the same
+    text, version and module size; the picture beside it kept): a new plan, its own
+    target.png and checkpoints, the stages from the start."""
+    from .tag import redraw_code
+
+    p = run.p
+    params = p.params.model_copy(update={"tag_mask": faint.next_mask})
+    run.redrawn = {"mask": faint.mask, "faint_modules": faint.faint, "modules": faint.modules,
+                   "at_iteration": faint.iteration,
+                   "seconds": round(time.perf_counter() - run.t0, 3)}
+    run.figures["tag_redrawn"] = run.redrawn  # in the progress reports from now on
+    run.restart(plan(redraw_code(target, params, p.extent_mm), params))
+    start = run.stage("start", _start)
+    return _init_and_optimise(run, start)
 
 
 def _init_and_optimise(run: _Run, start: Start) -> tuple[Start, Optimised]:
@@ -157,6 +228,14 @@ class _Run:
         self.iteration = 0
         self.loss: float | None = None
         self.mi: Any = None
+        self.redrawn: dict[str, Any] | None = None  # the tag's first mask, when redrawn
+
+    def restart(self, p: Plan) -> None:
+        """Go on with another plan from its start (``_redraw``): its own stage estimates,
+        the times and figures so far kept."""
+        self.p = p
+        self.clock = Clock(stage_estimates(p))
+        self.iteration, self.loss = 0, None
 
     def path(self, key: str) -> Path:
         return self.out / FILES[key]
@@ -235,7 +314,8 @@ def _start(run: _Run) -> Start:
     """target.png, Mitsuba, and the checkpoint if it is this request's."""
     p = run.p
     images.save_gray_png(p.target, run.path("target"))
-    run.made_final("target")
+    if not _may_redraw(p):  # else final once the optimisation has kept its code
+        run.made_final("target")
     from .render.backend import init_mitsuba
 
     run.mi = init_mitsuba()
@@ -296,6 +376,9 @@ def _optimise(run: _Run, start: Start, final: Future) -> Optimised:
             shown = preview_path
         run.iteration, run.loss = s.iteration, s.loss
         run.report(optimise_part(p, s.iteration, first), shown)
+        faint_check(s)
+
+    faint_check = _faint_check(p)
 
     views = _level_views(p, final.result, start.levels)
     state = optimize(final.result() if views is None else None, p.target, p.shape, prm,
@@ -615,9 +698,10 @@ def _tag_recipe(p: Plan, jelly_height_mm: float) -> str:
 def _tag_read(run: _Run, name: str, image: np.ndarray, lamp_mm: float | None = None) -> None:
     """Add the read of one render to the ``tag`` figures, when the design has a tag."""
     if run.p.params.tag:
-        from .tag import add_read
+        from .tag import add_read, note_redraw
 
-        run.figures["tag"] = add_read(run.figures.get("tag"), run.p, name, image, lamp_mm)
+        block = add_read(run.figures.get("tag"), run.p, name, image, lamp_mm)
+        run.figures["tag"] = note_redraw(block, run.redrawn) if run.redrawn else block
 
 
 # --- the optimiser's views ----------------------------------------------------------------

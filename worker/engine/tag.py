@@ -67,11 +67,15 @@ MASK_CHECK_PAD_PX = 20
 # shares of the lit modules' median; more than FAINT_SHARE of the symbol's modules faint in
 # a render is a warning in the tag block's summary, which names the next mask to try.
 # Hemisphere, the judge's URL, standard (results-tags/after-faint): mask 0's designs left 18
-# and 25 of 841 faint in the product's own render and read 4-5 of the judge's 12; every
-# other mask and text tried left 0-2 faint and read 8-12.
+# and 25 of its 1369 modules (the quiet zone's included) faint in the product's own render
+# and read 4-5 of the judge's 12; every other mask and text tried left 0-2 and read 8-12.
 FAINT_LIT = 0.6
 FAINT_DARK = 0.35
-FAINT_SHARE = 0.01
+FAINT_SHARE = 0.01  # of the code's modules, its quiet zone's included
+# A design whose request names no mask looks at its optimiser's own picture this share of
+# the way into its last level; too faint there, it starts again with the next readable mask
+# (design.py). The optimiser's picture shows a faint code early (results-tags/after-faint).
+FAINT_CHECK = 1 / 6
 MIN_PICTURE_SHARE = 0.25  # with a picture, the picture's part of the extent's width
 # A tag's design on these shapes makes at most this many coarse-to-fine steps (tag_params):
 # below 128 px the optimiser's picture has under 2 px a module, so the coarse levels draw the
@@ -349,6 +353,18 @@ def _code_slot(hw: tuple[int, int], extent_mm: tuple[float, float], code: TagCod
     return r0, c0, min(w - c0, h - r0, round((x1 - x0) / ex * w))
 
 
+def redraw_code(target: np.ndarray, params: DesignParams, extent_mm: tuple[float, float]
+                ) -> np.ndarray:
+    """``target`` (a tag's target over ``extent_mm``, of any size) with its code's square
+    drawn again as ``params`` makes the code (with another ``tag_mask``); the picture beside
+    the code is kept."""
+    code = choose_code(params.tag, params, extent_mm)
+    out = np.array(target, np.float64)
+    r0, c0, side = _code_slot(out.shape, extent_mm, code)
+    out[r0:r0 + side, c0:c0 + side] = code_image(code, side)
+    return out
+
+
 def design_target(picture: np.ndarray | None, params: DesignParams) -> np.ndarray:
     """What the design is asked to draw: the picture, or with ``params.tag`` the tag's target
     (``tag_target``). The one place the CLI, the API and the worker make it."""
@@ -476,9 +492,14 @@ def faint_modules(img: np.ndarray, extent_mm: tuple[float, float], code: TagCode
     return int(((lit & (v < FAINT_LIT)) | (~lit & (v > FAINT_DARK))).sum())
 
 
+def grid_modules(code: TagCode) -> int:
+    """The modules ``faint_modules`` looks at: the symbol's and its quiet zone's."""
+    return (code.modules + 2 * QUIET) ** 2
+
+
 def too_faint(faint: int, code: TagCode) -> bool:
-    """Whether ``faint`` modules are more than FAINT_SHARE of the code's symbol."""
-    return faint > FAINT_SHARE * code.modules ** 2
+    """Whether ``faint`` modules are more than FAINT_SHARE of ``grid_modules``."""
+    return faint > FAINT_SHARE * grid_modules(code)
 
 
 def read_render(img: np.ndarray, extent_mm: tuple[float, float], code: TagCode
@@ -541,8 +562,9 @@ def read_block(code: TagCode, params: DesignParams, reads: dict[str, dict[str, A
              if too_faint(r.get("faint_modules", 0), code)}
     if faint:
         other = next_readable_mask(code.text, code.error, code.version, (code.mask,))
-        summary += (" WARNING: " + "; ".join(f"{n} of its {code.modules ** 2} modules are faint "
-                                           f"in the {k} render" for k, n in faint.items())
+        total = grid_modules(code)
+        summary += (" WARNING: " + "; ".join(f"{n} of its {total} modules are faint in the {k} "
+                                           "render" for k, n in faint.items())
                     + ": a phone may miss them."
                     + (f" Design it again with tag_mask {other} (another mask both readers "
                        "read), or test it with a phone before serving it." if other is not None
@@ -560,6 +582,15 @@ def read_block(code: TagCode, params: DesignParams, reads: dict[str, dict[str, A
         "summary": summary,
         "lamps": lamps, "largest_lamp_read_mm": largest,
     }
+
+
+def note_redraw(block: dict[str, Any], redrawn: dict[str, Any]) -> dict[str, Any]:
+    """The tag block with ``redrawn`` (the mask a design left, how many modules it left
+    faint and when) in it and said first in its summary."""
+    said = (f"Drawn with mask {block['mask']}: the first design, with mask {redrawn['mask']}, "
+            f"left {redrawn['faint_modules']} of {redrawn['modules']} modules faint "
+            f"{redrawn['at_iteration']} iterations in, and was started again. ")
+    return {**block, "redrawn": redrawn, "summary": said + block["summary"]}
 
 
 # --- the recipe ----------------------------------------------------------------------------
