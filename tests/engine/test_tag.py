@@ -331,7 +331,8 @@ def test_faint_check_redraws_only_a_faint_code_with_its_mask_chosen():
     """The optimiser's check (design._faint_check) raises _FaintCode at FAINT_CHECK of the
     way into the last level when the code is too faint in the optimiser's picture, naming
     the next readable mask; not at other iterations, not for a clean picture, and never for
-    a request that names its mask or has no tag."""
+    a request that names its mask, on a shape it was not measured on, or where the picture
+    does not resolve the modules."""
     from worker.engine import design as d
     from worker.engine.pipeline.optimize import level_iterations
 
@@ -362,6 +363,11 @@ def test_faint_check_redraws_only_a_faint_code_with_its_mask_chosen():
                    prm.model_copy(update={"tag_mask": 3}))
     d._faint_check(named)(_step(at, faint_img))  # the request's own mask is kept
     assert not d._may_redraw(named)
+    assert d._may_redraw(p)
+    cube = prm.model_copy(update={"shape": "cube"})  # not a shape the check was measured on
+    assert not d._may_redraw(d.plan(tag.design_target(None, cube), cube))
+    beside = tag.design_target(np.ones((100, 100)), prm)  # 3.5 px a module: not resolved
+    assert not d._may_redraw(d.plan(beside, prm))
     block = tag.read_block(code, prm, {}, tag.min_module_mm(prm, p.extent_mm))
     noted = tag.note_redraw(block, {"mask": 0, "faint_modules": 24, "modules": 841,
                                     "at_iteration": at, "seconds": 9.0})

@@ -135,9 +135,14 @@ class _FaintCode(Exception):
 
 
 def _may_redraw(p: Plan) -> bool:
-    """Whether this design may draw its tag's code again with another mask: a tag whose
-    request names no mask."""
-    return bool(p.params.tag) and p.params.tag_mask is None
+    """Whether this design may draw its tag's code again with another mask
+    (``tag.checks_faint``)."""
+    if not p.params.tag:
+        return False
+    from .tag import checks_faint, choose_code
+
+    code = choose_code(p.params.tag, p.params, p.extent_mm)
+    return checks_faint(p.params, code, code.module_mm * p.image_hw[1] / p.extent_mm[0])
 
 
 def _faint_check(p: Plan) -> Callable[[Step], None]:
@@ -159,11 +164,11 @@ def _faint_check(p: Plan) -> Callable[[Step], None]:
 
     last = level_iterations(p.params.upsampling_steps, p.params)
     at = last.start + max(1, round(FAINT_CHECK * len(last)))
+    code = choose_code(p.params.tag, p.params, p.extent_mm)
 
     def check(s: Step) -> None:
         if s.iteration != at:
             return
-        code = choose_code(p.params.tag, p.params, p.extent_mm)
         faint = faint_modules(s.image(), p.extent_mm, code)
         if too_faint(faint, code):
             nxt = next_readable_mask(code.text, code.error, code.version, (code.mask,))

@@ -74,8 +74,15 @@ FAINT_DARK = 0.35
 FAINT_SHARE = 0.01  # of the code's modules, its quiet zone's included
 # A design whose request names no mask looks at its optimiser's own picture this share of
 # the way into its last level; too faint there, it starts again with the next readable mask
-# (design.py). The optimiser's picture shows a faint code early (results-tags/after-faint).
+# (design.py). Only where that picture was seen to tell a faint code from a good one
+# (results-tags/after-faint): the hemisphere, 50 iterations in, 30-33 faint for the two bad
+# masks against 0-3 for seven good ones; with the modules at least FAINT_CHECK_MIN_PX of its
+# pixels (a picture and a code at 3.5 px a module: 340-400 faint for every mask). The cube
+# (a good mask 20-27 at 25 iterations in, 6-10 later) and the prism (31-38 for masks 0 and
+# 1 alike, both read 8-11 of 12) keep their mask and are only warned of.
 FAINT_CHECK = 1 / 6
+FAINT_CHECK_SHAPES = ("hemisphere",)
+FAINT_CHECK_MIN_PX = 5.0
 MIN_PICTURE_SHARE = 0.25  # with a picture, the picture's part of the extent's width
 # A tag's design on these shapes makes at most this many coarse-to-fine steps (tag_params):
 # below 128 px the optimiser's picture has under 2 px a module, so the coarse levels draw the
@@ -495,6 +502,13 @@ def faint_modules(img: np.ndarray, extent_mm: tuple[float, float], code: TagCode
 def grid_modules(code: TagCode) -> int:
     """The modules ``faint_modules`` looks at: the symbol's and its quiet zone's."""
     return (code.modules + 2 * QUIET) ** 2
+
+
+def checks_faint(params: DesignParams, code: TagCode, px_per_module: float) -> bool:
+    """Whether a design's optimiser looks for a faint code (``FAINT_CHECK``): no mask named,
+    a shape of FAINT_CHECK_SHAPES, its picture at ``px_per_module`` resolving the modules."""
+    return (params.tag_mask is None and params.shape in FAINT_CHECK_SHAPES
+            and px_per_module >= FAINT_CHECK_MIN_PX)
 
 
 def too_faint(faint: int, code: TagCode) -> bool:
