@@ -481,10 +481,16 @@ function showTagRead(tag) {
   if (!tag) return;
   fig.dataset.ok = String(Boolean(tag.ok));
   const lines = Object.entries(tag.reads || {}).map(([k, r]) =>
-    `${READ_WORDS[k] || k}: ${r.text == null ? "nothing read" : `“${r.text}”`}${r.exact ? " ✓" : " ✗"}`);
+    `${READ_WORDS[k] || k}: ${r.text == null ? "nothing read" : `“${r.text}”`}${r.exact ? " ✓" : " ✗"}` +
+    (r.faint_modules ? ` · ${r.faint_modules} faint modules` : ""));
+  const redrawn = tag.redrawn ? `\ndrawn again with mask ${tag.mask}: mask ${tag.redrawn.mask} left ` +
+    `${tag.redrawn.faint_modules} of ${tag.redrawn.modules} modules faint` : "";
+  const faint = /modules are faint/.test(tag.summary || "") ?
+    "\nWARNING: many modules are faint; a phone may miss them (see the tag summary)" : "";
   $("tag-read").textContent = `${tag.ok ? "Reads" : "Does NOT read back exactly"}: “${tag.text}”\n` +
-    `QR version ${tag.version}, error correction ${tag.error_correction}, modules ${tag.module_mm} mm\n\n` +
-    lines.join("\n") + (tag.largest_lamp_read_mm != null ? `\nreads under lamps up to ${tag.largest_lamp_read_mm} mm` : "");
+    `QR version ${tag.version}, error correction ${tag.error_correction}, mask ${tag.mask}, modules ${tag.module_mm} mm\n\n` +
+    lines.join("\n") + (tag.largest_lamp_read_mm != null ? `\nreads under lamps up to ${tag.largest_lamp_read_mm} mm` : "") +
+    redrawn + faint;
 }
 
 // The figures as they arrive (from the status while the checks run, result.json at the end):

@@ -132,6 +132,7 @@ class _FaintCode(Exception):
         super().__init__(f"mask {mask} left {faint} of {modules} modules faint")
         self.mask, self.next_mask, self.faint = mask, next_mask, faint
         self.modules, self.iteration = modules, iteration
+        self.final: Future | None = None  # the last level's renderer, for the next attempt
 
 
 def _may_redraw(p: Plan) -> bool:
@@ -155,11 +156,11 @@ def _faint_check(p: Plan) -> Callable[[Step], None]:
     from .pipeline.optimize import level_iterations
     from .tag import (
         FAINT_CHECK,
+        FAINT_CHECK_SHARE,
         choose_code,
         faint_modules,
         grid_modules,
         next_readable_mask,
-        too_faint,
     )
 
     last = level_iterations(p.params.upsampling_steps, p.params)
@@ -170,7 +171,7 @@ def _faint_check(p: Plan) -> Callable[[Step], None]:
         if s.iteration != at:
             return
         faint = faint_modules(s.image(), p.extent_mm, code)
-        if too_faint(faint, code):
+        if faint > FAINT_CHECK_SHARE * grid_modules(code):
             nxt = next_readable_mask(code.text, code.error, code.version, (code.mask,))
             if nxt is not None:
                 raise _FaintCode(code.mask, nxt, faint, grid_modules(code), s.iteration)
@@ -192,21 +193,30 @@ def _redraw(run: _Run, target: np.ndarray, faint: _FaintCode) -> tuple[Start, Op
     run.figures["tag_redrawn"] = run.redrawn  # in the progress reports from now on
     run.restart(plan(redraw_code(target, params, p.extent_mm), params))
     start = run.stage("start", _start)
-    return _init_and_optimise(run, start)
+    final, faint.final = faint.final, None
+    return _init_and_optimise(run, start, final)
 
 
-def _init_and_optimise(run: _Run, start: Start) -> tuple[Start, Optimised]:
+def _init_and_optimise(run: _Run, start: Start, final: Future | None = None
+                       ) -> tuple[Start, Optimised]:
     """The stages init (the OT start, unless the request starts flat) and optimize, with the
-    last level's renderer built in a thread meanwhile; it is freed on return, before the
+    last level's renderer built in a thread meanwhile (or ``final``, an earlier attempt's:
+    it depends on the plan's geometry, not on its target); it is freed on return, before the
     checks (its device arrays are a third of the design's peak memory), and Dr.Jit gives
-    its memory back to the system rather than keeping it for reuse."""
+    its memory back to the system rather than keeping it for reuse. A _FaintCode carries the
+    renderer out for the attempt that follows."""
     import drjit as dr
 
     with ThreadPoolExecutor(1, thread_name_prefix="final-renderer") as pool:
-        final = pool.submit(_final_renderer, run.p)
+        if final is None:
+            final = pool.submit(_final_renderer, run.p)
         if run.p.params.init == "ot":
             start = run.stage("init", _ot_start, start)
-        opt = run.stage("optimize", _optimise, start, final)
+        try:
+            opt = run.stage("optimize", _optimise, start, final)
+        except _FaintCode as faint:
+            faint.final = final
+            raise
     del final
     dr.flush_malloc_cache()
     return start, opt

@@ -72,15 +72,17 @@ MASK_CHECK_PAD_PX = 20
 FAINT_LIT = 0.6
 FAINT_DARK = 0.35
 FAINT_SHARE = 0.01  # of the code's modules, its quiet zone's included
-# A design whose request names no mask looks at its optimiser's own picture this share of
-# the way into its last level; too faint there, it starts again with the next readable mask
-# (design.py). Only where that picture was seen to tell a faint code from a good one
-# (results-tags/after-faint): the hemisphere, 50 iterations in, 30-33 faint for the two bad
-# masks against 0-3 for seven good ones; with the modules at least FAINT_CHECK_MIN_PX of its
-# pixels (a picture and a code at 3.5 px a module: 340-400 faint for every mask). The cube
-# (a good mask 20-27 at 25 iterations in, 6-10 later) and the prism (31-38 for masks 0 and
-# 1 alike, both read 8-11 of 12) keep their mask and are only warned of.
-FAINT_CHECK = 1 / 6
+# A design whose request names no mask looks at its optimiser's own picture FAINT_CHECK of
+# the way into its last level; more than FAINT_CHECK_SHARE of the code's modules faint
+# there, it starts again with the next readable mask (design.py). Only where that picture
+# was seen to tell a faint code from a good one (results-tags/after-faint): the hemisphere,
+# 30 iterations in (of 300), 54-56 faint for the two bad masks against 0-11 for seven good
+# ones (50 in: 30-33 against 0-4); with the modules at least FAINT_CHECK_MIN_PX of its pixels
+# (a picture and a code at 3.5 px a module: 340-450 faint for every mask). The cube (a good
+# mask 20-35 in its first 25 iterations, 6-10 later) and the prism (31-45 for masks 0 and 1
+# alike, both read 8-11 of 12) keep their mask and are only warned of.
+FAINT_CHECK = 1 / 10
+FAINT_CHECK_SHARE = 0.02
 FAINT_CHECK_SHAPES = ("hemisphere",)
 FAINT_CHECK_MIN_PX = 5.0
 MIN_PICTURE_SHARE = 0.25  # with a picture, the picture's part of the extent's width
