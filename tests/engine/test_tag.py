@@ -133,7 +133,14 @@ def test_hemisphere_tag_starts_where_the_modules_are_resolved():
     picture = DesignParams.from_preset("standard")
     assert plan(np.ones((64, 64)), picture).params.upsampling_steps == 3
     fewer = prm.model_copy(update={"upsampling_steps": 0})
-    assert plan(tag.design_target(None, fewer), fewer).params == fewer
+    assert plan(tag.design_target(None, fewer), fewer).params == fewer.model_copy(
+        update={"smoothing": tag.SMOOTHING_BY_SHAPE["hemisphere"]})
+    # the hemisphere's tag smooths its top more, unless the request says how much
+    assert p.params.smoothing == tag.SMOOTHING_BY_SHAPE["hemisphere"] > 1e8
+    own = prm.model_copy(update={"smoothing": 5e7})
+    assert plan(tag.design_target(None, own), own).params.smoothing == 5e7
+    assert plan(tag.design_target(None, cube), cube).params.smoothing is None
+    assert plan(np.ones((64, 64)), picture).params.smoothing is None
 
 
 def test_too_long_names_the_longest_text_that_fits():

@@ -75,14 +75,15 @@ FAINT_SHARE = 0.01  # of the code's modules, its quiet zone's included
 # A design whose request names no mask looks at its optimiser's own picture FAINT_CHECK of
 # the way into its last level; more than FAINT_CHECK_SHARE of the code's modules faint
 # there, it starts again with the next readable mask (design.py). Only where that picture
-# was seen to tell a faint code from a good one (results-tags/after-faint): the hemisphere,
-# 30 iterations in (of 300), 54-56 faint for the two bad masks against 0-11 for seven good
-# ones (50 in: 30-33 against 0-4); with the modules at least FAINT_CHECK_MIN_PX of its pixels
-# (a picture and a code at 3.5 px a module: 340-450 faint for every mask). The cube (a good
-# mask 20-35 in its first 25 iterations, 6-10 later) and the prism (31-45 for masks 0 and 1
-# alike, both read 8-11 of 12) keep their mask and are only warned of.
+# was seen to tell a faint code from a good one (results-tags/after-faint, after-smooth):
+# the hemisphere, 30 iterations in (of 300), at its tag smoothing (SMOOTHING_BY_SHAPE) 17
+# and 19 faint for the two bad masks against 0-7 for five good ones (at 1e8: 54-56 against
+# 0-11); with the modules at least FAINT_CHECK_MIN_PX of its pixels (a picture and a code at
+# 3.5 px a module: 340-450 faint for every mask). The cube (a good mask 20-35 in its first
+# 25 iterations, 6-10 later) and the prism (31-45 for masks 0 and 1 alike, both read 8-11 of
+# 12) keep their mask and are only warned of.
 FAINT_CHECK = 1 / 10
-FAINT_CHECK_SHARE = 0.02
+FAINT_CHECK_SHARE = 0.01
 FAINT_CHECK_SHAPES = ("hemisphere",)
 FAINT_CHECK_MIN_PX = 5.0
 MIN_PICTURE_SHARE = 0.25  # with a picture, the picture's part of the extent's width
@@ -94,6 +95,13 @@ MIN_PICTURE_SHARE = 0.25  # with a picture, the picture's part of the extent's w
 # code 12/12 at both (0.03 / 0.04). The cube's URL read 9/12 at 3 steps and 1/12 at 1, so
 # it keeps the preset's.
 UPSAMPLING_STEPS_BY_SHAPE = {"hemisphere": 1}
+# ... and smooths its top more than line art's (auto.LINE_ART_SMOOTHING_BY_SHAPE, 1e8): a
+# smoother top draws fewer faint modules and fewer stray specks (results-tags/after-smooth).
+# Standard, the judge's reads of 12 at 1e8 / 3e8: the judge's URL at mask 1 8-11 (mean 9.3)
+# / 10, 10, 10, 10, at mask 0 2-5 / 8, 10; the menu URL at mask 0 11, 8, 7 / 11, 11, at
+# mask 7 5, 3 / 9, 6; the cafe URL 12 / 11, 12; GF-2611 11-12 / 12; the heart and the URL
+# 4 / 5 (SSIM 0.466 / 0.507); at 3e7 the judge's URL read 4, 4 and at 1e9 9, 9, 8.
+SMOOTHING_BY_SHAPE = {"hemisphere": 3.0e8}
 
 
 class TagTooLong(ValueError):
@@ -291,11 +299,17 @@ def _too_long(text: str, side: float, need: float, params: DesignParams,
 def tag_params(params: DesignParams) -> DesignParams:
     """The parameters a tag's design runs with: ``params`` with at most the shape's
     ``UPSAMPLING_STEPS_BY_SHAPE`` coarse-to-fine steps (the same iterations, over fewer
-    levels); ``params`` itself without a tag or on another shape."""
-    steps = UPSAMPLING_STEPS_BY_SHAPE.get(params.shape)
-    if not params.tag or steps is None or params.upsampling_steps <= steps:
+    levels) and, unless the request sets its own, the shape's ``SMOOTHING_BY_SHAPE``;
+    ``params`` itself without a tag or on another shape."""
+    if not params.tag:
         return params
-    return params.model_copy(update={"upsampling_steps": steps})
+    update: dict[str, Any] = {}
+    steps = UPSAMPLING_STEPS_BY_SHAPE.get(params.shape)
+    if steps is not None and params.upsampling_steps > steps:
+        update["upsampling_steps"] = steps
+    if params.smoothing is None and params.shape in SMOOTHING_BY_SHAPE:
+        update["smoothing"] = SMOOTHING_BY_SHAPE[params.shape]
+    return params.model_copy(update=update) if update else params
 
 
 def plan_tag(params: DesignParams, picture_aspect: float | None = None) -> TagCode:
