@@ -76,14 +76,14 @@ FAINT_SHARE = 0.01  # of the code's modules, its quiet zone's included
 # the way into its last level; more than FAINT_CHECK_SHARE of the code's modules faint
 # there, it starts again with the next readable mask (design.py). Only where that picture
 # was seen to tell a faint code from a good one (results-tags/after-faint, after-smooth):
-# the hemisphere, 30 iterations in (of 300), at its tag smoothing (SMOOTHING_BY_SHAPE) 17
-# and 19 faint for the two bad masks against 0-7 for five good ones (at 1e8: 54-56 against
-# 0-11); with the modules at least FAINT_CHECK_MIN_PX of its pixels (a picture and a code at
-# 3.5 px a module: 340-450 faint for every mask). The cube (a good mask 20-35 in its first
-# 25 iterations, 6-10 later) and the prism (31-45 for masks 0 and 1 alike, both read 8-11 of
-# 12) keep their mask and are only warned of.
-FAINT_CHECK = 1 / 10
-FAINT_CHECK_SHARE = 0.01
+# the hemisphere at its tag smoothing (SMOOTHING_BY_SHAPE), 40 iterations in (of 300), 13-19
+# faint for the two bad masks (5 runs) against 1-5 for five good ones (7 runs); 30 in, 9-19
+# against 0-9. With the modules at least FAINT_CHECK_MIN_PX of its pixels (a picture and a
+# code at 3.5 px a module: 340-450 faint for every mask). The cube (a good mask 20-35 in its
+# first 25 iterations, 6-10 later) and the prism (31-45 for masks 0 and 1 alike, both read
+# 8-11 of 12) keep their mask and are only warned of.
+FAINT_CHECK = 40 / 300
+FAINT_CHECK_SHARE = 0.0065
 FAINT_CHECK_SHAPES = ("hemisphere",)
 FAINT_CHECK_MIN_PX = 5.0
 MIN_PICTURE_SHARE = 0.25  # with a picture, the picture's part of the extent's width
