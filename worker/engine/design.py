@@ -102,6 +102,10 @@ def design(
     after the optimisation), and CheckFailed when a check fails once jelly.stl and mold.stl
     are written (the files made so far are complete and good). Returns the dict written to
     result.json, which is written only when every stage has succeeded.
+
+    A tag's design whose code the optimiser draws faint early starts again with another mask
+    (``_faint_check``, ``_redraw``): result.json's params and code are then the second's,
+    and its tag block says what the first left. The percent done goes back when it does.
     """
     run = _Run(plan(target, params), Path(out_dir), on_progress, should_cancel)
     start = run.stage("start", _start)
