@@ -92,3 +92,24 @@ def test_every_route_answers_503_while_the_store_is_down(dead_s3, api_key):
         assert h.status_code == 503 and int(h.headers["retry-after"]) > 0
         assert h.json()["storage"] == "unreachable" and h.json()["redis"] == "ok", h.json()
         assert h.json()["status"] == "degraded"
+
+
+def test_weed_ports_are_distinct_and_a_taken_one_is_reported(tmp_path):
+    """start_seaweedfs picks its eight ports at once (no port twice: a CI run once gave the
+    S3 gateway the volume server's port), and a port another process holds makes weed exit
+    with "address already in use", reported as such (fresh picks would be tried again; ports
+    given are not)."""
+    import socket
+
+    from worker.s3server import PORTS, _free_ports, _PortTaken, start_seaweedfs, weed_binary
+
+    assert len(set(_free_ports(len(PORTS)))) == len(PORTS)
+    if weed_binary() is None:
+        pytest.fail("SeaweedFS's `weed` binary is missing: `make test` installs it")
+    with socket.socket() as held:  # bound, not listening: a client is refused at once
+        held.bind(("127.0.0.1", 0))
+        ports = dict(zip(PORTS, _free_ports(len(PORTS)), strict=True))
+        ports["s3"] = held.getsockname()[1]
+        with pytest.raises(_PortTaken, match="address already in use"):
+            start_seaweedfs(tmp_path, "probe", "key", "secret-0123456789", timeout_s=60,
+                            ports=ports)
