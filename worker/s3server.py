@@ -94,13 +94,12 @@ def start_seaweedfs(root: Path, bucket: str, access_key: str, secret_key: str,
     ``ports`` (an earlier server's ``S3Server.ports``) starts it again where it was; without
     them it picks free ports, and picks again (START_TRIES in all) when another process
     binds one of them first (the picks are free only when picked)."""
-    for attempt in range(START_TRIES):
+    for _ in range(START_TRIES - 1 if ports is None else 0):
         try:
-            return _start_once(root, bucket, access_key, secret_key, s3_port, timeout_s, ports)
+            return _start_once(root, bucket, access_key, secret_key, s3_port, timeout_s, None)
         except _PortTaken:
-            if ports is not None or attempt == START_TRIES - 1:
-                raise
-    raise AssertionError("unreachable")
+            pass
+    return _start_once(root, bucket, access_key, secret_key, s3_port, timeout_s, ports)
 
 
 def _start_once(root: Path, bucket: str, access_key: str, secret_key: str,

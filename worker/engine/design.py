@@ -139,15 +139,21 @@ class _FaintCode(Exception):
         self.final: Future | None = None  # the last level's renderer, for the next attempt
 
 
-def _may_redraw(p: Plan) -> bool:
-    """Whether this design may draw its tag's code again with another mask
-    (``tag.checks_faint``)."""
+def _checked_code(p: Plan) -> Any:
+    """The tag's code (``tag.TagCode``) when this design may draw it again with another mask
+    (``tag.checks_faint``), else None."""
     if not p.params.tag:
-        return False
+        return None
     from .tag import checks_faint, choose_code
 
     code = choose_code(p.params.tag, p.params, p.extent_mm)
-    return checks_faint(p.params, code, code.module_mm * p.image_hw[1] / p.extent_mm[0])
+    px_per_module = code.module_mm * p.image_hw[1] / p.extent_mm[0]
+    return code if checks_faint(p.params, code, px_per_module) else None
+
+
+def _may_redraw(p: Plan) -> bool:
+    """Whether this design may draw its tag's code again with another mask."""
+    return _checked_code(p) is not None
 
 
 def _faint_check(p: Plan) -> Callable[[Step], None]:
@@ -155,27 +161,27 @@ def _faint_check(p: Plan) -> Callable[[Step], None]:
     ``tag.FAINT_CHECK`` of the way into the last level, it counts the code's faint modules in
     the optimiser's picture and raises _FaintCode when they are too many and another
     readable mask is left (else the design goes on, and its tag block warns)."""
-    if not _may_redraw(p):
+    code = _checked_code(p)
+    if code is None:
         return lambda _s: None
     from .pipeline.optimize import level_iterations
     from .tag import (
         FAINT_CHECK,
         FAINT_CHECK_SHARE,
-        choose_code,
         faint_modules,
         grid_modules,
         next_readable_mask,
+        too_faint,
     )
 
     last = level_iterations(p.params.upsampling_steps, p.params)
     at = last.start + max(1, round(FAINT_CHECK * len(last)))
-    code = choose_code(p.params.tag, p.params, p.extent_mm)
 
     def check(s: Step) -> None:
         if s.iteration != at:
             return
         faint = faint_modules(s.image(), p.extent_mm, code)
-        if faint > FAINT_CHECK_SHARE * grid_modules(code):
+        if too_faint(faint, code, FAINT_CHECK_SHARE):
             nxt = next_readable_mask(code.text, code.error, code.version, (code.mask,))
             if nxt is not None:
                 raise _FaintCode(code.mask, nxt, faint, grid_modules(code), s.iteration)
@@ -191,10 +197,9 @@ def _redraw(run: _Run, target: np.ndarray, faint: _FaintCode) -> tuple[Start, Op
 
     p = run.p
     params = p.params.model_copy(update={"tag_mask": faint.next_mask})
-    run.redrawn = {"mask": faint.mask, "faint_modules": faint.faint, "modules": faint.modules,
-                   "at_iteration": faint.iteration,
-                   "seconds": round(time.perf_counter() - run.t0, 3)}
-    run.figures["tag_redrawn"] = run.redrawn  # in the progress reports from now on
+    run.figures["tag_redrawn"] = {  # in the progress reports and the tag block from now on
+        "mask": faint.mask, "faint_modules": faint.faint, "modules": faint.modules,
+        "at_iteration": faint.iteration, "seconds": round(time.perf_counter() - run.t0, 3)}
     run.restart(plan(redraw_code(target, params, p.extent_mm), params))
     start = run.stage("start", _start)
     final, faint.final = faint.final, None
@@ -247,7 +252,6 @@ class _Run:
         self.iteration = 0
         self.loss: float | None = None
         self.mi: Any = None
-        self.redrawn: dict[str, Any] | None = None  # the tag's first mask, when redrawn
 
     def restart(self, p: Plan) -> None:
         """Go on with another plan from its start (``_redraw``): its own stage estimates,
@@ -720,7 +724,8 @@ def _tag_read(run: _Run, name: str, image: np.ndarray, lamp_mm: float | None = N
         from .tag import add_read, note_redraw
 
         block = add_read(run.figures.get("tag"), run.p, name, image, lamp_mm)
-        run.figures["tag"] = note_redraw(block, run.redrawn) if run.redrawn else block
+        redrawn = run.figures.get("tag_redrawn")
+        run.figures["tag"] = note_redraw(block, redrawn) if redrawn else block
 
 
 # --- the optimiser's views ----------------------------------------------------------------

@@ -64,24 +64,22 @@ MASK_CHECK_PX = (4, 6, 9)
 MASK_CHECK_PAD_PX = 20
 # A module is faint in a render (``faint_modules``) when its centre's light, the render
 # blurred as every figure is (checks.metrics.JUDGE_BLUR_PX), is on the wrong side of these
-# shares of the lit modules' median; more than FAINT_SHARE of the symbol's modules faint in
-# a render is a warning in the tag block's summary, which names the next mask to try.
-# Hemisphere, the judge's URL, standard (results-tags/after-faint): mask 0's designs left 18
-# and 25 of its 1369 modules (the quiet zone's included) faint in the product's own render
-# and read 4-5 of the judge's 12; every other mask and text tried left 0-2 and read 8-12.
+# shares of the lit modules' median; more than FAINT_SHARE of the code's modules faint in a
+# render is a warning in the tag block's summary, which names the next mask to try. The
+# designs that read poorly leave more than that faint, the others a small fraction of it
+# (benchmarks/results-tags/after-faint).
 FAINT_LIT = 0.6
 FAINT_DARK = 0.35
 FAINT_SHARE = 0.01  # of the code's modules, its quiet zone's included
 # A design whose request names no mask looks at its optimiser's own picture FAINT_CHECK of
 # the way into its last level; more than FAINT_CHECK_SHARE of the code's modules faint
 # there, it starts again with the next readable mask (design.py). Only where that picture
-# was seen to tell a faint code from a good one (results-tags/after-faint, after-smooth):
-# the hemisphere at its tag smoothing (SMOOTHING_BY_SHAPE), 40 iterations in (of 300), 13-19
-# faint for the two bad masks (5 runs) against 1-5 for five good ones (7 runs); 30 in, 9-19
-# against 0-9. With the modules at least FAINT_CHECK_MIN_PX of its pixels (a picture and a
-# code at 3.5 px a module: 340-450 faint for every mask). The cube (a good mask 20-35 in its
-# first 25 iterations, 6-10 later) and the prism (31-45 for masks 0 and 1 alike, both read
-# 8-11 of 12) keep their mask and are only warned of.
+# tells a faint code from a good one (benchmarks/results-tags/after-faint, after-smooth):
+# the hemisphere at its tag smoothing (SMOOTHING_BY_SHAPE), with the modules at least
+# FAINT_CHECK_MIN_PX of its pixels. Earlier in the level the good masks are still faint;
+# later the bad ones have caught up. On the cube (still settling this early in its short
+# last level), the prism (every mask alike) and a picture beside a code (too few pixels a
+# module) the mask is kept and only warned of.
 FAINT_CHECK = 40 / 300
 FAINT_CHECK_SHARE = 0.0065
 FAINT_CHECK_SHAPES = ("hemisphere",)
@@ -95,12 +93,9 @@ MIN_PICTURE_SHARE = 0.25  # with a picture, the picture's part of the extent's w
 # code 12/12 at both (0.03 / 0.04). The cube's URL read 9/12 at 3 steps and 1/12 at 1, so
 # it keeps the preset's.
 UPSAMPLING_STEPS_BY_SHAPE = {"hemisphere": 1}
-# ... and smooths its top more than line art's (auto.LINE_ART_SMOOTHING_BY_SHAPE, 1e8): a
-# smoother top draws fewer faint modules and fewer stray specks (results-tags/after-smooth).
-# Standard, the judge's reads of 12 at 1e8 / 3e8: the judge's URL at mask 1 8-11 (mean 9.3)
-# / 10, 10, 10, 10, at mask 0 2-5 / 8, 10; the menu URL at mask 0 11, 8, 7 / 11, 11, at
-# mask 7 5, 3 / 9, 6; the cafe URL 12 / 11, 12; GF-2611 11-12 / 12; the heart and the URL
-# 4 / 5 (SSIM 0.466 / 0.507); at 3e7 the judge's URL read 4, 4 and at 1e9 9, 9, 8.
+# ... and smooths its top more than line art's (auto.LINE_ART_SMOOTHING_BY_SHAPE): a
+# smoother top draws fewer faint modules and fewer stray specks; much smoother, the modules
+# blur (benchmarks/results-tags/after-smooth).
 SMOOTHING_BY_SHAPE = {"hemisphere": 3.0e8}
 
 
@@ -527,9 +522,9 @@ def checks_faint(params: DesignParams, code: TagCode, px_per_module: float) -> b
             and px_per_module >= FAINT_CHECK_MIN_PX)
 
 
-def too_faint(faint: int, code: TagCode) -> bool:
-    """Whether ``faint`` modules are more than FAINT_SHARE of ``grid_modules``."""
-    return faint > FAINT_SHARE * grid_modules(code)
+def too_faint(faint: int, code: TagCode, share: float = FAINT_SHARE) -> bool:
+    """Whether ``faint`` modules are more than ``share`` of ``grid_modules``."""
+    return faint > share * grid_modules(code)
 
 
 def read_render(img: np.ndarray, extent_mm: tuple[float, float], code: TagCode
@@ -595,10 +590,10 @@ def read_block(code: TagCode, params: DesignParams, reads: dict[str, dict[str, A
         total = grid_modules(code)
         summary += (" WARNING: " + "; ".join(f"{n} of its {total} modules are faint in the {k} "
                                            "render" for k, n in faint.items())
-                    + ": a phone may miss them."
-                    + (f" Design it again with tag_mask {other} (another mask both readers "
-                       "read), or test it with a phone before serving it." if other is not None
-                       else " Test it with a phone before serving it."))
+                    + ": a phone may miss them. "
+                    + (f"Design it again with tag_mask {other} (another mask both readers "
+                       "read), or test" if other is not None else "Test")
+                    + " it with a phone before serving it.")
     if lamps:
         summary += (f" Under other lamps it reads up to {largest:g} mm." if largest is not None
                     else " Under the other lamps tried it does not read.")
