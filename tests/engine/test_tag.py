@@ -381,3 +381,33 @@ def test_faint_check_redraws_only_a_faint_code_with_its_mask_chosen():
     assert noted["summary"].startswith(f"Drawn with mask {code.mask}: the first design, with "
                                        "mask 0, left 24 of 841 modules faint")
     assert noted["redrawn"]["mask"] == 0
+
+
+def test_a_code_alone_starts_sharp_not_grey(tmp_path):
+    """The optimal-transport start of a code alone keeps the map's light in cells: the
+    start's image refinement (64 px, a module 1.2 px there) scattered this code, the menu
+    URL with mask 6 on the hemisphere, into an even grey (the fast renderer's picture of the
+    start, blurred 1.5 px, had a contrast std / mean of 0.23 against 0.47 without it), which
+    the optimiser never cleared: 350-410 of its 1369 modules faint 60 iterations in."""
+    from scipy import ndimage
+
+    from worker.engine import design as d
+    from worker.engine.geometry.shapes import resample_heightmap
+    from worker.engine.render.backend import init_mitsuba
+    from worker.engine.render.fastrender import FastRenderer
+
+    prm = DesignParams.from_preset("standard", shape="hemisphere",
+                                   tag="https://menu.example.fr/a/77Kz", tag_mask=6)
+    p = d.plan(tag.design_target(None, prm), prm)
+    assert not tag.start_refines(p.params, p.extent_mm)
+    beside = tag.design_target(np.ones((100, 100)), prm)
+    assert tag.start_refines(prm, d.plan(beside, prm).extent_mm)  # a picture beside it
+    assert tag.start_refines(prm.model_copy(update={"tag": None}), p.extent_mm)
+    run = d._Run(p, tmp_path, None, None)
+    start = d._ot_start(run, d._start(run))
+    mi = init_mitsuba()
+    r = FastRenderer(p.shape, prm.light_height_mm, prm.ior, p.extent_mm, (128, 128), 16)
+    h = resample_heightmap(start.detail, 128, 128)
+    img = np.asarray(r.render(mi.TensorXf(np.asarray(h, np.float32))).numpy(), np.float64)
+    g = ndimage.gaussian_filter(img, 1.5)
+    assert g.std() / g.mean() > 0.35

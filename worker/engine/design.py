@@ -358,10 +358,12 @@ def _start(run: _Run) -> Start:
 
 
 def _ot_start(run: _Run, start: Start) -> Start:
-    """The optimal-transport start. The transport map is smooth at the scale of the target's
+    """The optimal-transport start (without its image refinement for a code alone:
+    ``tag.start_refines``). The transport map is smooth at the scale of the target's
     features; it is solved on a grid of at most OT_MAX_RES and resampled to the last level.
     A resumed design keeps its checkpoint's heights but needs the start's detail band."""
     from .pipeline.ot import ot_initial_heightmap
+    from .tag import start_refines
 
     p, prm = run.p, run.p.params
     ot_grid = p.shape.grid_shape(min(OT_MAX_RES, max(start.levels[-1])))
@@ -369,7 +371,8 @@ def _ot_start(run: _Run, start: Start) -> Start:
     h = ot_initial_heightmap(p.shape, prm.light_height_mm, prm.ior, p.extent_mm, p.target,
                              ot_grid, max_abs_mm=prm.max_displacement_mm,
                              margin=margin_density(p.target, p.shape.kind, plate),
-                             reach_mm=plate_reach_mm(p.target) if plate else 0.0)
+                             reach_mm=plate_reach_mm(p.target) if plate else 0.0,
+                             **({} if start_refines(prm, p.extent_mm) else {"refine_steps": 0}))
     detail = resample_heightmap(np.asarray(h, np.float64), *start.levels[-1])
     state = start.state if start.resumed_from is not None else State(detail)
     return Start(start.levels, state, start.resumed_from, detail)

@@ -97,6 +97,15 @@ UPSAMPLING_STEPS_BY_SHAPE = {"hemisphere": 1}
 # smoother top draws fewer faint modules and fewer stray specks; much smoother, the modules
 # blur (benchmarks/results-tags/after-smooth).
 SMOOTHING_BY_SHAPE = {"hemisphere": 3.0e8}
+# A code alone starts from the optimal-transport map without the start's image refinement
+# (ot.refine_image, ``start_refines``). The refinement fits the target at 64 px, where a
+# module is about 1.2 px: for some codes it scatters the code's light into an even grey that
+# scores better there than the map's own sharp but misplaced cells, and no mask's optimiser
+# clears that grey. Hemisphere, standard, the optimiser's picture 60 iterations in (of 1369
+# modules, faint): with the refinement 350-410 for five of 25 (text, mask) pairs, 28-45 for
+# the rest; without it 42 and 37 for two of those five. On the cube and the prism the start
+# kept the map before too (benchmarks/results-tags/after-start).
+REFINE_CODE_ALONE = False
 
 
 class TagTooLong(ValueError):
@@ -305,6 +314,16 @@ def tag_params(params: DesignParams) -> DesignParams:
     if params.smoothing is None and params.shape in SMOOTHING_BY_SHAPE:
         update["smoothing"] = SMOOTHING_BY_SHAPE[params.shape]
     return params.model_copy(update=update) if update else params
+
+
+def start_refines(params: DesignParams, extent_mm: tuple[float, float]) -> bool:
+    """Whether the design's optimal-transport start refines its heights on the image
+    (``ot.refine_image``): always, but for a code alone (``REFINE_CODE_ALONE``), a tag whose
+    code's square is the whole extent."""
+    x0, y0, x1, y1 = code_box(extent_mm)
+    alone = bool(params.tag) and math.isclose(x1 - x0, extent_mm[0], rel_tol=1e-6) \
+        and math.isclose(y1 - y0, extent_mm[1], rel_tol=1e-6)
+    return REFINE_CODE_ALONE or not alone
 
 
 def plan_tag(params: DesignParams, picture_aspect: float | None = None) -> TagCode:
