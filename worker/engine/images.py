@@ -101,6 +101,23 @@ def resize_to(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     return np.clip(np.asarray(out, np.float64), 0.0, None)
 
 
+def crop_to_aspect(img: np.ndarray, aspect: float) -> np.ndarray:
+    """The middle of ``img`` (H, W) with width / height ``aspect``: its sides or its top and
+    bottom cut evenly, at least one pixel kept; ``img`` itself when it has that aspect to
+    within a pixel."""
+    a = np.asarray(img)
+    h, w = a.shape[:2]
+    if w > aspect * h + 1:
+        keep = max(1, round(aspect * h))
+        c0 = (w - keep) // 2
+        return a[:, c0:c0 + keep]
+    if h > w / aspect + 1:
+        keep = max(1, round(w / aspect))
+        r0 = (h - keep) // 2
+        return a[r0:r0 + keep]
+    return a
+
+
 def resize_target(target: np.ndarray, long_side: int) -> np.ndarray:
     """The target resampled to ``long_side`` pixels on its longer side (aspect kept)."""
     h, w = target.shape

@@ -52,7 +52,8 @@ class DesignParams(BaseModel):
     picture_outline: OutlineKind = Field(
         "rectangle", description="The picture's outline on the plate: its rectangle, or "
         "round: the ellipse inside the extent (on the hemisphere by default a disk of "
-        "ROUND_FILL of its radius), dark beyond it.",
+        "ROUND_FILL of its radius), dark beyond it, showing the picture's middle cut to the "
+        "extent's aspect (a rectangle's extent of another aspect stretches the picture).",
     )
 
     # --- the optimisation ------------------------------------------------------------------

@@ -77,6 +77,29 @@ def test_round_picture_is_dark_beyond_its_ellipse_and_fits_the_hemisphere():
             "draft", picture_outline="round", extent_mm=(110.0, 110.0)))
 
 
+def test_round_picture_shows_the_middle_of_a_wide_picture_unstretched():
+    """A 3:2 photograph asked round on the hemisphere (a disk): the target is the picture's
+    middle square inside the disk, so a circle drawn in its middle stays a circle (stretched
+    to the square it was an ellipse 1.5 times as tall as wide)."""
+    from worker.engine.images import crop_to_aspect
+
+    h, w = 120, 180
+    yy, xx = np.mgrid[:h, :w]
+    pic = (np.hypot(yy - h / 2 + 0.5, xx - w / 2 + 0.5) < 40).astype(float)
+    p = plan(pic, DesignParams.from_preset("draft", picture_outline="round"))
+    lit = p.target > 0.5
+    rows, cols = np.flatnonzero(lit.any(axis=1)), np.flatnonzero(lit.any(axis=0))
+    tall, wide = rows[-1] - rows[0] + 1, cols[-1] - cols[0] + 1
+    assert tall == pytest.approx(wide, abs=1)
+    assert tall == pytest.approx(80 / h * p.target.shape[0], abs=2)
+    assert crop_to_aspect(pic, 1.0).shape == (120, 120)
+    assert crop_to_aspect(pic.T, 1.0).shape == (120, 120)
+    assert crop_to_aspect(pic, 1.5).shape == pic.shape
+    rect = plan(pic, DesignParams.from_preset("draft", extent_mm=(60.0, 60.0)))
+    lit = rect.target > 0.5  # a rectangle's extent of another aspect still stretches it
+    assert lit.any(axis=1).sum() > 1.3 * lit.any(axis=0).sum()
+
+
 def test_whole_plate_design_sends_more_light_into_the_picture(tmp_path):
     """A draft ring on the cube with the default extent (a margin to the walls): the
     verification's share of the light in the picture, whole plate against picture only."""

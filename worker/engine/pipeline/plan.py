@@ -92,7 +92,9 @@ def plan(target: np.ndarray, params: DesignParams) -> Plan:
             f"({shape.height_mm:g} mm tall); raise it"
         )
     image_hw = _image_hw((ex, ey), params.render_res)
-    # (an extent of another aspect than the image stretches the image to it)
+    if round_:  # a round picture shows the picture's middle, cut to the extent's aspect
+        target = images.crop_to_aspect(target, ex / ey)
+    # (else an extent of another aspect than the image stretches the image to it)
     tgt = np.clip(images.resize_to(target, image_hw), 0.0, 1.0)
     if round_:
         tgt = round_picture(tgt)
