@@ -77,6 +77,25 @@ def test_round_picture_is_dark_beyond_its_ellipse_and_fits_the_hemisphere():
             "draft", picture_outline="round", extent_mm=(110.0, 110.0)))
 
 
+def test_round_picture_figures_count_the_light_inside_its_outline():
+    """A round picture's ``in_picture`` is the light inside its ellipse, not its square: light
+    in the square's black corners is light beside the picture, as a diner sees it."""
+    p = plan(np.ones((64, 64)), DesignParams.from_preset("draft", picture_outline="round"))
+    win = p.plate
+    shown = win.shown()
+    r0, c0, H, W = win.box
+    assert shown[r0 + H // 2, c0 + W // 2] and not shown[r0, c0] and not shown[0, 0]
+    assert shown.sum() == pytest.approx(np.pi / 4 * H * W, rel=0.03)
+    corners = np.zeros(win.image_hw)
+    corners[r0, c0] = corners[r0 + H - 1, c0 + W - 1] = 1.0  # all the light in two corners
+    disk = win.embed(p.target)  # all of it on the disk
+    assert plate.plate_figures(corners, p.target, win, corners.sum())["in_picture"] == 0.0
+    assert plate.plate_figures(disk, p.target, win, disk.sum())["in_picture"] == \
+        pytest.approx(1.0, abs=0.01)
+    square = plan(np.ones((64, 64)), DesignParams.from_preset("draft"))
+    assert square.plate.shown().sum() == square.plate.box[2] * square.plate.box[3]
+
+
 def test_round_picture_shows_the_middle_of_a_wide_picture_unstretched():
     """A 3:2 photograph asked round on the hemisphere (a disk): the target is the picture's
     middle square inside the disk, so a circle drawn in its middle stays a circle (stretched

@@ -114,7 +114,7 @@ def plan(target: np.ndarray, params: DesignParams) -> Plan:
                         resolved_plate_weight(params.plate_weight, tgt))).encode())
     print_block = get_printer(params.printer).print_block(shape)
     return Plan(params, shape, (ex, ey), image_hw, tgt, digest.hexdigest()[:16], print_block,
-                window(shape, (ex, ey), image_hw))
+                window(shape, (ex, ey), image_hw, round_outline=round_))
 
 
 def _check_bed(shape: Shape, params: DesignParams) -> None:

@@ -33,6 +33,7 @@ class Window:
     extent_mm: tuple[float, float]  # (width, height) of the window, mm
     image_hw: tuple[int, int]  # (rows, columns) of the window
     box: tuple[int, int, int, int]  # (row, column, rows, columns) of the picture in it
+    round_outline: bool = False  # the picture is the ellipse inside its box (round_picture)
 
     @property
     def picture_pixels(self) -> int:
@@ -59,6 +60,16 @@ class Window:
         m[r0:r0 + H, c0:c0 + W] = False
         return m
 
+    def shown(self) -> np.ndarray:
+        """(rows, columns) bool: the window's pixels of the picture as the diner sees it, its
+        rectangle or, round, the ellipse inside it (where ``round_picture`` keeps over half
+        of a pixel)."""
+        m = ~self.outside()
+        if self.round_outline:
+            r0, c0, H, W = self.box
+            m[r0:r0 + H, c0:c0 + W] = _ellipse_weight(H, W) > 0.5
+        return m
+
     def distance_outside_px(self) -> np.ndarray:
         """(rows, columns): each pixel's distance in pixels from the picture's rectangle (0
         inside it)."""
@@ -70,10 +81,11 @@ class Window:
 
 
 def window(shape: Shape, extent_mm: tuple[float, float], image_hw: tuple[int, int],
-           margin: float = MARGIN, margin_px: int = MARGIN_PX) -> Window:
+           margin: float = MARGIN, margin_px: int = MARGIN_PX, round_outline: bool = False
+           ) -> Window:
     """The window that holds ``shape``'s footprint and ``margin`` of it on each side (at
     least ``margin_px`` pixels) around a picture of ``image_hw`` pixels over ``extent_mm``,
-    centred."""
+    centred; ``round_outline``: the picture is the ellipse inside that rectangle."""
     ex, ey = (float(v) for v in extent_mm)
     H, W = (int(v) for v in image_hw)
     px, py = ex / W, ey / H
@@ -81,20 +93,25 @@ def window(shape: Shape, extent_mm: tuple[float, float], image_hw: tuple[int, in
     pc = max(margin_px, math.ceil(((fx * (1 + 2 * margin)) - ex) / 2 / px))
     pr = max(margin_px, math.ceil(((fy * (1 + 2 * margin)) - ey) / 2 / py))
     return Window((ex + 2 * pc * px, ey + 2 * pr * py), (H + 2 * pr, W + 2 * pc),
-                  (pr, pc, H, W))
+                  (pr, pc, H, W), bool(round_outline))
+
+
+def _ellipse_weight(H: int, W: int) -> np.ndarray:
+    """(H, W) in [0, 1]: each pixel's share inside the ellipse inscribed in the rectangle
+    (the edge antialiased over a pixel)."""
+    yy, xx = np.mgrid[:H, :W]
+    u = (xx + 0.5 - W / 2) / (W / 2)
+    v = (yy + 0.5 - H / 2) / (H / 2)
+    rho = np.hypot(u, v)
+    edge = 2.0 / min(H, W)  # one pixel, in the unit disk's radius
+    return np.clip((1.0 - rho) / edge + 0.5, 0.0, 1.0)
 
 
 def round_picture(picture: np.ndarray) -> np.ndarray:
     """The picture inside the ellipse inscribed in its rectangle, black beyond it (the edge
     antialiased over a pixel)."""
     t = np.asarray(picture, np.float64)
-    H, W = t.shape
-    yy, xx = np.mgrid[:H, :W]
-    u = (xx + 0.5 - W / 2) / (W / 2)
-    v = (yy + 0.5 - H / 2) / (H / 2)
-    rho = np.hypot(u, v)
-    edge = 2.0 / min(H, W)  # one pixel, in the unit disk's radius
-    return t * np.clip((1.0 - rho) / edge + 0.5, 0.0, 1.0)
+    return t * _ellipse_weight(*t.shape)
 
 
 def round_extent(shape: Shape) -> tuple[float, float] | None:
@@ -110,19 +127,21 @@ def plate_figures(image: np.ndarray, target: np.ndarray, win: Window,
                   flux_on_plate: float) -> dict[str, object]:
     """Where a render of the plate window (``image``, flux per pixel) puts the light:
     ``in_picture``, the share of all the light landing on the plate that lands on the
-    picture; ``around_peak``, the 99th percentile of the light per pixel beside the picture
-    (blurred 1 px, as every reported figure is) over the picture's lit level (its mean where
-    the target is brighter than half its white); and the window's size."""
+    picture (inside its outline: ``Window.shown``); ``around_peak``, the 99th percentile of
+    the light per pixel beside it (blurred 1 px, as every reported figure is) over the
+    picture's lit level (its mean where the target is brighter than half its white); and
+    the window's size."""
     from ..checks.metrics import JUDGE_BLUR_PX, judged
 
     img = judged(np.asarray(image, np.float64))
     t = np.asarray(target, np.float64)
     lit = win.crop(img)[t > 0.5 * float(t.max())]
     level = float(lit.mean()) if lit.size else 0.0
-    beside = img[win.outside()]
+    shown = win.shown()
+    beside = img[~shown]
     return {
-        "in_picture": round(float(win.crop(image).sum()) / flux_on_plate, 4)
-        if flux_on_plate > 0 else 0.0,
+        "in_picture": round(float(np.asarray(image, np.float64)[shown].sum()) / flux_on_plate,
+                            4) if flux_on_plate > 0 else 0.0,
         "around_peak": round(float(np.percentile(beside, 99)) / level, 4)
         if level > 0 and beside.size else 0.0,
         "window_mm": [round(v, 2) for v in win.extent_mm],
