@@ -45,6 +45,17 @@ def test_unreadable_tag_mask_is_refused_and_nothing_queued(client, settings, red
     assert _nothing_queued(settings, redis_conn)
 
 
+def test_tag_with_a_round_outline_is_refused_and_nothing_queued(client, settings,
+                                                                 redis_conn):
+    """A round outline masks the square's corners, where the code's finder patterns are."""
+    r = client.post("/api/jobs", data={"tag": "JELLY-7Q", "shape": "hemisphere",
+                                       "picture_outline": "round"})
+    assert r.status_code == 422, r.text
+    (err,) = r.json()["detail"]
+    assert err["loc"] == ["body", "tag"] and "round" in err["msg"] and "corners" in err["msg"]
+    assert _nothing_queued(settings, redis_conn)
+
+
 def test_tag_field_is_bounded_and_listed(client, settings, redis_conn):
     r = client.post("/api/jobs", data={"tag": "x" * 401})
     assert r.status_code == 422 and "too long" in r.text

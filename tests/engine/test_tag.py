@@ -205,6 +205,12 @@ def test_cli_refuses_a_too_long_tag(tmp_path):
     assert r.returncode == 2, r.stderr
     assert "too long for this jelly" in r.stderr and "Traceback" not in r.stderr
     assert not out.exists()
+    r = subprocess.run([sys.executable, "-m", "worker.cli", "design", "--tag", "JELLY-7Q",
+                        "--picture-outline", "round", "--out", str(out)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert "round picture outline" in r.stderr and "Traceback" not in r.stderr
+    assert not out.exists()
 
 
 @pytest.mark.slow

@@ -331,6 +331,10 @@ def plan_tag(params: DesignParams, picture_aspect: float | None = None) -> TagCo
     (width / height) when a picture goes beside it."""
     if not params.tag:
         raise ValueError("tag: the design has no tag")
+    if params.picture_outline == "round":
+        raise ValueError(
+            "tag: a round picture outline would cut off the code's corners, where its finder "
+            "patterns are; leave picture_outline as rectangle for a design with a tag")
     extent = tag_extent(params, picture_aspect)
     if picture_aspect is not None and extent[0] < (1 + MIN_PICTURE_SHARE) * extent[1]:
         raise ValueError(
