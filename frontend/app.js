@@ -485,7 +485,7 @@ function showTagRead(tag) {
     (r.faint_modules ? ` · ${r.faint_modules} faint modules` : ""));
   const redrawn = tag.redrawn ? `\ndrawn again with mask ${tag.mask}: mask ${tag.redrawn.mask} left ` +
     `${tag.redrawn.faint_modules} of ${tag.redrawn.modules} modules faint` : "";
-  const faint = /modules are faint/.test(tag.summary || "") ?
+  const faint = Object.keys(tag.faint || {}).length ?
     "\nWARNING: many modules are faint; a phone may miss them (see the tag summary)" : "";
   $("tag-read").textContent = `${tag.ok ? "Reads" : "Does NOT read back exactly"}: “${tag.text}”\n` +
     `QR version ${tag.version}, error correction ${tag.error_correction}, mask ${tag.mask}, modules ${tag.module_mm} mm\n\n` +

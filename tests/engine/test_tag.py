@@ -308,9 +308,11 @@ def test_faint_modules_are_counted_and_warned_of():
         assert tag.too_faint(17, code) == (17 > tag.FAINT_SHARE * tag.grid_modules(code))
         if tag.too_faint(17, code):
             assert "17 of its" in warned["summary"] and "tag_mask" in warned["summary"]
+        assert warned["faint"] == ({"exported": 17} if tag.too_faint(17, code) else {})
         clean = tag.read_render(_over_extent(code, extent, 0.03 + 0.97 * grid), extent, code)
         block = tag.read_block(code, prm, {"exported": clean}, tag.min_module_mm(prm, extent))
         assert "faint" not in block["summary"] and block["mask"] == code.mask
+        assert block["faint"] == {}
 
 
 @pytest.mark.parametrize("picture", [None, np.linspace(0, 1, 100 * 100).reshape(100, 100)])

@@ -362,7 +362,7 @@ def _ot_start(run: _Run, start: Start) -> Start:
     ``tag.start_refines``). The transport map is smooth at the scale of the target's
     features; it is solved on a grid of at most OT_MAX_RES and resampled to the last level.
     A resumed design keeps its checkpoint's heights but needs the start's detail band."""
-    from .pipeline.ot import ot_initial_heightmap
+    from .pipeline.ot import REFINE_STEPS, ot_initial_heightmap
     from .tag import start_refines
 
     p, prm = run.p, run.p.params
@@ -372,7 +372,8 @@ def _ot_start(run: _Run, start: Start) -> Start:
                              ot_grid, max_abs_mm=prm.max_displacement_mm,
                              margin=margin_density(p.target, p.shape.kind, plate),
                              reach_mm=plate_reach_mm(p.target) if plate else 0.0,
-                             **({} if start_refines(prm, p.extent_mm) else {"refine_steps": 0}))
+                             refine_steps=REFINE_STEPS if start_refines(prm, p.extent_mm)
+                             else 0)
     detail = resample_heightmap(np.asarray(h, np.float64), *start.levels[-1])
     state = start.state if start.resumed_from is not None else State(detail)
     return Start(start.levels, state, start.resumed_from, detail)

@@ -97,15 +97,6 @@ UPSAMPLING_STEPS_BY_SHAPE = {"hemisphere": 1}
 # smoother top draws fewer faint modules and fewer stray specks; much smoother, the modules
 # blur (benchmarks/results-tags/after-smooth).
 SMOOTHING_BY_SHAPE = {"hemisphere": 3.0e8}
-# A code alone starts from the optimal-transport map without the start's image refinement
-# (ot.refine_image, ``start_refines``). The refinement fits the target at 64 px, where a
-# module is about 1.2 px: for some codes it scatters the code's light into an even grey that
-# scores better there than the map's own sharp but misplaced cells, and no mask's optimiser
-# clears that grey. Hemisphere, standard, the optimiser's picture 60 iterations in (of 1369
-# modules, faint): with the refinement 350-410 for five of 25 (text, mask) pairs, 28-45 for
-# the rest; without it 42 and 37 for two of those five. On the cube and the prism the start
-# kept the map before too (benchmarks/results-tags/after-start).
-REFINE_CODE_ALONE = False
 
 
 class TagTooLong(ValueError):
@@ -318,12 +309,13 @@ def tag_params(params: DesignParams) -> DesignParams:
 
 def start_refines(params: DesignParams, extent_mm: tuple[float, float]) -> bool:
     """Whether the design's optimal-transport start refines its heights on the image
-    (``ot.refine_image``): always, but for a code alone (``REFINE_CODE_ALONE``), a tag whose
-    code's square is the whole extent."""
-    x0, y0, x1, y1 = code_box(extent_mm)
-    alone = bool(params.tag) and math.isclose(x1 - x0, extent_mm[0], rel_tol=1e-6) \
-        and math.isclose(y1 - y0, extent_mm[1], rel_tol=1e-6)
-    return REFINE_CODE_ALONE or not alone
+    (``ot.refine_image``): always, but for a code alone (a tag on a square extent, the
+    code's square the whole of it). The refinement fits the target at 64 px, where a module
+    is about a pixel: for some codes it scatters the code's light into an even grey that
+    scores better there than the map's sharp cells, and the optimiser does not clear that
+    grey (benchmarks/results-tags/after-start). A picture beside a code keeps it."""
+    ex, ey = extent_mm
+    return not (params.tag and math.isclose(ex, ey, rel_tol=1e-6))
 
 
 def plan_tag(params: DesignParams, picture_aspect: float | None = None) -> TagCode:
@@ -585,8 +577,9 @@ def read_block(code: TagCode, params: DesignParams, reads: dict[str, dict[str, A
     """result.json's ``tag`` block: the code and what was read from each render
     (``reads``: render name -> ``read_render``), with a one-line ``summary`` that says
     plainly which renders did not read back exactly. ``ok`` only when every one did.
-    ``lamps``: reads of the design under other lamps (``largest_lamp_read_mm``: the largest
-    lamp up to which every one read exactly)."""
+    ``faint``: render name -> its faint modules, for the renders with over FAINT_SHARE of
+    them (the summary warns of those). ``lamps``: reads of the design under other lamps
+    (``largest_lamp_read_mm``: the largest lamp up to which every one read exactly)."""
     lamps = sorted(lamps or [], key=lambda r: r["diameter_mm"])
     largest = None
     for r in lamps:
@@ -627,7 +620,7 @@ def read_block(code: TagCode, params: DesignParams, reads: dict[str, dict[str, A
         "box_mm": [round(v, 2) for v in code.box_mm], "min_module_mm": limits,
         "declared_lamp_mm": params.lamp_diameter_mm, "reader": "zxing-cpp",
         "mask": code.mask, "reads": reads, "ok": bool(reads) and not failed,
-        "summary": summary,
+        "faint": faint, "summary": summary,
         "lamps": lamps, "largest_lamp_read_mm": largest,
     }
 

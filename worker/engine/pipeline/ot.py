@@ -43,6 +43,7 @@ from ..render.fastrender import top_geometry
 from .auto import margin_density
 
 FIT_MAX_RES = 64  # long side of the grid of the landing fit
+REFINE_STEPS = 30  # Adam steps of the start's image refinement (refine_image)
 EMPTY = 1e-3  # canvas density where no light can go (the hemisphere's corners)
 
 
@@ -272,7 +273,7 @@ def ot_initial_heightmap(shape: Shape, light_height_mm: float, ior: float,
                          extent_mm: tuple[float, float], target: np.ndarray,
                          grid_hw: tuple[int, int], floor: float = 0.02,
                          fixed_point_passes: int = 2, max_abs_mm: float | None = None,
-                         fit_iterations: int = 4, refine_steps: int = 30,
+                         fit_iterations: int = 4, refine_steps: int = REFINE_STEPS,
                          margin: float | None = None, reach_mm: float = 0.0) -> np.ndarray:
     """(ny, nx) heights in mm on the contract's grid whose caustic approximates ``target``.
 

@@ -133,15 +133,16 @@ def plate_figures(image: np.ndarray, target: np.ndarray, win: Window,
     the window's size."""
     from ..checks.metrics import JUDGE_BLUR_PX, judged
 
-    img = judged(np.asarray(image, np.float64))
+    raw = np.asarray(image, np.float64)
+    img = judged(raw)
     t = np.asarray(target, np.float64)
     lit = win.crop(img)[t > 0.5 * float(t.max())]
     level = float(lit.mean()) if lit.size else 0.0
     shown = win.shown()
     beside = img[~shown]
     return {
-        "in_picture": round(float(np.asarray(image, np.float64)[shown].sum()) / flux_on_plate,
-                            4) if flux_on_plate > 0 else 0.0,
+        "in_picture": round(float(raw[shown].sum()) / flux_on_plate, 4)
+        if flux_on_plate > 0 else 0.0,
         "around_peak": round(float(np.percentile(beside, 99)) / level, 4)
         if level > 0 and beside.size else 0.0,
         "window_mm": [round(v, 2) for v in win.extent_mm],
