@@ -24,7 +24,8 @@ def _nothing_queued(settings, redis_conn) -> bool:
 
 def test_too_long_tag_is_refused_and_nothing_queued(client, settings, redis_conn):
     for files in ({}, {"image": ("t.png", target_png(), "image/png")}):
-        r = client.post("/api/jobs", data={"tag": LONG, "shape": "cube"}, files=files)
+        r = client.post("/api/jobs", data={"tag": LONG, "shape": "rectangular_prism"},
+                        files=files)
         assert r.status_code == 422, r.text
         (err,) = r.json()["detail"]
         assert err["loc"] == ["body", "tag"]
@@ -85,7 +86,7 @@ def test_tag_preview_is_the_code_a_reader_reads(client):
 
 
 def test_tag_preview_refuses_what_the_design_would(client):
-    r = client.get("/api/tag-preview", params={"text": LONG, "shape": "cube"})
+    r = client.get("/api/tag-preview", params={"text": LONG, "shape": "rectangular_prism"})
     assert r.status_code == 422 and "longest start" in r.text
     r = client.get("/api/tag-preview", params={"text": "ok", "shape": "teapot"})
     assert r.status_code == 422 and "shape" in r.text

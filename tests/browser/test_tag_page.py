@@ -22,8 +22,8 @@ def test_tag_preview_and_read_back(server, browser):  # noqa: F811
     browser.goto(server + "/")
     browser.wait(lambda: browser.eval("document.querySelectorAll('#shapes input').length") == 4,
                  10, "the form")
-    # too long for a cube: said in words before anything is submitted
-    browser.eval("document.querySelector('#shapes input[value=cube]').click();"
+    # too long for a rectangular prism: said in words before anything is submitted
+    browser.eval("document.querySelector('#shapes input[value=rectangular_prism]').click();"
                  "(t => { t.value = 'https://shop.example.org/' + 'abcdefghij'.repeat(30);"
                  " t.dispatchEvent(new Event('input')); })(document.getElementById('tag'))")
     msg = browser.wait(lambda: browser.eval(

@@ -112,6 +112,31 @@ def test_size_follows_jelly_lamp_and_printer():
         tag.plan_tag(DesignParams.from_preset("standard", tag="JELLY-7Q", printer="resin-0.05"))
 
 
+def test_code_alone_takes_the_whole_square_lit_region():
+    """On the cube a code alone is all of the top (larger modules than line art's default
+    extent, which leaves a margin); with a picture beside it, and on the rectangular prism
+    (whose lit region is not a square), the shape's default extent; the design's plan lays
+    the code where the tag's own extent says."""
+    from worker.engine.design import plan
+    from worker.engine.geometry.shapes import Shape
+
+    cube = DesignParams.from_preset("standard", tag=URL, shape="cube")
+    full = Shape.make("cube", None).width_mm
+    assert tag.tag_extent(cube, None) == pytest.approx((full, full))
+    assert plan(tag.design_target(None, cube), cube).extent_mm == pytest.approx((full, full))
+    line_art = Shape.make("cube", None).default_extent(1.0)
+    assert tag.choose_code(URL, cube, (full, full)).module_mm > 1.4 * tag.choose_code(
+        URL, cube, line_art).module_mm
+    assert tag.tag_extent(cube, 1.0) == pytest.approx(
+        Shape.make("cube", None).default_extent(2.0))
+    prism = cube.model_copy(update={"shape": "rectangular_prism"})
+    assert tag.tag_extent(prism, None) == pytest.approx(
+        Shape.make("rectangular_prism", None).default_extent(1.0))
+    short = cube.model_copy(update={"tag": "JELLY-7Q"})
+    assert plan(tag.design_target(np.ones((40, 40)), short), short).extent_mm == \
+        pytest.approx(tag.tag_extent(short, 1.0))
+
+
 def test_hemisphere_tag_starts_where_the_modules_are_resolved():
     """A tag's design on the hemisphere makes one coarse-to-fine step (its first level's
     picture is 128 px, over 3 px a module of this URL's code), the same iterations; the cube,
@@ -145,7 +170,8 @@ def test_hemisphere_tag_starts_where_the_modules_are_resolved():
 
 def test_too_long_names_the_longest_text_that_fits():
     text = "https://shop.example.org/menus/" + "abcdefghij" * 30
-    prm = DesignParams.from_preset("standard", tag=text, shape="cube")
+    prm = DesignParams.from_preset("standard", tag=text,
+                                   shape="rectangular_prism")
     with pytest.raises(tag.TagTooLong) as err:
         tag.plan_tag(prm)
     msg = str(err.value)

@@ -135,14 +135,29 @@ def code_box(extent_mm: tuple[float, float]) -> tuple[float, float, float, float
 
 
 def tag_extent(params: DesignParams, picture_aspect: float | None) -> tuple[float, float]:
-    """The extent of a tag design: ``params.extent_mm``, or the shape's default extent for a
+    """The extent of a tag design: ``params.extent_mm``, or ``default_tag_extent`` for a
     square (the code alone) or for the picture's aspect (width / height) plus one square."""
     if params.extent_mm is not None:
         return (float(params.extent_mm[0]), float(params.extent_mm[1]))
     from .geometry.shapes import Shape
 
     aspect = 1.0 if picture_aspect is None else float(picture_aspect) + 1.0
-    ex, ey = Shape.make(params.shape, params.size_mm).default_extent(aspect)
+    return default_tag_extent(Shape.make(params.shape, params.size_mm), aspect)
+
+
+def default_tag_extent(shape: Any, aspect: float) -> tuple[float, float]:
+    """A tag design's default extent of ``aspect`` (width / height) on ``shape``: the shape's
+    default extent (``Shape.default_extent``), but for a code alone (a square) where the lit
+    region is a square too (the cube; the hemisphere's is its disk's square already): there
+    it is all of that region. The margin that the default leaves a line drawing is for its
+    black background's light; the code's quiet zone is lit ground that takes it, and larger
+    modules read better. Standard, the judge's URL on the cube (benchmarks/tags.py, reads of
+    12): 12 in each of 4 runs with the code 67 mm wide (1.81 mm modules), against 11, 8 and
+    9 at the default 47 mm (1.27 mm). On the rectangular prism the square of its depth read 9
+    and 10 against 12 and 10, so it keeps the default (benchmarks/results-tags/after-fill)."""
+    lx, ly = shape.lit_half_extents()
+    square = math.isclose(aspect, 1.0, rel_tol=1e-6) and math.isclose(lx, ly, rel_tol=1e-6)
+    ex, ey = shape.default_extent(aspect, 1.0 if square else None)
     return (float(ex), float(ey))
 
 

@@ -16,7 +16,7 @@ from ..fabrication.printers import get_printer
 from ..fabrication.recipe import check_ior
 from ..geometry.shapes import Shape
 from ..params import DesignParams
-from ..tag import tag_params
+from ..tag import default_tag_extent, tag_params
 from .auto import (
     margin_density,
     picture_fill,
@@ -68,8 +68,9 @@ def plan(target: np.ndarray, params: DesignParams) -> Plan:
     h_px, w_px = target.shape
     round_ = params.picture_outline == "round"
     extent = params.extent_mm or (round_extent(shape) if round_ else None) \
-        or shape.default_extent(w_px / h_px, None if params.tag  # tag.tag_extent's
-                                else picture_fill(target / target.max(), shape.kind))
+        or (default_tag_extent(shape, w_px / h_px) if params.tag
+            else shape.default_extent(w_px / h_px, picture_fill(target / target.max(),
+                                                               shape.kind)))
     ex, ey = (float(v) for v in extent)
     if not (ex > 0 and ey > 0):
         raise ValueError("the caustic extent must be positive in both directions")
