@@ -159,13 +159,22 @@ def test_hemisphere_tag_starts_where_the_modules_are_resolved():
     assert plan(np.ones((64, 64)), picture).params.upsampling_steps == 3
     fewer = prm.model_copy(update={"upsampling_steps": 0})
     assert plan(tag.design_target(None, fewer), fewer).params == fewer.model_copy(
-        update={"smoothing": tag.SMOOTHING_BY_SHAPE["hemisphere"]})
-    # the hemisphere's tag smooths its top more, unless the request says how much
+        update={"smoothing": tag.SMOOTHING_BY_SHAPE["hemisphere"],
+                "haze_weight": tag.HAZE_BY_SHAPE["hemisphere"]})
+    # the hemisphere's tag smooths its top more and pulls light out of its dark modules
+    # harder than line art does, unless the request says how much
+    from worker.engine.pipeline.auto import LINE_ART_HAZE_WEIGHT_BY_SHAPE, resolved_haze_weight
+
     assert p.params.smoothing == tag.SMOOTHING_BY_SHAPE["hemisphere"] > 1e8
-    own = prm.model_copy(update={"smoothing": 5e7})
+    assert resolved_haze_weight(p.params.haze_weight, p.target, "hemisphere") == \
+        tag.HAZE_BY_SHAPE["hemisphere"] > 3 * LINE_ART_HAZE_WEIGHT_BY_SHAPE["hemisphere"]
+    own = prm.model_copy(update={"smoothing": 5e7, "haze_weight": 0.5})
     assert plan(tag.design_target(None, own), own).params.smoothing == 5e7
+    assert plan(tag.design_target(None, own), own).params.haze_weight == 0.5
     assert plan(tag.design_target(None, cube), cube).params.smoothing is None
+    assert plan(tag.design_target(None, cube), cube).params.haze_weight is None
     assert plan(np.ones((64, 64)), picture).params.smoothing is None
+    assert plan(np.ones((64, 64)), picture).params.haze_weight is None
 
 
 def test_too_long_names_the_longest_text_that_fits():

@@ -97,6 +97,13 @@ UPSAMPLING_STEPS_BY_SHAPE = {"hemisphere": 1}
 # smoother top draws fewer faint modules and fewer stray specks; much smoother, the modules
 # blur (benchmarks/results-tags/after-smooth).
 SMOOTHING_BY_SHAPE = {"hemisphere": 3.0e8}
+# ... and pulls the light out of its dark modules harder than line art's haze term does
+# (auto.LINE_ART_HAZE_WEIGHT_BY_SHAPE, 0.3 there): the light left in the dark modules of the
+# finders and timing lines is what OpenCV's decoder gives up on when it reads a render as it
+# is. The judge's URL, reads of 12 over seeds (benchmarks/results-tags/after-haze): a mean
+# of 11.1 at 1.0 (3 of 9 runs read all 12) against 10.4 at 0.3 (none of 10); the picture
+# with a code unchanged.
+HAZE_BY_SHAPE = {"hemisphere": 1.0}
 
 
 class TagTooLong(ValueError):
@@ -309,8 +316,8 @@ def _too_long(text: str, side: float, need: float, params: DesignParams,
 def tag_params(params: DesignParams) -> DesignParams:
     """The parameters a tag's design runs with: ``params`` with at most the shape's
     ``UPSAMPLING_STEPS_BY_SHAPE`` coarse-to-fine steps (the same iterations, over fewer
-    levels) and, unless the request sets its own, the shape's ``SMOOTHING_BY_SHAPE``;
-    ``params`` itself without a tag or on another shape."""
+    levels) and, unless the request sets its own, the shape's ``SMOOTHING_BY_SHAPE`` and
+    ``HAZE_BY_SHAPE``; ``params`` itself without a tag or on another shape."""
     if not params.tag:
         return params
     update: dict[str, Any] = {}
@@ -319,6 +326,8 @@ def tag_params(params: DesignParams) -> DesignParams:
         update["upsampling_steps"] = steps
     if params.smoothing is None and params.shape in SMOOTHING_BY_SHAPE:
         update["smoothing"] = SMOOTHING_BY_SHAPE[params.shape]
+    if params.haze_weight is None and params.shape in HAZE_BY_SHAPE:
+        update["haze_weight"] = HAZE_BY_SHAPE[params.shape]
     return params.model_copy(update=update) if update else params
 
 
