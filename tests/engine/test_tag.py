@@ -179,8 +179,7 @@ def test_hemisphere_tag_starts_where_the_modules_are_resolved():
 
 def test_too_long_names_the_longest_text_that_fits():
     text = "https://shop.example.org/menus/" + "abcdefghij" * 30
-    prm = DesignParams.from_preset("standard", tag=text,
-                                   shape="rectangular_prism")
+    prm = DesignParams.from_preset("standard", tag=text, shape="rectangular_prism")
     with pytest.raises(tag.TagTooLong) as err:
         tag.plan_tag(prm)
     msg = str(err.value)

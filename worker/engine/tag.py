@@ -98,11 +98,9 @@ UPSAMPLING_STEPS_BY_SHAPE = {"hemisphere": 1}
 # blur (benchmarks/results-tags/after-smooth).
 SMOOTHING_BY_SHAPE = {"hemisphere": 3.0e8}
 # ... and pulls the light out of its dark modules harder than line art's haze term does
-# (auto.LINE_ART_HAZE_WEIGHT_BY_SHAPE, 0.3 there): the light left in the dark modules of the
-# finders and timing lines is what OpenCV's decoder gives up on when it reads a render as it
-# is. The judge's URL, reads of 12 over seeds (benchmarks/results-tags/after-haze): a mean
-# of 11.1 at 1.0 (3 of 9 runs read all 12) against 10.4 at 0.3 (none of 10); the picture
-# with a code unchanged.
+# (auto.LINE_ART_HAZE_WEIGHT_BY_SHAPE): the light left in the dark modules of the finders
+# and timing lines is what OpenCV's decoder gives up on when it reads a render as it is
+# (benchmarks/results-tags/after-haze).
 HAZE_BY_SHAPE = {"hemisphere": 1.0}
 
 
@@ -158,13 +156,11 @@ def default_tag_extent(shape: Any, aspect: float) -> tuple[float, float]:
     region is a square too (the cube; the hemisphere's is its disk's square already): there
     it is all of that region. The margin that the default leaves a line drawing is for its
     black background's light; the code's quiet zone is lit ground that takes it, and larger
-    modules read better. Standard, the judge's URL on the cube (benchmarks/tags.py, reads of
-    12): 12 in each of 4 runs with the code 67 mm wide (1.81 mm modules), against 11, 8 and
-    9 at the default 47 mm (1.27 mm). On the rectangular prism the square of its depth read 9
-    and 10 against 12 and 10, so it keeps the default (benchmarks/results-tags/after-fill)."""
+    modules read better. The rectangular prism, whose lit region is not a square, keeps the
+    default: a code the size of its depth reads no better (benchmarks/results-tags/after-fill)."""
     lx, ly = shape.lit_half_extents()
-    square = math.isclose(aspect, 1.0, rel_tol=1e-6) and math.isclose(lx, ly, rel_tol=1e-6)
-    ex, ey = shape.default_extent(aspect, 1.0 if square else None)
+    whole = _square(aspect) and _square(lx / ly)
+    ex, ey = shape.default_extent(aspect, 1.0 if whole else None)
     return (float(ex), float(ey))
 
 
@@ -339,7 +335,12 @@ def start_refines(params: DesignParams, extent_mm: tuple[float, float]) -> bool:
     scores better there than the map's sharp cells, and the optimiser does not clear that
     grey (benchmarks/results-tags/after-start). A picture beside a code keeps it."""
     ex, ey = extent_mm
-    return not (params.tag and math.isclose(ex, ey, rel_tol=1e-6))
+    return not (params.tag and _square(ex / ey))
+
+
+def _square(aspect: float) -> bool:
+    """Whether width / height ``aspect`` is a square's: a tag's extent of a code alone."""
+    return math.isclose(aspect, 1.0, rel_tol=1e-6)
 
 
 def plan_tag(params: DesignParams, picture_aspect: float | None = None) -> TagCode:
