@@ -152,7 +152,7 @@ def test_hemisphere_tag_starts_where_the_modules_are_resolved():
     # the code the design draws is the one a reader reads, sized as before the change
     assert tag.zxing_read(_u8(tag.code_image(code, 8 * (code.modules + 2 * tag.QUIET)))) \
         == [URL]
-    assert code.module_mm == pytest.approx(1.749, abs=1e-3)
+    assert code.module_mm == pytest.approx(1.961, abs=1e-3)
     cube = prm.model_copy(update={"shape": "cube"})
     assert plan(tag.design_target(None, cube), cube).params.upsampling_steps == 3
     picture = DesignParams.from_preset("standard")
@@ -234,8 +234,8 @@ def test_noisy_render_reads_after_denoising():
 def test_cli_refuses_a_too_long_tag(tmp_path):
     out = tmp_path / "out"
     r = subprocess.run([sys.executable, "-m", "worker.cli", "design", "--tag", "x" * 390,
-                        "--shape", "cube", "--out", str(out)], cwd=ROOT, capture_output=True,
-                       text=True, timeout=120)
+                        "--shape", "rectangular_prism", "--out", str(out)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)
     assert r.returncode == 2, r.stderr
     assert "too long for this jelly" in r.stderr and "Traceback" not in r.stderr
     assert not out.exists()
@@ -415,8 +415,13 @@ def test_faint_check_redraws_only_a_faint_code_with_its_mask_chosen():
     assert d._may_redraw(p)
     cube = prm.model_copy(update={"shape": "cube"})  # not a shape the check was measured on
     assert not d._may_redraw(d.plan(tag.design_target(None, cube), cube))
-    beside = tag.design_target(np.ones((100, 100)), prm)  # 3.5 px a module: not resolved
+    beside = tag.design_target(np.ones((100, 100)), prm)  # 3.9 px a module: not resolved
     assert not d._may_redraw(d.plan(beside, prm))
+    short = prm.model_copy(update={"tag": "GF-2611"})  # beside a picture, resolved: kept too
+    sp = d.plan(tag.design_target(np.ones((100, 100)), short), short)
+    sc = tag.choose_code(short.tag, sp.params, sp.extent_mm)
+    assert sc.module_mm * sp.image_hw[1] / sp.extent_mm[0] >= tag.FAINT_CHECK_MIN_PX
+    assert not d._may_redraw(sp)
     block = tag.read_block(code, prm, {}, tag.min_module_mm(prm, p.extent_mm))
     noted = tag.note_redraw(block, {"mask": 0, "faint_modules": 24, "modules": 841,
                                     "at_iteration": at, "seconds": 9.0})

@@ -148,7 +148,7 @@ def _checked_code(p: Plan) -> Any:
 
     code = choose_code(p.params.tag, p.params, p.extent_mm)
     px_per_module = code.module_mm * p.image_hw[1] / p.extent_mm[0]
-    return code if checks_faint(p.params, code, px_per_module) else None
+    return code if checks_faint(p.params, code, px_per_module, p.extent_mm) else None
 
 
 def _may_redraw(p: Plan) -> bool:

@@ -4,7 +4,8 @@ The code is made by segno (every QR version and error-correction level, exact to
 18004), with the mask pattern that zxing-cpp and OpenCV both read when drawn perfectly
 (``readable_mask``: segno's own when they do), and drawn as a phone expects it: dark
 modules on a lit ground, with a lit quiet zone of ``QUIET`` modules (readers, OpenCV's among
-them, do not read a code drawn inverted).
+them, do not read a code drawn inverted; both read a quiet zone of half the ISO standard's
+four modules, and a smaller quiet zone leaves larger modules in the same square).
 
 Where the code lies: a square of side ``min(ex, ey)`` of the extent, at its +x end when the
 extent is wider than tall (at its -y end otherwise). ``--tag TEXT`` alone makes the extent
@@ -40,7 +41,12 @@ import numpy as np
 
 from .params import DesignParams
 
-QUIET = 4  # modules of lit quiet zone around the code (ISO/IEC 18004's minimum)
+# Modules of lit quiet zone around the code: half ISO/IEC 18004's four, for modules an
+# eighth larger in the same square (the hemisphere's URL 1.75 -> 1.96 mm). Both readers read
+# it as is and through a phone capture; the judge's URL reads of 12 (benchmarks/tags.py,
+# benchmarks/results-tags/after-quiet): hemisphere, seeds 1-9, mean 11.1 (3 of 9 all 12)
+# at 4 -> 11.8 (7 of 9); prism, seeds 1-3, 10, 12, 11 -> 12, 12, 11.
+QUIET = 2
 LEVELS = ("H", "Q", "M")  # error-correction levels tried, most robust first (L: too weak)
 MIN_PX_PER_MODULE = 3.0  # the optimiser's picture: pixels a module, at the least
 LAMP_BLURS = 2.0  # a module at least this many lamp blurs wide
@@ -78,8 +84,8 @@ FAINT_SHARE = 0.01  # of the code's modules, its quiet zone's included
 # the hemisphere at its tag smoothing (SMOOTHING_BY_SHAPE), with the modules at least
 # FAINT_CHECK_MIN_PX of its pixels. Earlier in the level the good masks are still faint;
 # later the bad ones have caught up. On the cube (still settling this early in its short
-# last level), the prism (every mask alike) and a picture beside a code (too few pixels a
-# module) the mask is kept and only warned of.
+# last level), the prism (every mask alike) and a picture beside a code (every mask faint
+# there: ``checks_faint``) the mask is kept and only warned of.
 FAINT_CHECK = 40 / 300
 FAINT_CHECK_SHARE = 0.0065
 FAINT_CHECK_SHAPES = ("hemisphere",)
@@ -555,10 +561,18 @@ def grid_modules(code: TagCode) -> int:
     return (code.modules + 2 * QUIET) ** 2
 
 
-def checks_faint(params: DesignParams, code: TagCode, px_per_module: float) -> bool:
+def checks_faint(params: DesignParams, code: TagCode, px_per_module: float,
+                 extent_mm: tuple[float, float]) -> bool:
     """Whether a design's optimiser looks for a faint code (``FAINT_CHECK``): no mask named,
-    a shape of FAINT_CHECK_SHAPES, its picture at ``px_per_module`` resolving the modules."""
-    return (params.tag_mask is None and params.shape in FAINT_CHECK_SHAPES
+    a code alone (a square ``extent_mm``), a shape of FAINT_CHECK_SHAPES, its picture at
+    ``px_per_module`` resolving the modules. A code beside a picture is never drawn again:
+    the check was measured on codes alone. Beside the heart the short code's design (5.1 px a
+    module) left 115 of its 625 modules faint at the check, 28 times the check's limit, and
+    the picture + code designs tried end with 86-159 faint whatever their mask
+    (benchmarks/results-tags/after-quiet): there the check cannot tell one mask from another,
+    and would start every such design again."""
+    ex, ey = extent_mm
+    return (params.tag_mask is None and _square(ex / ey) and params.shape in FAINT_CHECK_SHAPES
             and px_per_module >= FAINT_CHECK_MIN_PX)
 
 
