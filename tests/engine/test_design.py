@@ -448,7 +448,8 @@ def test_a_faint_tag_is_drawn_again_with_the_next_mask(tmp_path, monkeypatch):
     result = design(tag.design_target(None, params), params, tmp_path / "auto",
                     on_progress=events.append)
     t = result["tag"]
-    second = tag.next_readable_mask("EC-25", t["error_correction"], t["version"], (first,))
+    second = tag.next_readable_mask("EC-25", t["error_correction"], t["version"], (first,),
+                                    t["quiet_zone_modules"])
     assert second is not None and second != first
     assert (t["mask"], result["params"]["tag_mask"]) == (second, second)
     assert t["redrawn"]["mask"] == first and t["redrawn"]["faint_modules"] > 0

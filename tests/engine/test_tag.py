@@ -34,10 +34,10 @@ def test_code_image_reads_exactly_with_two_readers(text):
     does not read inverted codes) reads it too."""
     prm = DesignParams.from_preset("standard", tag=text)
     code = tag.plan_tag(prm)
-    img = tag.code_image(code, 8 * (code.modules + 2 * tag.QUIET))
+    img = tag.code_image(code, 8 * (code.modules + 2 * code.quiet))
     assert tag.zxing_read(_u8(img)) == [text]
     assert _opencv(_u8(img)) == [text]
-    q = 8 * tag.QUIET
+    q = 8 * code.quiet
     assert img[:q].min() == 1.0 and img[:, -q:].min() == 1.0  # the lit quiet zone
     assert img[q:q + 8, q:q + 8].max() == 0.0  # the finder's dark corner module
 
@@ -47,7 +47,7 @@ JUDGE_URL = "https://pati.example.eu/t/9fQ2"  # benchmarks/tags.py's: segno's ma
 
 def _plate(code, ppm: int, pad: int) -> np.ndarray:
     """The code as a perfect caustic draws it at ``ppm`` px a module, dark plate around."""
-    img = tag.code_image(code, ppm * (code.modules + 2 * tag.QUIET))
+    img = tag.code_image(code, ppm * (code.modules + 2 * code.quiet))
     return np.pad(_u8(img), pad, constant_values=0)
 
 
@@ -63,7 +63,7 @@ def test_mask_is_one_both_readers_read():
     default = segno.make(JUDGE_URL, error=code.error.lower(), version=code.version, micro=False,
                          boost_error=False)
     assert default.mask == 5
-    chosen = tag.readable_mask(JUDGE_URL, code.error, code.version)
+    chosen = tag.readable_mask(JUDGE_URL, code.error, code.version, code.quiet)
     assert chosen != default.mask
     assert np.array_equal(code.matrix,
                           tag._matrix(tag._symbol(JUDGE_URL, code.error, code.version, chosen)))
@@ -78,7 +78,7 @@ def test_mask_is_one_both_readers_read():
     misses = [s for s in scales if _opencv(_plate(old, *s)) != [JUDGE_URL]]
     assert len(misses) >= 3, misses
     other = tag.plan_tag(DesignParams.from_preset("standard", tag=URL))
-    assert tag.readable_mask(URL, other.error, other.version) == segno.make(
+    assert tag.readable_mask(URL, other.error, other.version, other.quiet) == segno.make(
         URL, error=other.error.lower(), version=other.version, micro=False,
         boost_error=False).mask
 
@@ -87,7 +87,7 @@ def test_inverted_code_is_not_read_by_opencv():
     """Why the code is drawn dark on lit: the inverse is what OpenCV does not read (the
     issue's first finding), so a test of the drawing above can fail."""
     code = tag.plan_tag(DesignParams.from_preset("standard", tag=URL))
-    img = 1.0 - tag.code_image(code, 8 * (code.modules + 2 * tag.QUIET))
+    img = 1.0 - tag.code_image(code, 8 * (code.modules + 2 * code.quiet))
     assert _opencv(_u8(img)) == []
 
 
@@ -110,6 +110,28 @@ def test_size_follows_jelly_lamp_and_printer():
     # a resin master's finish resolves only millimetre lines: no code fits
     with pytest.raises(tag.TagTooLong, match="no QR code fits"):
         tag.plan_tag(DesignParams.from_preset("standard", tag="JELLY-7Q", printer="resin-0.05"))
+
+
+def test_quiet_zone_by_shape():
+    """Two modules of lit quiet zone on the hemisphere and the prism, where the code's square
+    lies inside the lit region, and the modules larger for it; ISO's four on the cube, whose
+    code fills its top to the edge (benchmarks/results-tags/after-quiet). Both readers read
+    each drawn perfectly on a dark plate."""
+    for shape, q in (("hemisphere", 2), ("rectangular_prism", 2), ("cube", 4)):
+        prm = DesignParams.from_preset("standard", tag=URL, shape=shape)
+        code = tag.plan_tag(prm)
+        assert code.quiet == tag.quiet_modules(shape) == q
+        assert code.module_mm == pytest.approx(code.side_mm / (code.modules + 2 * q))
+        img = tag.code_image(code, 6 * (code.modules + 2 * q))
+        assert img[:6 * q].min() == 1.0 and img[6 * q:6 * q + 6, 6 * q:6 * q + 6].max() == 0.0
+        u8 = np.pad(_u8(img), 20)
+        assert tag.zxing_read(u8) == [URL] and _opencv(u8) == [URL], shape
+        block = tag.read_block(code, prm, {}, tag.min_module_mm(prm, tag.tag_extent(prm, None)))
+        assert block["quiet_zone_modules"] == q
+    wide = tag.plan_tag(DesignParams.from_preset("standard", tag=URL, shape="hemisphere"))
+    iso = tag.TagCode(wide.text, wide.version, wide.error, wide.matrix, wide.side_mm,
+                      wide.box_mm, wide.mask, 4)
+    assert wide.module_mm > 1.1 * iso.module_mm
 
 
 def test_code_alone_takes_the_whole_square_lit_region():
@@ -150,7 +172,7 @@ def test_hemisphere_tag_starts_where_the_modules_are_resolved():
     first_px = p.params.render_res / 2 ** p.params.upsampling_steps
     assert code.module_mm / (max(p.extent_mm) / first_px) >= tag.MIN_PX_PER_MODULE
     # the code the design draws is the one a reader reads, sized as before the change
-    assert tag.zxing_read(_u8(tag.code_image(code, 8 * (code.modules + 2 * tag.QUIET)))) \
+    assert tag.zxing_read(_u8(tag.code_image(code, 8 * (code.modules + 2 * code.quiet)))) \
         == [URL]
     assert code.module_mm == pytest.approx(1.961, abs=1e-3)
     cube = prm.model_copy(update={"shape": "cube"})
@@ -296,17 +318,18 @@ def test_tag_mask_is_honoured_and_an_unreadable_one_refused():
     assert np.array_equal(three.matrix, tag._matrix(tag._symbol(JUDGE_URL, auto.error,
                                                                 auto.version, 3)))
     assert not np.array_equal(three.matrix, auto.matrix)
-    img = tag.code_image(three, 8 * (three.modules + 2 * tag.QUIET))
+    img = tag.code_image(three, 8 * (three.modules + 2 * three.quiet))
     assert _opencv(_u8(img)) == [JUDGE_URL]
     with pytest.raises(ValueError, match="tag_mask: .*mask 5"):
         tag.plan_tag(base.model_copy(update={"tag_mask": 5}))
-    assert tag.next_readable_mask(JUDGE_URL, auto.error, auto.version, (auto.mask,)) not in (
+    assert tag.next_readable_mask(JUDGE_URL, auto.error, auto.version, (auto.mask,),
+                                  auto.quiet) not in (
         None, auto.mask, 5)
 
 
 def _over_extent(code, extent_mm, levels: np.ndarray, px: int = 9) -> np.ndarray:
     """A render over ``extent_mm`` whose code square has each module at ``levels`` (n, n)."""
-    n = code.modules + 2 * tag.QUIET
+    n = code.modules + 2 * code.quiet
     sq = np.kron(levels, np.ones((px, px)))
     ex, ey = extent_mm
     h, w = round(ey / code.side_mm * n * px), round(ex / code.side_mm * n * px)
@@ -324,11 +347,11 @@ def test_faint_modules_are_counted_and_warned_of():
         prm = DesignParams.from_preset("standard", shape="hemisphere", tag=URL)
         code = tag.plan_tag(prm, picture_aspect)
         extent = tag.tag_extent(prm, picture_aspect)
-        grid = tag._lit_grid(code.matrix).astype(np.float64)
+        grid = tag._lit_grid(code.matrix, code.quiet).astype(np.float64)
         levels = 0.03 + 0.97 * grid
         assert tag.faint_modules(_over_extent(code, extent, levels), extent, code) == 0
         rng = np.random.default_rng(1)
-        lit = np.argwhere(grid[tag.QUIET:-tag.QUIET, tag.QUIET:-tag.QUIET] > 0) + tag.QUIET
+        lit = np.argwhere(grid[code.quiet:-code.quiet, code.quiet:-code.quiet] > 0) + code.quiet
         dark = np.argwhere(grid == 0)
         dim = lit[rng.choice(len(lit), 12, replace=False)]
         bright = dark[rng.choice(len(dark), 5, replace=False)]
@@ -390,10 +413,10 @@ def test_faint_check_redraws_only_a_faint_code_with_its_mask_chosen():
     code = tag.choose_code(JUDGE_URL, p.params, p.extent_mm)
     last = level_iterations(p.params.upsampling_steps, p.params)
     at = last.start + max(1, round(tag.FAINT_CHECK * len(last)))
-    grid = tag._lit_grid(code.matrix).astype(np.float64)
+    grid = tag._lit_grid(code.matrix, code.quiet).astype(np.float64)
     clean = 0.03 + 0.97 * grid
     faint = clean.copy()
-    lit = np.argwhere(grid[tag.QUIET:-tag.QUIET, tag.QUIET:-tag.QUIET] > 0) + tag.QUIET
+    lit = np.argwhere(grid[code.quiet:-code.quiet, code.quiet:-code.quiet] > 0) + code.quiet
     faint[tuple(lit[:40].T)] = 0.3
     clean_img = _over_extent(code, p.extent_mm, clean, px=7)
     faint_img = _over_extent(code, p.extent_mm, faint, px=7)
@@ -407,7 +430,7 @@ def test_faint_check_redraws_only_a_faint_code_with_its_mask_chosen():
     assert (e.mask, e.faint, e.modules, e.iteration) == (code.mask, 40, tag.grid_modules(code),
                                                          at)
     assert e.next_mask == tag.next_readable_mask(JUDGE_URL, code.error, code.version,
-                                                 (code.mask,))
+                                                 (code.mask,), code.quiet)
     named = d.plan(tag.design_target(None, prm.model_copy(update={"tag_mask": 3})),
                    prm.model_copy(update={"tag_mask": 3}))
     d._faint_check(named)(_step(at, faint_img))  # the request's own mask is kept

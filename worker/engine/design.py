@@ -182,7 +182,8 @@ def _faint_check(p: Plan) -> Callable[[Step], None]:
             return
         faint = faint_modules(s.image(), p.extent_mm, code)
         if too_faint(faint, code, FAINT_CHECK_SHARE):
-            nxt = next_readable_mask(code.text, code.error, code.version, (code.mask,))
+            nxt = next_readable_mask(code.text, code.error, code.version, (code.mask,),
+                                     code.quiet)
             if nxt is not None:
                 raise _FaintCode(code.mask, nxt, faint, grid_modules(code), s.iteration)
 

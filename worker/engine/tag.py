@@ -3,7 +3,7 @@
 The code is made by segno (every QR version and error-correction level, exact to ISO/IEC
 18004), with the mask pattern that zxing-cpp and OpenCV both read when drawn perfectly
 (``readable_mask``: segno's own when they do), and drawn as a phone expects it: dark
-modules on a lit ground, with a lit quiet zone of ``QUIET`` modules (readers, OpenCV's among
+modules on a lit ground, with a lit quiet zone of ``quiet_modules`` (readers, OpenCV's among
 them, do not read a code drawn inverted; both read a quiet zone of half the ISO standard's
 four modules, and a smaller quiet zone leaves larger modules in the same square).
 
@@ -41,12 +41,15 @@ import numpy as np
 
 from .params import DesignParams
 
-# Modules of lit quiet zone around the code: half ISO/IEC 18004's four, for modules an
-# eighth larger in the same square (the hemisphere's URL 1.75 -> 1.96 mm). Both readers read
-# it as is and through a phone capture; the judge's URL reads of 12 (benchmarks/tags.py,
-# benchmarks/results-tags/after-quiet): hemisphere, seeds 1-9, mean 11.1 (3 of 9 all 12)
-# at 4 -> 11.8 (7 of 9); prism, seeds 1-3, 10, 12, 11 -> 12, 12, 11.
-QUIET = 2
+# Modules of lit quiet zone around the code: ISO/IEC 18004's four, and on the shapes of
+# QUIET_BY_SHAPE half that, for modules an eighth larger in the same square (the hemisphere's
+# URL 1.75 -> 1.96 mm). Both readers read it as is and through a phone capture; the judge's
+# URL reads of 12 at 4 -> 2 (benchmarks/tags.py, benchmarks/results-tags/after-quiet):
+# hemisphere, seeds 1-9, mean 11.1 (3 of 9 all 12) -> 11.8 (7 of 9); prism, seeds 1-5, 10.6
+# -> 11.8. The cube keeps four: its code fills its top to the edge, and at 2 its URL read 10,
+# 11, 12 (seeds 1-3) against 12, 12, 12.
+QUIET = 4
+QUIET_BY_SHAPE = {"hemisphere": 2, "rectangular_prism": 2}
 LEVELS = ("H", "Q", "M")  # error-correction levels tried, most robust first (L: too weak)
 MIN_PX_PER_MODULE = 3.0  # the optimiser's picture: pixels a module, at the least
 LAMP_BLURS = 2.0  # a module at least this many lamp blurs wide
@@ -125,6 +128,7 @@ class TagCode:
     side_mm: float  # the code's square with its quiet zone
     box_mm: tuple[float, float, float, float]  # (x0, y0, x1, y1) of that square, plate mm
     mask: int = 0  # the mask pattern it is drawn with (0-7)
+    quiet: int = QUIET  # modules of lit quiet zone around it (``quiet_modules``)
 
     @property
     def modules(self) -> int:
@@ -132,7 +136,7 @@ class TagCode:
 
     @property
     def module_mm(self) -> float:
-        return self.side_mm / (self.modules + 2 * QUIET)
+        return self.side_mm / (self.modules + 2 * self.quiet)
 
 
 # --- where and how large -------------------------------------------------------------------
@@ -205,20 +209,25 @@ def _matrix(sym: Any) -> np.ndarray:
     return np.array([[bool(v) for v in row] for row in sym.matrix], bool)
 
 
-def _lit_grid(matrix: np.ndarray) -> np.ndarray:
-    """(n + 2 QUIET)^2 float32, one value a module: 1 lit, 0 dark, the quiet zone lit."""
-    n = matrix.shape[0] + 2 * QUIET
+def quiet_modules(shape: str) -> int:
+    """The quiet zone, in modules, of a code on ``shape`` (``QUIET_BY_SHAPE``, else QUIET)."""
+    return QUIET_BY_SHAPE.get(shape, QUIET)
+
+
+def _lit_grid(matrix: np.ndarray, quiet: int = QUIET) -> np.ndarray:
+    """(n + 2 quiet)^2 float32, one value a module: 1 lit, 0 dark, the quiet zone lit."""
+    n = matrix.shape[0] + 2 * quiet
     grid = np.ones((n, n), np.float32)
-    grid[QUIET:-QUIET, QUIET:-QUIET] = ~matrix
+    grid[quiet:-quiet, quiet:-quiet] = ~matrix
     return grid
 
 
-def _both_read(sym: Any, text: str) -> bool:
+def _both_read(sym: Any, text: str, quiet: int = QUIET) -> bool:
     """zxing-cpp and OpenCV's QRCodeDetector each read ``text`` from the code drawn perfectly
     at every one of MASK_CHECK_PX pixels a module, on MASK_CHECK_PAD_PX of dark plate."""
     import cv2
 
-    grid = (_lit_grid(_matrix(sym)) * 255).astype(np.uint8)
+    grid = (_lit_grid(_matrix(sym), quiet) * 255).astype(np.uint8)
     for ppm in MASK_CHECK_PX:
         img = np.pad(np.kron(grid, np.ones((ppm, ppm), np.uint8)), MASK_CHECK_PAD_PX)
         if zxing_read(img) != [text] or cv2.QRCodeDetector().detectAndDecode(img)[0] != text:
@@ -227,29 +236,31 @@ def _both_read(sym: Any, text: str) -> bool:
 
 
 @functools.lru_cache(maxsize=1024)
-def mask_readable(text: str, error: str, version: int, mask: int) -> bool:
-    """Whether both readers read the code of ``text`` drawn perfectly with ``mask``."""
-    return _both_read(_symbol(text, error, version, mask), text)
+def mask_readable(text: str, error: str, version: int, mask: int, quiet: int = QUIET
+                  ) -> bool:
+    """Whether both readers read the code of ``text`` drawn perfectly with ``mask`` and a
+    quiet zone of ``quiet`` modules."""
+    return _both_read(_symbol(text, error, version, mask), text, quiet)
 
 
-def next_readable_mask(text: str, error: str, version: int, tried: tuple[int, ...] = ()
-                       ) -> int | None:
+def next_readable_mask(text: str, error: str, version: int, tried: tuple[int, ...] = (),
+                       quiet: int = QUIET) -> int | None:
     """The first mask not in ``tried`` that both readers read drawn perfectly, in the order
     segno's own choice (ISO 18004's penalty rule), then 0 to 7; None when none is left."""
     default = int(_symbol(text, error, version).mask)
     for mask in [default] + [m for m in range(8) if m != default]:
-        if mask not in tried and mask_readable(text, error, version, mask):
+        if mask not in tried and mask_readable(text, error, version, mask, quiet):
             return mask
     return None
 
 
 @functools.lru_cache(maxsize=256)
-def readable_mask(text: str, error: str, version: int) -> int:
+def readable_mask(text: str, error: str, version: int, quiet: int = QUIET) -> int:
     """The mask pattern the code of ``text`` is drawn with when the request names none:
     segno's own choice when both readers read it drawn perfectly, else the first of the
     other seven that both read (``next_readable_mask``), else segno's. The mask changes
     which modules are dark, never the version or the module size."""
-    mask = next_readable_mask(text, error, version)
+    mask = next_readable_mask(text, error, version, quiet=quiet)
     return int(_symbol(text, error, version).mask) if mask is None else mask
 
 
@@ -263,15 +274,16 @@ def choose_code(text: str, params: DesignParams, extent_mm: tuple[float, float])
     box = code_box(extent_mm)
     side = box[2] - box[0]
     need = min_module_mm(params, extent_mm)["module"]
+    q = quiet_modules(params.shape)
     best = None  # the smallest version (the largest modules); at a tie the stronger level
     for level in LEVELS:
         sym = _symbol(text, level)
         if sym is not None and (best is None or sym.version < best.version):
             best = sym
-    if best is not None and side / (best.symbol_size(border=0)[0] + 2 * QUIET) >= need:
+    if best is not None and side / (best.symbol_size(border=0)[0] + 2 * q) >= need:
         if params.tag_mask is None:
-            mask = readable_mask(text, best.error, int(best.version))
-        elif mask_readable(text, best.error, int(best.version), params.tag_mask):
+            mask = readable_mask(text, best.error, int(best.version), q)
+        elif mask_readable(text, best.error, int(best.version), params.tag_mask, q):
             mask = params.tag_mask
         else:
             raise ValueError(
@@ -281,14 +293,15 @@ def choose_code(text: str, params: DesignParams, extent_mm: tuple[float, float])
         if mask != best.mask:
             best = _symbol(text, best.error, best.version, mask)
         return TagCode(text, int(best.version), best.error, _matrix(best), side, box,
-                       int(best.mask))
+                       int(best.mask), q)
     raise TagTooLong(_too_long(text, side, need, params, extent_mm))
 
 
 def _too_long(text: str, side: float, need: float, params: DesignParams,
               extent_mm: tuple[float, float]) -> str:
     """The refusal's message: the longest prefix of ``text`` that fits, or why none can."""
-    max_version = math.floor((side / need - 2 * QUIET - 17) / 4)
+    q = quiet_modules(params.shape)
+    max_version = math.floor((side / need - 2 * q - 17) / 4)
     limits = min_module_mm(params, extent_mm)
     why = {"render": f"{MIN_PX_PER_MODULE:g} px of a {params.render_res} px render",
            "lamp": f"{LAMP_BLURS:g} blurs of the {params.lamp_diameter_mm:g} mm lamp",
@@ -298,9 +311,9 @@ def _too_long(text: str, side: float, need: float, params: DesignParams,
     where = (f"on this {params.shape.replace('_', ' ')} the code's square is {side:.1f} mm and "
              f"its modules must be at least {need:.2f} mm ({why[binding]})")
     if max_version < 1:
-        return (f"tag: no QR code fits: {where}, which leaves room for fewer than the 29 "
-                "modules of the smallest code; use a larger jelly, a smaller lamp, a finer "
-                "printer or a larger render_res (the standard preset)")
+        return (f"tag: no QR code fits: {where}, which leaves room for fewer than the "
+                f"{21 + 2 * q} modules of the smallest code; use a larger jelly, a smaller lamp, "
+                "a finer printer or a larger render_res (the standard preset)")
     level = LEVELS[-1]
     lo, hi = 0, len(text)  # the longest prefix that fits is text[:lo]
     while lo < hi:
@@ -372,7 +385,7 @@ def code_image(code: TagCode, size_px: int) -> np.ndarray:
     each pixel the share of it that is lit (module edges area-averaged)."""
     from PIL import Image
 
-    grid = _lit_grid(code.matrix)
+    grid = _lit_grid(code.matrix, code.quiet)
     n = grid.shape[0]
     k = max(1, math.ceil(4 * size_px / n))
     fine = np.kron(grid, np.ones((k, k), np.float32))
@@ -527,7 +540,7 @@ def crop_code(img: np.ndarray, extent_mm: tuple[float, float], code: TagCode,
 
 def module_levels(img: np.ndarray, extent_mm: tuple[float, float], code: TagCode
                   ) -> np.ndarray:
-    """(n + 2 QUIET)^2: the light at each module's centre (the quiet zone's included) of a
+    """(n + 2 quiet)^2: the light at each module's centre (the quiet zone's included) of a
     render over ``extent_mm``, blurred as every figure is (``metrics.judged``), over the lit
     modules' median."""
     from scipy import ndimage
@@ -538,13 +551,13 @@ def module_levels(img: np.ndarray, extent_mm: tuple[float, float], code: TagCode
     h, w = a.shape
     ex, ey = extent_mm
     x0, y0, x1, y1 = code.box_mm
-    n = code.modules + 2 * QUIET
+    n = code.modules + 2 * code.quiet
     t = (np.arange(n) + 0.5) / n
     cols = (x0 + t * (x1 - x0) + ex / 2) / ex * w - 0.5
     rows = (ey / 2 - (y1 - t * (y1 - y0))) / ey * h - 0.5
     rr, cc = np.meshgrid(rows, cols, indexing="ij")
     v = ndimage.map_coordinates(a, [rr, cc], order=1, mode="nearest")
-    lit = float(np.median(v[_lit_grid(code.matrix) > 0.5]))
+    lit = float(np.median(v[_lit_grid(code.matrix, code.quiet) > 0.5]))
     return v / lit if lit > 0 else np.zeros_like(v)
 
 
@@ -552,13 +565,13 @@ def faint_modules(img: np.ndarray, extent_mm: tuple[float, float], code: TagCode
     """How many modules of a render are faint: lit ones under FAINT_LIT of the lit modules'
     median, dark ones over FAINT_DARK of it (``module_levels``)."""
     v = module_levels(img, extent_mm, code)
-    lit = _lit_grid(code.matrix) > 0.5
+    lit = _lit_grid(code.matrix, code.quiet) > 0.5
     return int(((lit & (v < FAINT_LIT)) | (~lit & (v > FAINT_DARK))).sum())
 
 
 def grid_modules(code: TagCode) -> int:
     """The modules ``faint_modules`` looks at: the symbol's and its quiet zone's."""
-    return (code.modules + 2 * QUIET) ** 2
+    return (code.modules + 2 * code.quiet) ** 2
 
 
 def checks_faint(params: DesignParams, code: TagCode, px_per_module: float,
@@ -641,7 +654,8 @@ def read_block(code: TagCode, params: DesignParams, reads: dict[str, dict[str, A
     faint = {k: r["faint_modules"] for k, r in reads.items()
              if too_faint(r.get("faint_modules", 0), code)}
     if faint:
-        other = next_readable_mask(code.text, code.error, code.version, (code.mask,))
+        other = next_readable_mask(code.text, code.error, code.version, (code.mask,),
+                                   code.quiet)
         total = grid_modules(code)
         summary += (" WARNING: " + "; ".join(f"{n} of its {total} modules are faint in the {k} "
                                            "render" for k, n in faint.items())
@@ -654,7 +668,7 @@ def read_block(code: TagCode, params: DesignParams, reads: dict[str, dict[str, A
                     else " Under the other lamps tried it does not read.")
     return {
         "text": code.text, "version": code.version, "error_correction": code.error,
-        "modules": code.modules, "quiet_zone_modules": QUIET,
+        "modules": code.modules, "quiet_zone_modules": code.quiet,
         "module_mm": round(code.module_mm, 3), "side_mm": round(code.side_mm, 2),
         "box_mm": [round(v, 2) for v in code.box_mm], "min_module_mm": limits,
         "declared_lamp_mm": params.lamp_diameter_mm, "reader": "zxing-cpp",

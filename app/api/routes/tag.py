@@ -35,7 +35,7 @@ def tag_preview(request: Request,
                 picture_aspect: float | None = Query(None, gt=0.05, lt=20.0)) -> Response:
     from PIL import Image
 
-    from worker.engine.tag import QUIET, code_image, plan_tag
+    from worker.engine.tag import code_image, plan_tag
 
     fields = {k: v for k, v in request.query_params.items()
               if k not in ("text", "picture_aspect")}
@@ -45,7 +45,7 @@ def tag_preview(request: Request,
     except ValueError as exc:
         raise RequestValidationError([{**error("text", str(exc), text),
                                        "loc": ["query", "text"]}]) from None
-    n = code.modules + 2 * QUIET
+    n = code.modules + 2 * code.quiet
     px = n * max(1, MAX_PREVIEW_PX // n)
     img = Image.fromarray((code_image(code, px) * 255 + 0.5).astype("uint8"))
     buf = io.BytesIO()
