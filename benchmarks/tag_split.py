@@ -80,8 +80,9 @@ def main(argv: list[str] | None = None) -> int:
         r = split(out, a.seed)
         print(json.dumps(r))
         for name, f in r["parts"].items():
-            print(f"  {name}: SSIM {f['ssim']:.3f} (perfect with these rays {f['perfect_ssim']:.3f});"
-                  f" light {f['light_share']:.3f} of the extent's (target {f['target_share']:.3f})")
+            print(f"  {name}: SSIM {f['ssim']:.3f} (perfect with these rays "
+                  f"{f['perfect_ssim']:.3f}); light {f['light_share']:.3f} of the extent's "
+                  f"(target {f['target_share']:.3f})")
     return 0
 
 

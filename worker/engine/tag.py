@@ -41,13 +41,11 @@ import numpy as np
 
 from .params import DesignParams
 
-# Modules of lit quiet zone around the code: ISO/IEC 18004's four, and on the shapes of
-# QUIET_BY_SHAPE half that, for modules an eighth larger in the same square (the hemisphere's
-# URL 1.75 -> 1.96 mm). Both readers read it as is and through a phone capture; the judge's
-# URL reads of 12 at 4 -> 2 (benchmarks/tags.py, benchmarks/results-tags/after-quiet):
-# hemisphere, seeds 1-9, mean 11.1 (3 of 9 all 12) -> 11.8 (7 of 9); prism, seeds 1-5, 10.6
-# -> 11.8. The cube keeps four: its code fills its top to the edge, and at 2 its URL read 10,
-# 11, 12 (seeds 1-3) against 12, 12, 12.
+# Modules of lit quiet zone around the code (``quiet_modules``): ISO/IEC 18004's four, and
+# half that on the shapes of QUIET_BY_SHAPE, whose code's square lies inside the lit region:
+# there both readers read it, and the larger modules in the same square read more often. The
+# cube's code fills its top to the edge and reads less often at two
+# (benchmarks/results-tags/after-quiet).
 QUIET = 4
 QUIET_BY_SHAPE = {"hemisphere": 2, "rectangular_prism": 2}
 LEVELS = ("H", "Q", "M")  # error-correction levels tried, most robust first (L: too weak)
@@ -579,11 +577,9 @@ def checks_faint(params: DesignParams, code: TagCode, px_per_module: float,
     """Whether a design's optimiser looks for a faint code (``FAINT_CHECK``): no mask named,
     a code alone (a square ``extent_mm``), a shape of FAINT_CHECK_SHAPES, its picture at
     ``px_per_module`` resolving the modules. A code beside a picture is never drawn again:
-    the check was measured on codes alone. Beside the heart the short code's design (5.1 px a
-    module) left 115 of its 625 modules faint at the check, 28 times the check's limit, and
-    the picture + code designs tried end with 86-159 faint whatever their mask
-    (benchmarks/results-tags/after-quiet): there the check cannot tell one mask from another,
-    and would start every such design again."""
+    the check was measured on codes alone, and beside a picture a code leaves many times the
+    check's share faint whatever its mask (benchmarks/results-tags/after-quiet), so the check
+    cannot tell one mask from another there."""
     ex, ey = extent_mm
     return (params.tag_mask is None and _square(ex / ey) and params.shape in FAINT_CHECK_SHAPES
             and px_per_module >= FAINT_CHECK_MIN_PX)
