@@ -159,6 +159,23 @@ def test_code_alone_takes_the_whole_square_lit_region():
         pytest.approx(tag.tag_extent(short, 1.0))
 
 
+def test_picture_beside_a_code_sees_its_printed_top_on_the_grid():
+    """The last level's printed view of a picture beside a code on the hemisphere (standard,
+    fdm-0.1: 0.49 rays a cell of the 0.1 mm grid) is the verification's grid, not the
+    staircase model on the facets; a view of the draft preset's rays (64 px, 4 a pixel)
+    keeps that model."""
+    from worker.engine import design
+    from worker.engine.pipeline.plan import plan
+    from worker.engine.render.printed import grid_cells
+
+    prm = DesignParams.from_preset("standard", tag=URL)
+    p = plan(tag.design_target(np.ones((64, 64)), prm), prm)
+    rays = p.params.spp * p.image_hw[0] * p.image_hw[1]
+    assert 0.25 <= rays / grid_cells(p.shape) < 0.5
+    assert design._grid_model(p, p.image_hw, p.params.spp, p.print_block)
+    assert not design._grid_model(p, (32, 64), 4, p.print_block)
+
+
 def test_hemisphere_tag_starts_where_the_modules_are_resolved():
     """A tag's design on the hemisphere makes one coarse-to-fine step (its first level's
     picture is 128 px, over 3 px a module of this URL's code), the same iterations; the cube,

@@ -48,6 +48,7 @@ T = TypeVar("T")
 
 CHECKPOINT = "checkpoint.npz"
 OT_MAX_RES = 128
+GRID_MIN_RAYS_PER_CELL = 0.25  # rays a cell, at least, for the grid model (_grid_model)
 
 
 STAGES = ("start", "init", "optimize", "export", "verify", "verify_printed", "dessert",
@@ -791,14 +792,18 @@ def _make_renderer(p: Plan, extent_mm: tuple[float, float], hw: tuple[int, int],
 def _grid_model(p: Plan, hw: tuple[int, int], spp: int, block: dict | None) -> bool:
     """Whether the printed view is the verification's own grid (``PrintedGridRenderer``):
     for standing layers (upright ones are not linear in the heights) when the view traces at
-    least one ray for every two of the grid's cells. It samples every cell, so a view of
-    fewer rays (the draft preset) would pay for the rays it did not ask for; those keep the
-    smooth surface's model."""
+    least GRID_MIN_RAYS_PER_CELL rays for each of the grid's cells. Its chain from the mesh
+    to the grid's heights runs through every cell whatever the rays, so a view of far fewer
+    rays (the draft preset: 0.02 a cell on the hemisphere) would pay for the cells it does
+    not sample; those keep the staircase model on the facets or the smooth surface. A
+    picture beside a code on the hemisphere (standard: 0.49 a cell) is on the grid: on the
+    facets' model its optimiser's picture correlated 0.90 with the printed and finished
+    render of its design, on the grid 0.97 (benchmarks/results-tags/after-grid)."""
     from .render.printed import grid_cells
 
     if block is None or block["layer_axis"] == "z" or not changes_top(block):
         return False
-    return spp * hw[0] * hw[1] >= 0.5 * grid_cells(p.shape)
+    return spp * hw[0] * hw[1] >= GRID_MIN_RAYS_PER_CELL * grid_cells(p.shape)
 
 
 def _finish_smooths_facets(p: Plan) -> bool:

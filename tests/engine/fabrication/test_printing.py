@@ -292,6 +292,30 @@ def test_printed_grid_renderer_sees_what_the_verification_renders() -> None:
     assert r_grid > r_smooth + 0.05, f"grid {r_grid:.3f} vs smooth {r_smooth:.3f}"
 
 
+def test_printed_grid_renderer_with_fewer_rays_than_cells_traces_only_those() -> None:
+    """A view of under a ray a cell (a picture beside a code on the hemisphere: 0.49) traces
+    the rays it asks for, each for its own run of cells, and renders the same picture as a
+    view of several rays a cell: the same light, and the mean of its sample sets correlates
+    with the other's render as closely as their noise allows."""
+    from worker.engine.checks.metrics import pearson
+    from worker.engine.render.facetrender import PrintedGridRenderer
+
+    shape = Shape.make("hemisphere", (40.0,))
+    block = get_printer("fdm-0.1").print_block(shape)
+    ny, nx = shape.grid_shape(96)
+    h = np.random.default_rng(5).normal(0.0, 0.15, (ny, nx))
+    extent, hw = (26.0, 26.0), (48, 48)
+    many = PrintedGridRenderer(shape, 200.0, 1.35, extent, hw, 256, 192, block, seed=1)
+    few = PrintedGridRenderer(shape, 200.0, 1.35, extent, hw, 16, 192, block, seed=2)
+    assert many.per_cell == 5.0 and few.per_cell < 0.5
+    assert few._samples == 16 * 48 * 48  # not one a cell
+    a = many.render(h).numpy()
+    sets = [few.render(h).numpy() for _ in range(16)]
+    assert float(np.mean(sets, 0).sum()) == pytest.approx(float(a.sum()), rel=0.01)
+    assert pearson(np.mean(sets, 0), a) > 0.98
+    assert pearson(sets[0], a) < 0.95  # one set alone is noisier: the mean is what agrees
+
+
 @pytest.mark.slow
 def test_design_reports_its_print_block_and_printed_pictures(tmp_path) -> None:
     from worker.engine.design import design

@@ -197,10 +197,13 @@ class PrintedGridRenderer(FacetRenderer):
     photograph on the hemisphere the optimiser's own picture correlated 0.88 with the
     printed and finished render of its design (this renderer: see the commit).
 
-    The grid's cells are sampled alike, ``per_cell`` samples each (about the preset's rays),
-    jittered anew every call: a sample uniform in the cell's parameter square falls in one of
-    its two triangles and carries that triangle's area vector, times two (each triangle is
-    drawn half the time), so distorted cells on the hemisphere's rim stay unbiased.
+    The grid's cells are sampled alike, ``per_cell`` samples each (the preset's rays over the
+    cells), jittered anew every call: a sample uniform in the cell's parameter square falls
+    in one of its two triangles and carries that triangle's area vector, times two (each
+    triangle is drawn half the time), so distorted cells on the hemisphere's rim stay
+    unbiased. With fewer rays than cells (``per_cell`` under 1) each sample draws one cell of
+    its own run of 1 / ``per_cell`` cells and carries their share, so the view traces the rays
+    it asks for and no more.
     """
 
     def __init__(self, shape: Shape, light_height_mm: float, ior: float,
@@ -271,9 +274,16 @@ class PrintedGridRenderer(FacetRenderer):
         return self._cells_and_validity[1]
 
     @property
-    def per_cell(self) -> int:
+    def per_cell(self) -> float:
+        """Samples a cell: a whole number when the rays are at least the cells, else their
+        fraction of the cells (see the class)."""
         H, W = self.rays_hw
-        return max(1, round(self.spp * H * W / len(self._quads)))
+        per = self.spp * H * W / len(self._quads)
+        return float(round(per)) if per >= 1 else per
+
+    @property
+    def _samples(self) -> int:
+        return max(1, round(len(self._quads) * self.per_cell))
 
     def _incident_estimate(self) -> tuple[int, float]:
         """(samples, flux in W) striking the undisplaced grid's lit triangles (at their
@@ -287,7 +297,7 @@ class PrintedGridRenderer(FacetRenderer):
             cosN = np.maximum(-np.einsum("ij,ij->i", D, N), 0.0)
             flux += float(np.sum(self._valid[:, k] * INTENSITY_W_PER_SR * cosN
                                  / np.linalg.norm(D, axis=1) ** 3))
-        return int(len(q) * self.per_cell), flux
+        return self._samples, flux
 
     def _vertices(self, h):
         """The grid's vertices: the mesh met at the layer points, finished, the rim held."""
@@ -312,15 +322,23 @@ class PrintedGridRenderer(FacetRenderer):
         mi, dr = self.mi, self.dr
         h, key = self._inputs(h, sample_set, key)
         (qa, qb, qc, qd), valid_abc, valid_acd = self._dev_quads
-        n_cells, per = len(self._quads), self.per_cell
-        idx = dr.arange(mi.UInt32, n_cells * per)
-        cell = idx // per
+        n_cells, n = len(self._quads), self._samples
+        idx = dr.arange(mi.UInt32, n)
         if self._jitter:
             u = mi.sample_tea_float32(idx, key, 4)
             t = mi.sample_tea_float32(idx, key + 1, 4)
         else:
             u = t = mi.Float(0.5)
-        s = (mi.Float(idx - cell * per) + u) * (1.0 / per)  # stratified along the columns
+        if n >= n_cells:
+            per = n // n_cells
+            cell = idx // per
+            s = (mi.Float(idx - cell * per) + u) * (1.0 / per)  # stratified along the columns
+        else:  # one cell of the sample's own run of n_cells / n
+            pick = mi.sample_tea_float32(idx, key + 2, 4) if self._jitter else mi.Float(0.5)
+            at = (mi.Float64(idx) + mi.Float64(pick)) * (n_cells / n)  # exact past 2^24
+            cell = dr.minimum(mi.UInt32(at), n_cells - 1)
+            s = u
+        per = n / n_cells
         V = self._vertices(h)
         a = dr.gather(mi.Vector3f, V, dr.gather(mi.UInt32, qa, cell))
         b = dr.gather(mi.Vector3f, V, dr.gather(mi.UInt32, qb, cell))
