@@ -293,9 +293,9 @@ def test_printed_grid_renderer_sees_what_the_verification_renders() -> None:
 
 
 def test_printed_grid_renderer_with_fewer_rays_than_cells_traces_only_those() -> None:
-    """A view of under a ray a cell (a picture beside a code on the hemisphere: 0.49) traces
-    the rays it asks for, each for its own run of cells, and renders the same picture as a
-    view of several rays a cell: the same light, and the mean of its sample sets correlates
+    """A view of under half a ray a cell (a picture beside a code on the hemisphere: 0.49)
+    traces the rays it asks for, each for its own run of cells, and renders the same picture
+    as a view of several rays a cell: the same light, and the mean of its sample sets correlates
     with the other's render as closely as their noise allows."""
     from worker.engine.checks.metrics import pearson
     from worker.engine.render.facetrender import PrintedGridRenderer
@@ -309,6 +309,10 @@ def test_printed_grid_renderer_with_fewer_rays_than_cells_traces_only_those() ->
     few = PrintedGridRenderer(shape, 200.0, 1.35, extent, hw, 16, 192, block, seed=2)
     assert many.per_cell == 5.0 and few.per_cell < 0.5
     assert few._samples == 16 * 48 * 48  # not one a cell
+    # from half a ray a cell (a square picture on the hemisphere: 0.97), one a cell as before
+    square = PrintedGridRenderer(shape, 200.0, 1.35, extent, hw, 44, 192, block)
+    assert 0.5 < 44 * 48 * 48 / len(square._quads) < 1 and square.per_cell == 1.0
+    assert square._samples == len(square._quads)
     a = many.render(h).numpy()
     sets = [few.render(h).numpy() for _ in range(16)]
     assert float(np.mean(sets, 0).sum()) == pytest.approx(float(a.sum()), rel=0.01)

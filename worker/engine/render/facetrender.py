@@ -201,9 +201,9 @@ class PrintedGridRenderer(FacetRenderer):
     cells), jittered anew every call: a sample uniform in the cell's parameter square falls
     in one of its two triangles and carries that triangle's area vector, times two (each
     triangle is drawn half the time), so distorted cells on the hemisphere's rim stay
-    unbiased. With fewer rays than cells (``per_cell`` under 1) each sample draws one cell of
-    its own run of 1 / ``per_cell`` cells and carries their share, so the view traces the rays
-    it asks for and no more.
+    unbiased. With under half a ray a cell (``per_cell`` under 1) each sample draws one cell
+    of its own run of 1 / ``per_cell`` cells and carries their share, so the view traces the
+    rays it asks for and no more.
     """
 
     def __init__(self, shape: Shape, light_height_mm: float, ior: float,
@@ -275,11 +275,11 @@ class PrintedGridRenderer(FacetRenderer):
 
     @property
     def per_cell(self) -> float:
-        """Samples a cell: a whole number when the rays are at least the cells, else their
-        fraction of the cells (see the class)."""
+        """Samples a cell: the rays over the cells rounded to a whole number, at least 1,
+        from half a ray a cell; under that their fraction of the cells (see the class)."""
         H, W = self.rays_hw
         per = self.spp * H * W / len(self._quads)
-        return float(round(per)) if per >= 1 else per
+        return float(max(1, round(per))) if per >= 0.5 else per
 
     @property
     def _samples(self) -> int:
