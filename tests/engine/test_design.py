@@ -211,6 +211,19 @@ def test_caustic_of_the_exported_mesh_shows_the_target(finished):
     assert result["optimizer_vs_mesh"]["correlation"] > 0.6, result["optimizer_vs_mesh"]
 
 
+def test_optimizer_vs_mesh_follows_the_figures_convention(finished):
+    """The optimiser's picture against the exported mesh's is correlated as every figure
+    is: both blurred 1 px (``metrics.judged``), not pixel by pixel through their noise."""
+    from worker.engine.checks.metrics import judged, pearson
+
+    out, result, _ = finished
+    internal = np.load(out / "checkpoint.npz")["internal"]
+    caustic = np.load(out / "caustic.npy")
+    want = pearson(judged(internal), judged(caustic))
+    assert result["optimizer_vs_mesh"]["correlation"] == pytest.approx(want, abs=1e-4)
+    assert want - pearson(internal, caustic) > 0.005, "the noise the blur looks past"
+
+
 def test_mesh_aware_last_level_fits_the_printed_facets(tmp_path):
     """A coarse mesh (24 vertices across) under a finer heightmap: optimised on the smooth
     surface, the printed facets' picture drifts from the optimiser's; optimised on the facets
@@ -224,8 +237,10 @@ def test_mesh_aware_last_level_fits_the_printed_facets(tmp_path):
         runs[aware] = design(ring_target(), params, tmp_path / str(aware))
     smooth, facets = runs[False], runs[True]
     assert facets["optimizer_vs_mesh"]["correlation"] > 0.97, facets["optimizer_vs_mesh"]
-    assert (facets["optimizer_vs_mesh"]["correlation"]
-            > smooth["optimizer_vs_mesh"]["correlation"] + 0.04)
+    # both pictures blurred 1 px, as every figure: the facets' disagreement (1 - r) is a
+    # small part of the smooth surface's
+    assert (1 - facets["optimizer_vs_mesh"]["correlation"]
+            < 0.25 * (1 - smooth["optimizer_vs_mesh"]["correlation"]))
     assert facets["fidelity"]["correlation"] > smooth["fidelity"]["correlation"]
 
 

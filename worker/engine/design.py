@@ -21,7 +21,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from . import images
-from .checks.metrics import JUDGE_BLUR_PX, ceiling, judged_figures, pearson, stray_light
+from .checks.metrics import JUDGE_BLUR_PX, ceiling, judged, judged_figures, pearson, stray_light
 from .fabrication.printers import changes_top
 from .files import FILES, atomic_write
 from .geometry.shapes import resample_heightmap
@@ -696,9 +696,10 @@ def _result(run: _Run, start: Start, opt: Optimised, exported: Exported, verifie
         "tolerance": tol,
         "dessert": dessert,
         "optimizer_vs_mesh": {
-            "correlation": round(pearson(internal, caustic), 4),
-            "vs_printed_finished": round(pearson(internal, printed.finished), 4)
-            if printed is not None else None,
+            # the figures' one convention: both pictures blurred as judged_figures blurs
+            "correlation": round(pearson(judged(internal), judged(caustic)), 4),
+            "vs_printed_finished": round(pearson(judged(internal), judged(printed.finished)),
+                                         4) if printed is not None else None,
             "optimizer_sees": opt.sees,
             "optimizer_fidelity": judged_figures(internal, p.target),
         },
