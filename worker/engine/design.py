@@ -798,8 +798,8 @@ def _grid_model(p: Plan, hw: tuple[int, int], spp: int, block: dict | None) -> b
     rays (the draft preset: 0.02 a cell on the hemisphere) would pay for the cells it does
     not sample; those keep the staircase model on the facets or the smooth surface. A
     picture beside a code on the hemisphere (standard: 0.49 a cell) is on the grid: on the
-    facets' model its optimiser's picture correlated 0.90 with the printed and finished
-    render of its design, on the grid 0.97 (benchmarks/results-tags/after-grid)."""
+    facets' model its optimiser's picture correlated 0.90 pixel by pixel with the printed
+    and finished render of its design, on the grid 0.97 (benchmarks/results-tags/after-grid)."""
     from .render.printed import grid_cells
 
     if block is None or block["layer_axis"] == "z" or not changes_top(block):
