@@ -661,6 +661,7 @@ def _result(run: _Run, start: Start, opt: Optimised, exported: Exported, verifie
     """result.json's figures (``_Run.finish`` adds the times and the files)."""
     p, prm = run.p, run.p.params
     state, caustic, internal = opt.state, verified.caustic, opt.internal
+    seen = judged(internal)
     heights = (float(state.heightmap.min()), float(state.heightmap.max()))
     return {
         "version": RESULT_VERSION,
@@ -697,9 +698,9 @@ def _result(run: _Run, start: Start, opt: Optimised, exported: Exported, verifie
         "dessert": dessert,
         "optimizer_vs_mesh": {
             # the figures' one convention: both pictures blurred as judged_figures blurs
-            "correlation": round(pearson(judged(internal), judged(caustic)), 4),
-            "vs_printed_finished": round(pearson(judged(internal), judged(printed.finished)),
-                                         4) if printed is not None else None,
+            "correlation": round(pearson(seen, judged(caustic)), 4),
+            "vs_printed_finished": round(pearson(seen, judged(printed.finished)), 4)
+            if printed is not None else None,
             "optimizer_sees": opt.sees,
             "optimizer_fidelity": judged_figures(internal, p.target),
         },
@@ -797,9 +798,8 @@ def _grid_model(p: Plan, hw: tuple[int, int], spp: int, block: dict | None) -> b
     to the grid's heights runs through every cell whatever the rays, so a view of far fewer
     rays (the draft preset: 0.02 a cell on the hemisphere) would pay for the cells it does
     not sample; those keep the staircase model on the facets or the smooth surface. A
-    picture beside a code on the hemisphere (standard: 0.49 a cell) is on the grid: on the
-    facets' model its optimiser's picture correlated 0.90 pixel by pixel with the printed
-    and finished render of its design, on the grid 0.97 (benchmarks/results-tags/after-grid)."""
+    picture beside a code on the hemisphere (standard: 0.49 a cell) is on the grid, whose
+    picture is the printed render's (benchmarks/results-tags/after-grid)."""
     from .render.printed import grid_cells
 
     if block is None or block["layer_axis"] == "z" or not changes_top(block):

@@ -330,9 +330,9 @@ class PrintedGridRenderer(FacetRenderer):
         else:
             u = t = mi.Float(0.5)
         if n >= n_cells:
-            per = n // n_cells
-            cell = idx // per
-            s = (mi.Float(idx - cell * per) + u) * (1.0 / per)  # stratified along the columns
+            whole = n // n_cells
+            cell = idx // whole
+            s = (mi.Float(idx - cell * whole) + u) * (1.0 / whole)  # stratified along columns
         else:  # one cell of the sample's own run of n_cells / n
             pick = mi.sample_tea_float32(idx, key + 2, 4) if self._jitter else mi.Float(0.5)
             at = (mi.Float64(idx) + mi.Float64(pick)) * (n_cells / n)  # exact past 2^24
