@@ -99,6 +99,10 @@ def test_flat_slab_matches_analytic_flux_and_is_uniform():
     assert r.incident_flux == pytest.approx(omega, rel=0.01)
     assert r.flux_on_plate > 0.9 * r.incident_flux  # ~Fresnel-transmitted share
     assert r.rays >= 64 * 32 * 32
+    # every ray carries ray_flux: the fluxes are whole numbers of rays, at most all of them
+    for flux in (r.incident_flux, r.flux_on_plate):
+        n = flux / r.ray_flux
+        assert abs(n - round(n)) < 1e-3 * n and 0 < n <= r.rays
     again = render_mesh_caustic(m.vertices, m.faces, LIGHT, IOR, (30, 30), (32, 32), 64, seed=3)
     np.testing.assert_array_equal(again.image, r.image)
 

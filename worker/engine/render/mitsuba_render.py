@@ -62,6 +62,7 @@ class CausticRender:
     rays: int
     seconds: float
     also: np.ndarray | None = None  # the same landings over ``render(also=)``'s square
+    ray_flux: float = 0.0  # the flux each ray carries (W): a figure over it counts rays
 
 
 # --- helpers -------------------------------------------------------------------------------
@@ -416,7 +417,8 @@ class MeshScene:
                              flux_in_extent=float(image.sum()), flux_on_plate=plate,
                              rays=k * k, seconds=time.perf_counter() - t0,
                              also=None if second is None
-                             else np.asarray(second, np.float64).reshape(ar, ac))
+                             else np.asarray(second, np.float64).reshape(ar, ac),
+                             ray_flux=2.0 * math.pi * (1.0 - cos_max) / (k * k))
 
 
 def render_mesh_caustic(vertices: np.ndarray, faces: np.ndarray, light_height_mm: float,
