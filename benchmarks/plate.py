@@ -2,9 +2,8 @@
 """The whole plate per shape and kind of picture: designs each case with the CLI (a whole
 process, as a user runs it) and judges its ``jelly.stl`` with ``plate_judge`` (an
 independent 4M-ray render over the footprint plus 10 %): the share of the light in the
-picture, the peak around it, SSIM and correlation on the picture, the same as printed
-and finished with ``--printed``, and what a perfect caustic scores: noise-free, and drawn by
-the judge's own rays (``plate_judge``'s ``noise_ceiling_ssim``).
+picture, the peak around it, SSIM and correlation on the picture, and the same as printed
+and finished with ``--printed``.
 
     python benchmarks/plate.py [--cases ring:hemisphere,cat:rectangular_prism,...]
         [--preset standard] [--printed] [--out benchmarks/out/plate] [--extra "--seed 1"]
@@ -82,13 +81,11 @@ def main(argv: list[str] | None = None) -> int:
                        printed_in_picture=pr["in_picture"])
         rows.append(row)
         print(json.dumps(row), flush=True)
-    head = ("| case | in picture | around, peak | SSIM / r | ceiling SSIM, noise-free / "
-            "the judge's rays | printed SSIM / r | picture width | wall |\n"
-            "|---|---|---|---|---|---|---|---|\n")
+    head = ("| case | in picture | around, peak | SSIM / r | ceiling SSIM | printed SSIM / r "
+            "| picture width | wall |\n|---|---|---|---|---|---|---|---|\n")
     body = "".join(
         f"| {r['case']} | {r['in_picture']:.2f} | {r['around_peak']:.2f} | "
-        f"{r['ssim']:.3f} / {r['correlation']:.3f} | {r['ceiling_ssim']:.3f} / "
-        f"{r['noise_ceiling_ssim']:.3f} | "
+        f"{r['ssim']:.3f} / {r['correlation']:.3f} | {r['ceiling_ssim']:.3f} | "
         + (f"{r['printed_ssim']:.3f} / {r['printed_correlation']:.3f}" if a.printed else "-")
         + f" | {r['picture_width']:.2f} | {r['wall_s']:.0f} s |\n" for r in rows)
     (a.out / "plate.md").write_text(head + body)

@@ -15,9 +15,7 @@ For each design folder (written by ``edible-caustics design``) it prints and ret
   pixels where the target is brighter than half its white);
 * ``ssim`` and ``correlation`` of the extent's crop against ``target.png``, blurred 1 px
   (``metrics.fidelity``), and the ceiling: the target itself blurred 1 px;
-* ``noise_ceiling_ssim`` and ``noise_ceiling_correlation``: what a perfect caustic scores
-  under this judge's own rays: every ray that came through the jelly landing in the
-  picture as the target's light (``metrics.shot_noise_ceiling``);
+* ``landings``: how many of its rays came through the jelly onto the plate;
 * ``picture_width``: the extent's width over the footprint's.
 
 ``--printed`` renders the top as printed and finished (``verify.measured_top``: the
@@ -60,7 +58,7 @@ def judge(out: Path, rays: float = 4e6, seed: int = 7, printed: bool = False,
           lamp_mm: float | None = None, png: Path | None = None) -> dict:
     from scipy import ndimage
 
-    from worker.engine.checks.metrics import fidelity, shot_noise_ceiling
+    from worker.engine.checks.metrics import fidelity
     from worker.engine.geometry.mesh import read_stl
     from worker.engine.render.mitsuba_render import MeshScene
 
@@ -99,7 +97,6 @@ def judge(out: Path, rays: float = 4e6, seed: int = 7, printed: bool = False,
     lit_level = float(blurred[r0:r0 + H, c0:c0 + W][lit].mean())
     fid = fidelity(crop, target, blur_px=1.0)
     ceiling = fidelity(target, target, blur_px=1.0)
-    noisy = shot_noise_ceiling(target, r.flux_on_plate / r.ray_flux)
     figures = {
         "design": out.name,
         "shape": prm["shape"],
@@ -108,7 +105,6 @@ def judge(out: Path, rays: float = 4e6, seed: int = 7, printed: bool = False,
         "around_peak": round(float(np.percentile(blurred[~inside], 99)) / lit_level, 3),
         "ssim": round(fid["ssim"], 4), "correlation": round(fid["correlation"], 4),
         "ceiling_ssim": round(ceiling["ssim"], 4),
-        "noise_ceiling_ssim": noisy["ssim"], "noise_ceiling_correlation": noisy["correlation"],
         "landings": round(r.flux_on_plate / r.ray_flux),
         "picture_width": round(extent[0] / foot[0], 3),
         "rays": r.rays, "printed": printed, "lamp_mm": lamp,

@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from benchmarks.tags import CASES, PICTURE
     from worker.engine import images
-    from worker.engine.checks.metrics import fidelity, shot_noise_ceiling
+    from worker.engine.checks.metrics import fidelity
     from worker.engine.design import plan
     from worker.engine.params import DesignParams
     from worker.engine.tag import design_target
@@ -55,11 +55,14 @@ def main(argv: list[str] | None = None) -> int:
                "noise_free": {k: round(v, 4) for k, v in fidelity(light, t).items()},
                "noise_free_blur1px": {k: round(v, 4)
                                       for k, v in fidelity(light, t, blur_px=1.0).items()}}
-        figs = [fidelity(np.random.default_rng(seed).poisson(light * JUDGE_RAYS_PER_PX)
-                         .astype(np.float64), t) for seed in range(SEEDS)]
-        row["shot_noise"] = {k: round(float(np.mean([f[k] for f in figs])), 4)
-                             for k in ("ssim", "correlation")}
-        row["shot_noise_blur1px"] = shot_noise_ceiling(t, JUDGE_RAYS_PER_PX * t.size, SEEDS)
+        for blur in (0.0, 1.0):
+            figs = []
+            for seed in range(SEEDS):
+                counts = np.random.default_rng(seed).poisson(light * JUDGE_RAYS_PER_PX)
+                figs.append(fidelity(counts.astype(np.float64), t, blur_px=blur))
+            key = "shot_noise" + ("_blur1px" if blur else "")
+            row[key] = {k: round(float(np.mean([f[k] for f in figs])), 4)
+                        for k in ("ssim", "correlation")}
         rows.append(row)
         print(f"{name}: {p.image_hw[1]}x{p.image_hw[0]} px; perfect caustic, noise-free "
               f"SSIM {row['noise_free']['ssim']:.3f}; at {JUDGE_RAYS_PER_PX} rays a pixel "

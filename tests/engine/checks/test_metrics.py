@@ -10,7 +10,7 @@ from scipy import ndimage
 from skimage.metrics import structural_similarity
 
 from worker.engine.checks import metrics
-from worker.engine.checks.metrics import ceiling, judged_figures, pearson, shot_noise_ceiling, ssim
+from worker.engine.checks.metrics import ceiling, judged_figures, pearson, ssim
 
 
 def _ssim_by_hand(x: np.ndarray, y: np.ndarray, data_range: float) -> float:
@@ -80,30 +80,6 @@ def test_the_ceiling_is_what_the_blur_leaves_of_a_perfect_caustic():
     # a 1 px Gaussian keeps exp(-2 pi^2 / 4) < 1 % of a period-2 px pattern's contrast
     assert ceiling(stripes)["ssim"] < 0.5
     assert ceiling(stripes)["correlation"] < ceiling(disc)["correlation"] - 0.3
-
-
-def test_the_shot_noise_ceiling_is_a_perfect_caustic_of_finitely_many_rays():
-    """The target drawn by Poisson counts: with ever more rays it nears the noise-free
-    ceiling, with fewer it falls, and a soft photograph-like ramp falls further than a broad
-    disc at the same rays (its tones' contrast is small against the noise)."""
-    _, disc = _pair()
-    ramp = np.tile(np.linspace(0.3, 0.7, 64), (48, 1)) + 0.05 * np.sin(
-        np.arange(48)[:, None] / 2.0)
-    for t in (disc, ramp):
-        exact = ceiling(t)
-        many = shot_noise_ceiling(t, 1e4 * t.size)
-        few = shot_noise_ceiling(t, 5.0 * t.size)
-        assert abs(many["ssim"] - exact["ssim"]) < 0.01
-        assert few["ssim"] < many["ssim"] - 0.05
-        assert few["correlation"] < many["correlation"]
-    assert (shot_noise_ceiling(ramp, 5.0 * ramp.size)["ssim"]
-            < shot_noise_ceiling(disc, 5.0 * disc.size)["ssim"] - 0.1)
-    # by hand: seed 0's Poisson counts at the target's shares, scored as a render is
-    want = judged_figures(np.random.default_rng(0).poisson(
-        disc * (5.0 * disc.size / disc.sum())).astype(np.float64), disc)
-    assert shot_noise_ceiling(disc, 5.0 * disc.size, seeds=1) == want
-    with pytest.raises(ValueError, match="positive ray count"):
-        shot_noise_ceiling(disc, 0.0)
 
 
 def _ring_pair(seed: int = 0, hw: tuple[int, int] = (40, 56)) -> tuple[np.ndarray, np.ndarray]:

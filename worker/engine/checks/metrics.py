@@ -10,8 +10,6 @@ Beside each, ``ceiling``: what a perfect caustic, the target itself, scores so j
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from scipy import ndimage
 from skimage.metrics import structural_similarity
@@ -79,24 +77,6 @@ def ceiling(target: np.ndarray) -> dict[str, float]:
     itself blurred as the render is. No render can do better on average; sharp line art
     loses most to the blur, a photograph's soft tones little."""
     return judged_figures(target, target)
-
-
-def shot_noise_ceiling(target: np.ndarray, landings: float, seeds: int = 8
-                       ) -> dict[str, float]:
-    """What a perfect caustic of ``target`` scores under ``judged_figures`` when it is drawn
-    by ``landings`` rays, every one of them in the picture: the target as Poisson counts
-    (``landings`` in all, each pixel's mean its share of the target's light), blurred and
-    scored as a render is, averaged over ``seeds`` noise seeds (0 .. seeds - 1). A light
-    tracer's render of finitely many rays is at best this; ``ceiling`` is its limit for
-    ever more rays. A photograph's soft tones lose the most to the noise."""
-    t = np.asarray(target, np.float64)
-    total = float(t.sum())
-    if not (total > 0 and landings > 0 and math.isfinite(landings)):
-        raise ValueError("a shot-noise ceiling needs a lit target and a positive ray count")
-    mean = t * (float(landings) / total)
-    figs = [judged_figures(np.random.default_rng(s).poisson(mean).astype(np.float64), t)
-            for s in range(seeds)]
-    return {k: round(float(np.mean([f[k] for f in figs])), 4) for k in ("ssim", "correlation")}
 
 
 def stroke_distance(target: np.ndarray) -> np.ndarray:
