@@ -89,7 +89,7 @@ async function loadOptions() {
     label.dataset.hint = s.size_hint;
     box.appendChild(label);
   }
-  box.addEventListener("change", updateSizeHint);
+  box.addEventListener("change", () => { updateSizeHint(); updatePlaceholders(); });
   updateSizeHint();
 
   const printer = $("printer");
@@ -138,7 +138,12 @@ async function loadOptions() {
 
 function updatePlaceholders() {
   if (!options) return;
-  const p = options.presets[$("preset").value] || options.defaults;
+  const preset = $("preset").value;
+  const shape = document.querySelector('#shapes input:checked')?.value || "hemisphere";
+  // the preset's values for the chosen shape (the cube, the prism and the half-cylinder
+  // take a finer heightmap)
+  const p = {...(options.presets[preset] || options.defaults),
+             ...(((options.shape_presets || {})[preset] || {})[shape] || {})};
   for (const el of $("advanced").querySelectorAll("input, select")) {
     const v = p[el.name];
     const shown = v == null ? "default" : Array.isArray(v) ? v.join("x") : String(v);

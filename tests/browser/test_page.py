@@ -56,6 +56,15 @@ def test_upload_watch_and_download(server, browser, tmp_path, settings):
     assert browser.eval("[...document.getElementById('printer').options].map(o => o.value)"
                         ) == ["fdm-0.1", "fdm-0.2", "resin-0.05", "resin-0.025", "ideal"]
     assert "FDM" in browser.eval("document.getElementById('printer-summary').textContent")
+    # the advanced fields' placeholders are the chosen preset's values for the chosen shape
+    hm = "document.querySelector('[name=heightmap_res]').placeholder"
+    assert browser.eval(hm) == "256"  # the hemisphere
+    browser.eval("(i => { i.checked = true; i.dispatchEvent(new Event('change', "
+                 "{bubbles: true})); })(document.querySelector('#shapes input[value=cube]'))")
+    assert browser.eval(hm) == "512"
+    browser.eval("(i => { i.checked = true; i.dispatchEvent(new Event('change', "
+                 "{bubbles: true})); })(document.querySelector('#shapes input[value=hemisphere]'))")
+    assert browser.eval(hm) == "256"
 
     # an API error is shown in plain words
     browser.set_file("#image", image)

@@ -219,10 +219,13 @@ class DesignParams(BaseModel):
 
     @classmethod
     def from_preset(cls, name: str, **overrides: object) -> DesignParams:
-        """A preset's parameters with the given fields replaced (None values are ignored)."""
+        """A preset's parameters for its shape (``PRESETS``, then ``PRESETS_BY_SHAPE``) with
+        the given fields replaced (None values are ignored)."""
         if name not in PRESETS:
             raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
-        data = {**PRESETS[name], **{k: v for k, v in overrides.items() if v is not None}}
+        given = {k: v for k, v in overrides.items() if v is not None}
+        shape = given.get("shape", cls.model_fields["shape"].default)
+        data = {**PRESETS[name], **PRESETS_BY_SHAPE.get(name, {}).get(str(shape), {}), **given}
         return cls(preset=name, **data)  # type: ignore[arg-type]
 
 
@@ -254,4 +257,13 @@ PRESETS: dict[str, dict[str, object]] = {
         smoothing=1.0e7, crease=0.0,
         init="flat", mesh_res=256, verify_spp=256, preview_every=10, checkpoint_every=25,
     ),
+}
+
+# The cube, the prism and the half-cylinder take a finer last heightmap over one more
+# coarse-to-fine level (32 .. 512 px, not 32 .. 256), in the same time: sharper as exported
+# and as printed. The hemisphere keeps 256, where its ring lost (results-plate/levels.md).
+_FINER_TOPS = ("cube", "rectangular_prism", "half_cylinder")
+PRESETS_BY_SHAPE: dict[str, dict[str, dict[str, object]]] = {
+    name: {shape: dict(heightmap_res=512, upsampling_steps=4) for shape in _FINER_TOPS}
+    for name in ("standard", "fine")
 }

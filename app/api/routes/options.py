@@ -8,7 +8,7 @@ from app.api.deps import SettingsDep
 from core.form import SPECS
 from worker.engine.fabrication.printers import PRINTERS
 from worker.engine.geometry.shapes import DEFAULT_SIZES_MM
-from worker.engine.params import PRESETS, SHAPES, DesignParams
+from worker.engine.params import PRESETS, PRESETS_BY_SHAPE, SHAPES, DesignParams
 
 router = APIRouter(prefix="/api", tags=["options"])
 
@@ -40,6 +40,7 @@ async def options(settings: SettingsDep) -> dict:
                    for k in SHAPES},
         "presets": {name: DesignParams.from_preset(name).model_dump(mode="json")
                     for name in PRESETS},
+        "shape_presets": PRESETS_BY_SHAPE,  # what a preset sets otherwise on that shape
         "defaults": DesignParams().model_dump(mode="json"),
         "limits": {"max_upload_bytes": settings.max_upload_bytes,
                    "max_image_px": settings.max_image_px, "min_image_px": settings.min_image_px,

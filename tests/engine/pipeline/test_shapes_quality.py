@@ -245,3 +245,26 @@ def test_a_photographs_plate_reach_is_longer_than_line_arts():
         dens[r] = float(tau[row, tau.shape[1] // 2])
     assert dens[auto.PLATE_REACH_MM] == pytest.approx(1.0)
     assert dens[auto.PHOTO_PLATE_REACH_MM] < 0.9
+
+
+@pytest.mark.parametrize("preset", ["standard", "fine"])
+def test_the_box_shapes_and_the_half_cylinder_take_a_finer_heightmap(preset):
+    """standard and fine design the cube, the prism and the half-cylinder on a 512 px last
+    heightmap over four coarse-to-fine steps (32 .. 512 px), the hemisphere on 256 over
+    three; the CLI's and the API form's parameters agree, and a request's own resolution
+    wins."""
+    from core.form import build_params
+
+    for shape in ("cube", "rectangular_prism", "half_cylinder", "hemisphere"):
+        want = (256, 3) if shape == "hemisphere" else (512, 4)
+        p = DesignParams.from_preset(preset, shape=shape)
+        assert (p.heightmap_res, p.upsampling_steps) == want
+        assert p.heightmap_res >> p.upsampling_steps == 32  # the same first level
+        form = build_params({"preset": preset, "shape": shape})
+        assert (form.heightmap_res, form.upsampling_steps) == want
+    own = DesignParams.from_preset(preset, shape="cube", heightmap_res=256, upsampling_steps=3)
+    assert (own.heightmap_res, own.upsampling_steps) == (256, 3)
+    assert build_params({"preset": preset, "shape": "cube", "heightmap_res": "128"}
+                        ).heightmap_res == 128
+    draft = DesignParams.from_preset("draft", shape="cube")
+    assert (draft.heightmap_res, draft.upsampling_steps) == (64, 2)
