@@ -199,7 +199,8 @@ def test_hemisphere_tag_starts_where_the_modules_are_resolved():
     fewer = prm.model_copy(update={"upsampling_steps": 0})
     assert plan(tag.design_target(None, fewer), fewer).params == fewer.model_copy(
         update={"smoothing": tag.SMOOTHING_BY_SHAPE["hemisphere"],
-                "haze_weight": tag.HAZE_BY_SHAPE["hemisphere"]})
+                "haze_weight": tag.HAZE_BY_SHAPE["hemisphere"],
+                "dark_weight": tag.LINE_ART_DARK_WEIGHT, "plate_weight": 0.0})
     # the hemisphere's tag smooths its top more and pulls light out of its dark modules
     # harder than line art does, unless the request says how much
     from worker.engine.pipeline.auto import LINE_ART_HAZE_WEIGHT_BY_SHAPE, resolved_haze_weight
@@ -242,6 +243,40 @@ def test_picture_and_code_side_by_side():
     from worker.engine.images import resize_to
 
     assert np.corrcoef(left.ravel(), resize_to(picture, left.shape).ravel())[0, 1] > 0.95
+
+
+def test_a_picture_beside_a_code_on_the_hemisphere_lies_on_a_lit_ground():
+    """On the hemisphere the picture's part of a picture + code is drawn on a lit ground (its
+    black at tag.PICTURE_GROUND_BY_SHAPE's share of white, its white kept, its tones in
+    order); the code keeps its black modules, and reads. Other shapes keep a black ground.
+    The design then weighs its dark errors and the plate as line art's, as a code alone's,
+    not as the grey ground makes auto.line_art_share read the composed target."""
+    from worker.engine.images import resize_to
+    from worker.engine.pipeline.auto import line_art_share, resolved_dark_weight
+    from worker.engine.pipeline.plan import plan
+
+    heart = np.zeros((64, 64))
+    heart[20:44, 20:44] = 1.0
+    g = tag.PICTURE_GROUND_BY_SHAPE["hemisphere"]
+    assert 0.1 < g < 0.5
+    for shape, ground in (("hemisphere", g), ("cube", 0.0)):
+        prm = DesignParams.from_preset("standard", shape=shape, tag="JELLY-7Q")
+        target = tag.design_target(heart, prm)
+        h, w = target.shape
+        code, left = target[:, w - h:], target[:, : w - h]
+        assert left.min() == pytest.approx(ground) and left.max() == pytest.approx(1.0)
+        assert np.corrcoef(left.ravel(), resize_to(heart, left.shape).ravel())[0, 1] > 0.95
+        assert code.min() == 0.0 and tag.zxing_read(_u8(code)) == ["JELLY-7Q"]
+        p = plan(target, prm)
+        assert (p.params.dark_weight, p.params.plate_weight) == (tag.LINE_ART_DARK_WEIGHT, 0.0)
+    # the grey ground reads as a photograph's tones: without the tag's own weights the dark
+    # term would be off
+    assert line_art_share(target_h := tag.design_target(
+        heart, DesignParams.from_preset("standard", tag="JELLY-7Q"))) < 0.5
+    assert resolved_dark_weight(None, target_h) < tag.LINE_ART_DARK_WEIGHT / 2
+    own = DesignParams.from_preset("standard", tag="JELLY-7Q", dark_weight=2.0, plate_weight=0.1)
+    assert (plan(target_h, own).params.dark_weight, plan(target_h, own).params.plate_weight
+            ) == (2.0, 0.1)
 
 
 def test_read_render_says_when_it_does_not_read():

@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from .params import DesignParams
+from .pipeline.auto import LINE_ART_DARK_WEIGHT
 
 # Modules of lit quiet zone around the code (``quiet_modules``): ISO/IEC 18004's four, and
 # half that on the shapes of QUIET_BY_SHAPE, whose code's square lies inside the lit region:
@@ -109,6 +110,11 @@ SMOOTHING_BY_SHAPE = {"hemisphere": 3.0e8}
 # and timing lines is what OpenCV's decoder gives up on when it reads a render as it is
 # (benchmarks/results-tags/after-haze).
 HAZE_BY_SHAPE = {"hemisphere": 1.0}
+# With a picture, the picture's part is drawn on a lit ground of this share of its white
+# (tag_target): a black ground there asks the dome to carry the light that falls on the
+# picture's half across to the code's, 20-40 mm sideways, which its relief cannot; the light
+# left behind hazed the picture and starved the code (benchmarks/results-tags/after-ground).
+PICTURE_GROUND_BY_SHAPE = {"hemisphere": 0.3}
 
 
 class TagTooLong(ValueError):
@@ -330,7 +336,8 @@ def tag_params(params: DesignParams) -> DesignParams:
     """The parameters a tag's design runs with: ``params`` with at most the shape's
     ``UPSAMPLING_STEPS_BY_SHAPE`` coarse-to-fine steps (the same iterations, over fewer
     levels) and, unless the request sets its own, the shape's ``SMOOTHING_BY_SHAPE`` and
-    ``HAZE_BY_SHAPE``; ``params`` itself without a tag or on another shape."""
+    ``HAZE_BY_SHAPE`` and line art's dark weight and plate weight
+    (``auto.LINE_ART_DARK_WEIGHT``, 0); ``params`` itself without a tag."""
     if not params.tag:
         return params
     update: dict[str, Any] = {}
@@ -341,6 +348,12 @@ def tag_params(params: DesignParams) -> DesignParams:
         update["smoothing"] = SMOOTHING_BY_SHAPE[params.shape]
     if params.haze_weight is None and params.shape in HAZE_BY_SHAPE:
         update["haze_weight"] = HAZE_BY_SHAPE[params.shape]
+    # a code is line art, whatever a lit ground beside it makes of the composed target's
+    # tones (auto.line_art_share reads a picture's grey ground as a photograph's)
+    if params.dark_weight is None:
+        update["dark_weight"] = LINE_ART_DARK_WEIGHT
+    if params.plate_weight is None:
+        update["plate_weight"] = 0.0
     return params.model_copy(update=update) if update else params
 
 
@@ -394,7 +407,9 @@ def code_image(code: TagCode, size_px: int) -> np.ndarray:
 def tag_target(picture: np.ndarray | None, params: DesignParams) -> np.ndarray:
     """The design's target for ``params.tag``: the code alone (``picture`` None) or the
     picture (H, W in [0, 1]) with the code beside it, laid out over ``tag_extent`` as
-    ``code_box`` says; raises TagTooLong / ValueError as ``plan_tag``."""
+    ``code_box`` says, the picture's part on the shape's lit ground
+    (``picture_ground``: its black at that share of white); raises TagTooLong / ValueError
+    as ``plan_tag``."""
     aspect = None if picture is None else picture.shape[1] / picture.shape[0]
     code = plan_tag(params, aspect)
     ex, ey = tag_extent(params, aspect)
@@ -411,9 +426,17 @@ def tag_target(picture: np.ndarray | None, params: DesignParams) -> np.ndarray:
         pa = picture.shape[1] / picture.shape[0]
         fw, fh = (pw, max(1, round(pw / pa))) if pw / ph < pa else (max(1, round(ph * pa)), ph)
         pic = np.clip(resize_to(picture, (fh, fw)), 0.0, 1.0)
+        ground = picture_ground(params.shape)
+        out[:ph, :pw] = ground
         oy, ox = (ph - fh) // 2, (pw - fw) // 2
-        out[oy:oy + fh, ox:ox + fw] = pic
+        out[oy:oy + fh, ox:ox + fw] = ground + (1.0 - ground) * pic
     return out
+
+
+def picture_ground(shape: str) -> float:
+    """The lit ground under a picture beside a code, as a share of white
+    (``PICTURE_GROUND_BY_SHAPE``; 0, black, on the other shapes)."""
+    return PICTURE_GROUND_BY_SHAPE.get(shape, 0.0)
 
 
 def _code_slot(hw: tuple[int, int], extent_mm: tuple[float, float], code: TagCode
