@@ -408,8 +408,8 @@ def tag_target(picture: np.ndarray | None, params: DesignParams) -> np.ndarray:
     """The design's target for ``params.tag``: the code alone (``picture`` None) or the
     picture (H, W in [0, 1]) with the code beside it, laid out over ``tag_extent`` as
     ``code_box`` says, the picture's part on the shape's lit ground
-    (``picture_ground``: its black at that share of white); raises TagTooLong / ValueError
-    as ``plan_tag``."""
+    (``PICTURE_GROUND_BY_SHAPE``: its black at that share of white; black on the other
+    shapes); raises TagTooLong / ValueError as ``plan_tag``."""
     aspect = None if picture is None else picture.shape[1] / picture.shape[0]
     code = plan_tag(params, aspect)
     ex, ey = tag_extent(params, aspect)
@@ -426,17 +426,11 @@ def tag_target(picture: np.ndarray | None, params: DesignParams) -> np.ndarray:
         pa = picture.shape[1] / picture.shape[0]
         fw, fh = (pw, max(1, round(pw / pa))) if pw / ph < pa else (max(1, round(ph * pa)), ph)
         pic = np.clip(resize_to(picture, (fh, fw)), 0.0, 1.0)
-        ground = picture_ground(params.shape)
+        ground = PICTURE_GROUND_BY_SHAPE.get(params.shape, 0.0)
         out[:ph, :pw] = ground
         oy, ox = (ph - fh) // 2, (pw - fw) // 2
         out[oy:oy + fh, ox:ox + fw] = ground + (1.0 - ground) * pic
     return out
-
-
-def picture_ground(shape: str) -> float:
-    """The lit ground under a picture beside a code, as a share of white
-    (``PICTURE_GROUND_BY_SHAPE``; 0, black, on the other shapes)."""
-    return PICTURE_GROUND_BY_SHAPE.get(shape, 0.0)
 
 
 def _code_slot(hw: tuple[int, int], extent_mm: tuple[float, float], code: TagCode

@@ -179,9 +179,8 @@ class _Tracer:
         import drjit as dr
 
         mi = self.mi
-        omega = 2.0 * math.pi * (1.0 - cos_max)
         k = _side(n_rays)
-        w_ray = omega / (k * k)
+        w_ray = _ray_flux(n_rays, cos_max)
         w = self._opaque(w_ray)
         ctx = mi.BSDFContext(mi.TransportMode.Importance)
         incident = plate = 0.0
@@ -223,9 +222,8 @@ class _Tracer:
         import drjit as dr
 
         mi = self.mi
-        omega = 2.0 * math.pi * (1.0 - cos_max)
         k = _side(n_rays)
-        w_ray = omega / (k * k)
+        w_ray = _ray_flux(n_rays, cos_max)
         incident = plate = 0.0
         if also is not None:
             second, (aw, ah, ac, ar) = also
@@ -319,6 +317,13 @@ def _side(n_rays: int) -> int:
     """Side of the smallest square stratification with at least n_rays samples."""
     k = max(1, math.isqrt(n_rays))
     return k if k * k >= n_rays else k + 1
+
+
+def _ray_flux(n_rays: int, cos_max: float) -> float:
+    """The flux (W) each of a render's stratified rays carries: the cone's solid angle (a
+    1 W/sr lamp) over its ``_side(n_rays)`` squared rays."""
+    k = _side(n_rays)
+    return 2.0 * math.pi * (1.0 - cos_max) / (k * k)
 
 
 def _count(mask: Any) -> float:
@@ -418,7 +423,7 @@ class MeshScene:
                              rays=k * k, seconds=time.perf_counter() - t0,
                              also=None if second is None
                              else np.asarray(second, np.float64).reshape(ar, ac),
-                             ray_flux=2.0 * math.pi * (1.0 - cos_max) / (k * k))
+                             ray_flux=_ray_flux(n_rays, cos_max))
 
 
 def render_mesh_caustic(vertices: np.ndarray, faces: np.ndarray, light_height_mm: float,
