@@ -178,13 +178,20 @@ def test_picture_beside_a_code_sees_its_printed_top_on_the_grid():
 
 def test_hemisphere_tag_starts_where_the_modules_are_resolved():
     """A tag's design on the hemisphere makes one coarse-to-fine step (its first level's
-    picture is 128 px, over 3 px a module of this URL's code), the same iterations; the cube,
-    a picture without a tag and a request of fewer steps keep theirs."""
+    picture is 128 px, over 3 px a module of this URL's code), each level of a code alone of
+    as many iterations as the preset's levels (150 of standard's 600 over four, so 300), a
+    picture beside a code the preset's iterations over the two; the cube, a picture without
+    a tag and a request of fewer steps keep theirs."""
+    from worker.engine.pipeline.optimize import level_iterations
     from worker.engine.pipeline.plan import plan
 
     prm = DesignParams.from_preset("standard", tag=URL)
     p = plan(tag.design_target(None, prm), prm)
-    assert (p.params.upsampling_steps, p.params.iterations) == (1, prm.iterations)
+    assert (p.params.upsampling_steps, p.params.iterations) == (1, 300)
+    assert [len(level_iterations(k, p.params)) for k in range(2)] == \
+        [len(level_iterations(k, prm)) for k in range(2)] == [150, 150]
+    beside = plan(tag.design_target(np.ones((64, 64)), prm), prm).params
+    assert (beside.upsampling_steps, beside.iterations) == (1, prm.iterations)
     code = tag.choose_code(URL, p.params, p.extent_mm)
     first_px = p.params.render_res / 2 ** p.params.upsampling_steps
     assert code.module_mm / (max(p.extent_mm) / first_px) >= tag.MIN_PX_PER_MODULE

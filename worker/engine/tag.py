@@ -332,10 +332,12 @@ def _too_long(text: str, side: float, need: float, params: DesignParams,
             f"{lo} characters: {text[:lo]!r}")
 
 
-def tag_params(params: DesignParams) -> DesignParams:
+def tag_params(params: DesignParams, target_aspect: float) -> DesignParams:
     """The parameters a tag's design runs with: ``params`` with at most the shape's
-    ``UPSAMPLING_STEPS_BY_SHAPE`` coarse-to-fine steps (the same iterations, over fewer
-    levels) and, unless the request sets its own, the shape's ``SMOOTHING_BY_SHAPE`` and
+    ``UPSAMPLING_STEPS_BY_SHAPE`` coarse-to-fine steps (for a code alone, a target of
+    ``target_aspect`` (width / height) 1, fewer levels of as many iterations each as the
+    request's: the standard preset's 600 over four levels are 300 over two; beside a picture
+    the same iterations over fewer levels) and, unless the request sets its own, the shape's ``SMOOTHING_BY_SHAPE`` and
     ``HAZE_BY_SHAPE`` and line art's dark weight and plate weight
     (``auto.LINE_ART_DARK_WEIGHT``, 0); ``params`` itself without a tag."""
     if not params.tag:
@@ -344,6 +346,9 @@ def tag_params(params: DesignParams) -> DesignParams:
     steps = UPSAMPLING_STEPS_BY_SHAPE.get(params.shape)
     if steps is not None and params.upsampling_steps > steps:
         update["upsampling_steps"] = steps
+        if _square(target_aspect):  # a level's iterations as the request's levels have them
+            per_level = math.ceil(params.iterations / (params.upsampling_steps + 1))
+            update["iterations"] = min(params.iterations, per_level * (steps + 1))
     if params.smoothing is None and params.shape in SMOOTHING_BY_SHAPE:
         update["smoothing"] = SMOOTHING_BY_SHAPE[params.shape]
     if params.haze_weight is None and params.shape in HAZE_BY_SHAPE:

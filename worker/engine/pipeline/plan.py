@@ -56,10 +56,10 @@ def _image_hw(extent: tuple[float, float], long_side: int) -> tuple[int, int]:
 
 def plan(target: np.ndarray, params: DesignParams) -> Plan:
     """Validate a request and fix its geometry; raises ValueError with what is wrong."""
-    params = tag_params(params)  # a tag's coarse-to-fine levels (tag.py)
     target = np.asarray(target, np.float64)
     if target.ndim != 2 or min(target.shape) < 8:
         raise ValueError("the target must be a grayscale image of at least 8 x 8 pixels")
+    params = tag_params(params, target.shape[1] / target.shape[0])  # a tag's levels (tag.py)
     if not np.isfinite(target).all() or target.min() < 0:
         raise ValueError("the target has invalid pixel values")
     if target.max() <= 0:
