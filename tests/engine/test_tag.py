@@ -213,6 +213,11 @@ def test_hemisphere_tag_starts_where_the_modules_are_resolved():
     from worker.engine.pipeline.auto import LINE_ART_HAZE_WEIGHT_BY_SHAPE, resolved_haze_weight
 
     assert p.params.smoothing == tag.SMOOTHING_BY_SHAPE["hemisphere"] > 1e8
+    # beside a picture, smoother still (its lit ground reads better so)
+    assert beside.smoothing == tag.PICTURE_SMOOTHING_BY_SHAPE["hemisphere"] > p.params.smoothing
+    own_beside = prm.model_copy(update={"smoothing": 5e7})
+    assert plan(tag.design_target(np.ones((64, 64)), own_beside), own_beside
+                ).params.smoothing == 5e7
     assert resolved_haze_weight(p.params.haze_weight, p.target, "hemisphere") == \
         tag.HAZE_BY_SHAPE["hemisphere"] > 3 * LINE_ART_HAZE_WEIGHT_BY_SHAPE["hemisphere"]
     own = prm.model_copy(update={"smoothing": 5e7, "haze_weight": 0.5})

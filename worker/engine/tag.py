@@ -105,6 +105,11 @@ UPSAMPLING_STEPS_BY_SHAPE = {"hemisphere": 1}
 # smoother top draws fewer faint modules and fewer stray specks; much smoother, the modules
 # blur (benchmarks/results-tags/after-smooth).
 SMOOTHING_BY_SHAPE = {"hemisphere": 3.0e8}
+# ... and beside a picture smoother still: on its lit ground (PICTURE_GROUND_BY_SHAPE) the
+# heart and the judge's URL read 11, 11 of 12 and the short code 12, 11 at 1e9, against 7
+# and 7 at 3e8, and 8 and 8 at 3e9; SSIM against target.png 0.55-0.59, against 0.52-0.55
+# (benchmarks/results-tags/after-picture-smooth)
+PICTURE_SMOOTHING_BY_SHAPE = {"hemisphere": 1.0e9}
 # ... and pulls the light out of its dark modules harder than line art's haze term does
 # (auto.LINE_ART_HAZE_WEIGHT_BY_SHAPE): the light left in the dark modules of the finders
 # and timing lines is what OpenCV's decoder gives up on when it reads a render as it is
@@ -337,20 +342,23 @@ def tag_params(params: DesignParams, target_aspect: float) -> DesignParams:
     ``UPSAMPLING_STEPS_BY_SHAPE`` coarse-to-fine steps (for a code alone, a target of
     ``target_aspect`` (width / height) 1, fewer levels of as many iterations each as the
     request's: the standard preset's 600 over four levels are 300 over two; beside a picture
-    the same iterations over fewer levels) and, unless the request sets its own, the shape's ``SMOOTHING_BY_SHAPE`` and
+    the same iterations over fewer levels) and, unless the request sets its own, the
+    shape's ``SMOOTHING_BY_SHAPE`` (beside a picture ``PICTURE_SMOOTHING_BY_SHAPE``) and
     ``HAZE_BY_SHAPE`` and line art's dark weight and plate weight
     (``auto.LINE_ART_DARK_WEIGHT``, 0); ``params`` itself without a tag."""
     if not params.tag:
         return params
     update: dict[str, Any] = {}
+    alone = _square(target_aspect)  # a code alone (beside a picture the target is wider)
     steps = UPSAMPLING_STEPS_BY_SHAPE.get(params.shape)
     if steps is not None and params.upsampling_steps > steps:
         update["upsampling_steps"] = steps
-        if _square(target_aspect):  # a level's iterations as the request's levels have them
+        if alone:  # a level's iterations as the request's levels have them
             per_level = math.ceil(params.iterations / (params.upsampling_steps + 1))
             update["iterations"] = min(params.iterations, per_level * (steps + 1))
-    if params.smoothing is None and params.shape in SMOOTHING_BY_SHAPE:
-        update["smoothing"] = SMOOTHING_BY_SHAPE[params.shape]
+    smoothing = (SMOOTHING_BY_SHAPE if alone else PICTURE_SMOOTHING_BY_SHAPE).get(params.shape)
+    if params.smoothing is None and smoothing is not None:
+        update["smoothing"] = smoothing
     if params.haze_weight is None and params.shape in HAZE_BY_SHAPE:
         update["haze_weight"] = HAZE_BY_SHAPE[params.shape]
     # a code is line art, whatever a lit ground beside it makes of the composed target's
