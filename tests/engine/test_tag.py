@@ -406,7 +406,8 @@ def _over_extent(code, extent_mm, levels: np.ndarray, px: int = 9) -> np.ndarray
 def test_faint_modules_are_counted_and_warned_of():
     """faint_modules counts the lit modules a render leaves dim and the dark ones it leaves
     bright, on the module grid of the code's own square (beside a picture too); the tag
-    block's summary warns of them beyond FAINT_SHARE and names another mask to try."""
+    block's summary warns of them beyond FAINT_SHARE and, for a code alone, names another
+    mask to try (beside a picture every mask leaves them)."""
     for picture_aspect in (None, 1.0):
         prm = DesignParams.from_preset("standard", shape="hemisphere", tag=URL)
         code = tag.plan_tag(prm, picture_aspect)
@@ -425,10 +426,13 @@ def test_faint_modules_are_counted_and_warned_of():
         assert tag.faint_modules(img, extent, code) == 17
         r = tag.read_render(img, extent, code)
         assert r["faint_modules"] == 17
-        warned = tag.read_block(code, prm, {"exported": r}, tag.min_module_mm(prm, extent))
+        beside = picture_aspect is not None
+        warned = tag.read_block(code, prm, {"exported": r}, tag.min_module_mm(prm, extent),
+                                beside_picture=beside)
         assert tag.too_faint(17, code) == (17 > tag.FAINT_SHARE * tag.grid_modules(code))
         if tag.too_faint(17, code):
-            assert "17 of its" in warned["summary"] and "tag_mask" in warned["summary"]
+            assert "17 of its" in warned["summary"] and "with a phone" in warned["summary"]
+            assert ("tag_mask" in warned["summary"]) == (not beside)
         assert warned["faint"] == ({"exported": 17} if tag.too_faint(17, code) else {})
         clean = tag.read_render(_over_extent(code, extent, 0.03 + 0.97 * grid), extent, code)
         block = tag.read_block(code, prm, {"exported": clean}, tag.min_module_mm(prm, extent))

@@ -646,17 +646,22 @@ def add_read(block: dict[str, Any] | None, p: Any, name: str, img: np.ndarray,
         reads[name] = r
     else:
         lamps.append({"diameter_mm": lamp_mm, **r})
-    return read_block(code, prm, reads, min_module_mm(prm, p.extent_mm), lamps)
+    ex, ey = p.extent_mm
+    return read_block(code, prm, reads, min_module_mm(prm, p.extent_mm), lamps,
+                      beside_picture=not _square(ex / ey))
 
 
 def read_block(code: TagCode, params: DesignParams, reads: dict[str, dict[str, Any]],
-               limits: dict[str, float], lamps: list[dict[str, Any]] | None = None
-               ) -> dict[str, Any]:
+               limits: dict[str, float], lamps: list[dict[str, Any]] | None = None,
+               beside_picture: bool = False) -> dict[str, Any]:
     """result.json's ``tag`` block: the code and what was read from each render
     (``reads``: render name -> ``read_render``), with a one-line ``summary`` that says
     plainly which renders did not read back exactly. ``ok`` only when every one did.
     ``faint``: render name -> its faint modules, for the renders with over FAINT_SHARE of
-    them (the summary warns of those). ``lamps``: reads of the design under other lamps
+    them (the summary warns of those, and for a code alone names another mask to try:
+    ``beside_picture``, a code beside a picture leaves as many faint whatever its mask, 70-100
+    of 441-1089 where the judge's readers read 10-12 of 12, benchmarks/results-tags/
+    after-picture-smooth). ``lamps``: reads of the design under other lamps
     (``largest_lamp_read_mm``: the largest lamp up to which every one read exactly)."""
     lamps = sorted(lamps or [], key=lambda r: r["diameter_mm"])
     largest = None
@@ -680,8 +685,8 @@ def read_block(code: TagCode, params: DesignParams, reads: dict[str, dict[str, A
     faint = {k: r["faint_modules"] for k, r in reads.items()
              if too_faint(r.get("faint_modules", 0), code)}
     if faint:
-        other = next_readable_mask(code.text, code.error, code.version, (code.mask,),
-                                   code.quiet)
+        other = None if beside_picture else next_readable_mask(
+            code.text, code.error, code.version, (code.mask,), code.quiet)
         total = grid_modules(code)
         summary += (" WARNING: " + "; ".join(f"{n} of its {total} modules are faint in the {k} "
                                            "render" for k, n in faint.items())
