@@ -34,6 +34,7 @@ from .pipeline.auto import (
     resolved_haze_weight,
     resolved_plate_weight,
     resolved_smoothing,
+    start_refines_image,
 )
 from .pipeline.eta import Clock, optimise_part, stage_estimates
 from .pipeline.optimize import Cancelled, State, Step, View, level_resolutions, optimize
@@ -360,8 +361,9 @@ def _start(run: _Run) -> Start:
 
 
 def _ot_start(run: _Run, start: Start) -> Start:
-    """The optimal-transport start (without its image refinement for a code alone:
-    ``tag.start_refines``). The transport map is smooth at the scale of the target's
+    """The optimal-transport start (its image refinement only for a photograph,
+    ``auto.start_refines_image``, and never for a code alone, ``tag.start_refines``). The
+    transport map is smooth at the scale of the target's
     features; it is solved on a grid of at most OT_MAX_RES and resampled to the last level.
     A resumed design keeps its checkpoint's heights but needs the start's detail band."""
     from .pipeline.ot import REFINE_STEPS, ot_initial_heightmap
@@ -375,7 +377,7 @@ def _ot_start(run: _Run, start: Start) -> Start:
                              margin=margin_density(p.target, p.shape.kind, plate),
                              reach_mm=plate_reach_mm(p.target) if plate else 0.0,
                              refine_steps=REFINE_STEPS if start_refines(prm, p.extent_mm)
-                             else 0)
+                             and start_refines_image(p.target) else 0)
     detail = resample_heightmap(np.asarray(h, np.float64), *start.levels[-1])
     state = start.state if start.resumed_from is not None else State(detail)
     return Start(start.levels, state, start.resumed_from, detail)

@@ -131,3 +131,34 @@ def test_a_photographs_start_sends_the_hemispheres_caps_into_the_picture():
             mi.TensorXf(h.astype(np.float32))).numpy()
         shares[r] = float(win.crop(img).sum() / img.sum())
     assert shares[reach] > shares[auto.PLATE_REACH_MM] + 0.06, shares
+
+
+def test_only_a_photographs_start_is_refined_on_the_image(tmp_path, monkeypatch):
+    """The design's optimal-transport start runs the image refinement (ot.refine_image) for
+    a photograph and not for line art (auto.start_refines_image): where it was kept on line
+    art it scattered the strokes' light into a haze the optimiser never gathered ("LOVE YOU"
+    on the hemisphere, judged SSIM 0.351 against 0.772 without it)."""
+    from worker.engine import design as d
+    from worker.engine.params import DesignParams
+    from worker.engine.pipeline import auto, ot
+
+    yy, xx = np.mgrid[0:96, 0:96]
+    bars = ((xx // 12) % 2 == 0) & (yy > 20) & (yy < 76)  # two-tone: line art
+    line_art = np.where(bars, 1.0, 0.0)
+    photo = 0.25 + 0.5 * (0.5 + 0.5 * np.sin(5 * xx / 95) * np.cos(3 * yy / 95))
+    assert not auto.start_refines_image(line_art) and auto.start_refines_image(photo)
+    real = ot.refine_image
+    calls = []
+
+    def spy(*args, **kwargs):  # the real refinement, counted
+        calls.append(kwargs.get("steps"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(ot, "refine_image", spy)
+    prm = DesignParams.from_preset("draft", shape="hemisphere")
+    for target, refined in ((line_art, False), (photo, True)):
+        calls.clear()
+        run = d._Run(d.plan(target, prm), tmp_path / str(refined), None, None)
+        start = d._ot_start(run, d._start(run))
+        assert np.isfinite(start.detail).all()
+        assert calls == ([ot.REFINE_STEPS] if refined else [])

@@ -167,6 +167,19 @@ def resolved_outside_weight(target: np.ndarray) -> float:
                           + w * math.log(OUTSIDE_WEIGHT_LINE_ART)))
 
 
+def start_refines_image(target: np.ndarray) -> bool:
+    """Whether the optimal-transport start ends with its image refinement
+    (``ot.refine_image``): for a photograph (``line_art_share`` under one half), not for line
+    art. The refinement fits the target at 64 px, where a line drawing's strokes are a pixel
+    or two: where it is kept on line art it scatters the light into an even grey that the
+    optimiser never gathers again. With it, "LOVE YOU" on the hemisphere started at SSIM
+    0.049 against 0.374 without, and its design scored 0.351 against 0.772 by the whole-plate
+    judge; a ring 60 x 60 mm on the prism 0.226 against 0.762. On the default extents of the
+    ring, the star and text on every shape it was not kept anyway (benchmarks/results-plate/
+    README.md). A photograph keeps it: without it the camera's correlation fell 0.968 -> 0.923."""
+    return line_art_share(target) < 0.5
+
+
 def plate_reach_mm(target: np.ndarray) -> float:
     """The distance (mm) from the picture over which the optimal-transport start's density
     beside it rises from ``PLATE_MARGIN_DENSITY`` to the flat top's (``ot._canvas_density``
