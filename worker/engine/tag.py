@@ -106,9 +106,9 @@ UPSAMPLING_STEPS_BY_SHAPE = {"hemisphere": 1}
 # blur (benchmarks/results-tags/after-smooth).
 SMOOTHING_BY_SHAPE = {"hemisphere": 3.0e8}
 # ... and beside a picture smoother still: on its lit ground (PICTURE_GROUND_BY_SHAPE) the
-# heart and the judge's URL read 11, 11 of 12 and the short code 12, 11 at 1e9, against 7
-# and 7 at 3e8, and 8 and 8 at 3e9; SSIM against target.png 0.55-0.59, against 0.52-0.55
-# (benchmarks/results-tags/after-picture-smooth)
+# heart and the judge's URL read 11, 11, 10 of 12 (seeds 0-2) and the short code 12, 11, 12
+# at 1e9, against 9, 9, 8 and 9, 10, 9 at 3e8, and 8 and 8 at 3e9 (seed 0); SSIM against
+# target.png 0.55-0.59, against 0.52-0.57 (benchmarks/results-tags/after-picture-smooth)
 PICTURE_SMOOTHING_BY_SHAPE = {"hemisphere": 1.0e9}
 # ... and pulls the light out of its dark modules harder than line art's haze term does
 # (auto.LINE_ART_HAZE_WEIGHT_BY_SHAPE): the light left in the dark modules of the finders

@@ -174,9 +174,11 @@ def start_refines_image(target: np.ndarray) -> bool:
     or two: where it is kept on line art it scatters the light into an even grey that the
     optimiser never gathers again. With it, "LOVE YOU" on the hemisphere started at SSIM
     0.049 against 0.374 without, and its design scored 0.351 against 0.772 by the whole-plate
-    judge; a ring 60 x 60 mm on the prism 0.226 against 0.762. On the default extents of the
-    ring, the star and text on every shape it was not kept anyway (benchmarks/results-plate/
-    README.md). A photograph keeps it: without it the camera's correlation fell 0.968 -> 0.923."""
+    judge; the shipped examples/text.png 0.382 against 0.733 on the hemisphere and 0.164
+    against 0.872 on the prism; a ring 60 x 60 mm on the prism 0.226 against 0.762. On the
+    other default cases tried (the ring, the star, two texts and the heart, on every shape)
+    it was not kept anyway (benchmarks/results-plate/README.md). A photograph keeps it:
+    without it the camera's correlation fell 0.968 -> 0.923."""
     return line_art_share(target) < 0.5
 
 
