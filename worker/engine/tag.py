@@ -105,10 +105,9 @@ UPSAMPLING_STEPS_BY_SHAPE = {"hemisphere": 1}
 # smoother top draws fewer faint modules and fewer stray specks; much smoother, the modules
 # blur (benchmarks/results-tags/after-smooth).
 SMOOTHING_BY_SHAPE = {"hemisphere": 3.0e8}
-# ... and beside a picture smoother still: on its lit ground (PICTURE_GROUND_BY_SHAPE) the
-# heart and the judge's URL read 11, 11, 10 of 12 (seeds 0-2) and the short code 12, 11, 12
-# at 1e9, against 9, 9, 8 and 9, 10, 9 at 3e8, and 8 and 8 at 3e9 (seed 0); SSIM against
-# target.png 0.55-0.59, against 0.52-0.57 (benchmarks/results-tags/after-picture-smooth)
+# ... and beside a picture smoother still: on its lit ground (PICTURE_GROUND_BY_SHAPE) that
+# top reads more often than a code alone's smoothing, and much smoother the modules blur
+# (benchmarks/results-tags/after-picture-smooth)
 PICTURE_SMOOTHING_BY_SHAPE = {"hemisphere": 1.0e9}
 # ... and pulls the light out of its dark modules harder than line art's haze term does
 # (auto.LINE_ART_HAZE_WEIGHT_BY_SHAPE): the light left in the dark modules of the finders
@@ -658,10 +657,9 @@ def read_block(code: TagCode, params: DesignParams, reads: dict[str, dict[str, A
     (``reads``: render name -> ``read_render``), with a one-line ``summary`` that says
     plainly which renders did not read back exactly. ``ok`` only when every one did.
     ``faint``: render name -> its faint modules, for the renders with over FAINT_SHARE of
-    them (the summary warns of those, and for a code alone names another mask to try:
-    ``beside_picture``, a code beside a picture leaves as many faint whatever its mask, 70-100
-    of 441-1089 where the judge's readers read 10-12 of 12, benchmarks/results-tags/
-    after-picture-smooth). ``lamps``: reads of the design under other lamps
+    them (the summary warns of those, and for a code alone names another mask to try; not
+    ``beside_picture``, where every mask leaves many modules faint in designs that read,
+    benchmarks/results-tags/after-picture-smooth). ``lamps``: reads of the design under other lamps
     (``largest_lamp_read_mm``: the largest lamp up to which every one read exactly)."""
     lamps = sorted(lamps or [], key=lambda r: r["diameter_mm"])
     largest = None

@@ -135,9 +135,8 @@ def test_a_photographs_start_sends_the_hemispheres_caps_into_the_picture():
 
 def test_only_a_photographs_start_is_refined_on_the_image(tmp_path, monkeypatch):
     """The design's optimal-transport start runs the image refinement (ot.refine_image) for
-    a photograph and not for line art (auto.start_refines_image): where it was kept on line
-    art it scattered the strokes' light into a haze the optimiser never gathered ("LOVE YOU"
-    on the hemisphere, judged SSIM 0.351 against 0.772 without it)."""
+    a photograph and not for line art (auto.start_refines_image), whose strokes' light it
+    scatters into a haze the optimiser never gathers."""
     from worker.engine import design as d
     from worker.engine.params import DesignParams
     from worker.engine.pipeline import auto, ot

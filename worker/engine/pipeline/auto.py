@@ -171,14 +171,9 @@ def start_refines_image(target: np.ndarray) -> bool:
     """Whether the optimal-transport start ends with its image refinement
     (``ot.refine_image``): for a photograph (``line_art_share`` under one half), not for line
     art. The refinement fits the target at 64 px, where a line drawing's strokes are a pixel
-    or two: where it is kept on line art it scatters the light into an even grey that the
-    optimiser never gathers again. With it, "LOVE YOU" on the hemisphere started at SSIM
-    0.049 against 0.374 without, and its design scored 0.351 against 0.772 by the whole-plate
-    judge; the shipped examples/text.png 0.382 against 0.733 on the hemisphere and 0.164
-    against 0.872 on the prism; a ring 60 x 60 mm on the prism 0.226 against 0.762. On the
-    other default cases tried (the ring, the star, two texts and the heart, on every shape)
-    it was not kept anyway (benchmarks/results-plate/README.md). A photograph keeps it:
-    without it the camera's correlation fell 0.968 -> 0.923."""
+    or two: where its 64 px loss lets it be kept on line art, it has scattered the strokes'
+    light into an even grey that the optimiser never gathers again; a photograph's tones
+    are broad enough for it, and its correlation needs it (benchmarks/results-plate/README.md)."""
     return line_art_share(target) < 0.5
 
 
