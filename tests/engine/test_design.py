@@ -211,6 +211,26 @@ def test_caustic_of_the_exported_mesh_shows_the_target(finished):
     assert result["optimizer_vs_mesh"]["correlation"] > 0.6, result["optimizer_vs_mesh"]
 
 
+def test_the_caustic_pictures_are_shown_as_the_figures_judge_them(finished, tmp_path):
+    """caustic.png and preview.png are caustic.npy (the verification's render) blurred as the
+    figures blur it (``metrics.judged``) and tone-mapped by ``images.save_caustic_png``: a
+    raw render's ray noise is not shown as grain; the raw render tone-maps otherwise."""
+    from PIL import Image
+
+    from worker.engine import images
+    from worker.engine.checks.metrics import judged
+
+    out, _, _ = finished
+    raw = np.load(out / "caustic.npy").astype(np.float64)
+    images.save_caustic_png(judged(raw), tmp_path / "want.png")
+    images.save_caustic_png(raw, tmp_path / "raw.png")
+    want = np.asarray(Image.open(tmp_path / "want.png"), np.int16)
+    for name in ("caustic.png", "preview.png"):
+        shown = np.asarray(Image.open(out / name), np.int16)
+        assert np.abs(shown - want).max() <= 1, name
+    assert np.abs(np.asarray(Image.open(tmp_path / "raw.png"), np.int16) - want).max() > 8
+
+
 def test_optimizer_vs_mesh_follows_the_figures_convention(finished):
     """The optimiser's picture against the exported mesh's is correlated as every figure
     is: both blurred 1 px (``metrics.judged``), not pixel by pixel through their noise."""

@@ -403,7 +403,7 @@ def _optimise(run: _Run, start: Start, final: Future) -> Optimised:
     def on_step(s: Step) -> None:
         shown = None
         if s.iteration == 1 or s.iteration % prm.preview_every == 0 or s.iteration == s.iterations:
-            images.save_caustic_png(s.image(), preview_path)
+            images.save_caustic_png(judged(s.image()), preview_path)
             shown = preview_path
         run.iteration, run.loss = s.iteration, s.loss
         run.report(optimise_part(p, s.iteration, first), shown)
@@ -576,10 +576,13 @@ def _verify(run: _Run, exported: Exported) -> Verified:
                           seed=prm.seed + 1, lamp_diameter_mm=prm.lamp_diameter_mm, also=also)
     plate_image = np.asarray(render.image, np.float64)
     caustic = win.crop(plate_image)
-    images.save_caustic_png(caustic, run.path("caustic"))
+    # the pictures shown as the figures judge them (``metrics.judged``): a raw render's ray
+    # noise is grain that the jelly's light does not have; caustic.npy keeps the render
+    seen = judged(caustic)
+    images.save_caustic_png(seen, run.path("caustic"))
     np.save(run.path("caustic_npy"), caustic.astype(np.float32))
-    images.save_caustic_png(caustic, run.path("preview"))
-    images.save_caustic_png(plate_image, run.path("plate"))
+    images.save_caustic_png(seen, run.path("preview"))
+    images.save_caustic_png(judged(plate_image), run.path("plate"))
     run.made_final("caustic", "caustic_npy", "plate")
     run.figures["plate"] = plate_figures(plate_image, p.target, win, render.flux_on_plate)
     incident = float(render.incident_flux)
@@ -606,8 +609,8 @@ def _verify_printed(run: _Run, exported: Exported, verified: Verified) -> Any:
     printed = verify_printed(exported.vertices, exported.faces, run.p, prm.verify_spp,
                              seed=prm.seed + 2, designed=verified.caustic,
                              scene=verified.scene.scene)
-    images.save_caustic_png(printed.raw, run.path("caustic_raw"))
-    images.save_caustic_png(printed.finished, run.path("caustic_finished"))
+    images.save_caustic_png(judged(printed.raw), run.path("caustic_raw"))
+    images.save_caustic_png(judged(printed.finished), run.path("caustic_finished"))
     run.made_final("caustic_raw", "caustic_finished")
     run.figures["printed"] = printed.figures
     _tag_read(run, "printed_finished", printed.finished)
