@@ -44,8 +44,7 @@ FLAT_SD = 0.02  # a flat pixel: the target's local sd (7 x 7, at unit mean) unde
 
 
 def measure(out: Path, rays: float = 4e6, truth_rays: float = 64e6) -> dict:
-    from PIL import Image
-    from plate_judge import window
+    from plate_judge import load
     from scipy import ndimage
 
     from worker.engine.checks.metrics import (
@@ -56,18 +55,10 @@ def measure(out: Path, rays: float = 4e6, truth_rays: float = 64e6) -> dict:
         ssim,
         unit_mean,
     )
-    from worker.engine.geometry.mesh import read_stl
     from worker.engine.render.mitsuba_render import MeshScene
 
-    res = json.loads((out / "result.json").read_text())
-    prm = res["params"]
-    extent = tuple(float(v) for v in res["extent_mm"])
-    raw = np.asarray(Image.open(out / "target.png"))
-    target = raw.astype(np.float64) / (65535.0 if raw.dtype == np.uint16 else 255.0)
+    prm, _, target, v, f, (win_mm, win_hw, (r0, c0)) = load(out)
     H, W = target.shape
-    v, f = read_stl(out / "jelly.stl")
-    foot = (float(np.ptp(v[:, 0])), float(np.ptp(v[:, 1])))
-    win_mm, win_hw, (r0, c0) = window(extent, (H, W), foot)
     scene = MeshScene(v, f, float(prm["ior"]))
 
     def picture(n_rays: float, seed: int) -> np.ndarray:

@@ -54,25 +54,32 @@ def window(extent_mm: tuple[float, float], image_hw: tuple[int, int],
     return (ex + 2 * pc * px, ey + 2 * pr * py), (H + 2 * pr, W + 2 * pc), (pr, pc)
 
 
+def load(out: Path) -> tuple[dict, tuple[float, float], np.ndarray, np.ndarray, np.ndarray,
+                             tuple]:
+    """A design folder as the judge reads it: (params, extent mm, target.png in [0, 1],
+    jelly.stl's vertices and faces, its plate ``window``)."""
+    from PIL import Image
+
+    from worker.engine.geometry.mesh import read_stl
+
+    res = json.loads((out / "result.json").read_text())
+    extent = (float(res["extent_mm"][0]), float(res["extent_mm"][1]))
+    raw = np.asarray(Image.open(out / "target.png"))
+    target = raw.astype(np.float64) / (65535.0 if raw.dtype == np.uint16 else 255.0)
+    v, f = read_stl(out / "jelly.stl")
+    foot = (float(v[:, 0].max() - v[:, 0].min()), float(v[:, 1].max() - v[:, 1].min()))
+    return res["params"], extent, target, v, f, window(extent, target.shape, foot)
+
+
 def judge(out: Path, rays: float = 4e6, seed: int = 7, printed: bool = False,
           lamp_mm: float | None = None, png: Path | None = None) -> dict:
     from scipy import ndimage
 
     from worker.engine.checks.metrics import fidelity
-    from worker.engine.geometry.mesh import read_stl
     from worker.engine.render.mitsuba_render import MeshScene
 
-    res = json.loads((out / "result.json").read_text())
-    prm = res["params"]
-    extent = tuple(float(v) for v in res["extent_mm"])
-    from PIL import Image
-
-    raw = np.asarray(Image.open(out / "target.png"))
-    target = raw.astype(np.float64) / (65535.0 if raw.dtype == np.uint16 else 255.0)
+    prm, extent, target, v, f, (win_mm, win_hw, (r0, c0)) = load(out)
     H, W = target.shape
-    v, f = read_stl(out / "jelly.stl")
-    foot = (float(v[:, 0].max() - v[:, 0].min()), float(v[:, 1].max() - v[:, 1].min()))
-    win_mm, win_hw, (r0, c0) = window(extent, (H, W), foot)
     lamp = float(prm.get("lamp_diameter_mm", 0.0) if lamp_mm is None else lamp_mm)
     if printed:
         from worker.engine.checks.verify import measured_top
@@ -106,7 +113,7 @@ def judge(out: Path, rays: float = 4e6, seed: int = 7, printed: bool = False,
         "ssim": round(fid["ssim"], 4), "correlation": round(fid["correlation"], 4),
         "ceiling_ssim": round(ceiling["ssim"], 4),
         "landings": round(r.flux_on_plate / r.ray_flux),
-        "picture_width": round(extent[0] / foot[0], 3),
+        "picture_width": round(extent[0] / float(v[:, 0].max() - v[:, 0].min()), 3),
         "rays": r.rays, "printed": printed, "lamp_mm": lamp,
     }
     if png is not None:
