@@ -95,6 +95,35 @@ def test_hemisphere_energy():
     assert 0.5 * fr.incident_flux() < img.sum() <= fr.incident_flux()
 
 
+def test_rays_meeting_the_hemispheres_flank_from_inside_are_reflected_as_the_mesh_does():
+    """A top rippled near the rim sends refracted rays out at the flank; the exported mesh
+    under Mitsuba reflects them there (total internal reflection) back onto the plate inside
+    the footprint. The fast renderer's plate window agrees with Mitsuba's only when it folds
+    those rays about the flank (``flank_fold``); the fold moves light and loses none."""
+    from worker.engine.checks.metrics import judged, pearson
+    from worker.engine.geometry.mesh import build_jelly_mesh
+    from worker.engine.render.mitsuba_render import MeshScene
+
+    sh = Shape.make("hemisphere")
+    x, y = sh.grid_xy(64, 64)
+    rho = np.hypot(x, y)
+    h = (5.0 * np.sin(2 * np.pi * rho / 10.0)
+         * ((rho > 0.55 * sh.radius_mm) & (rho < 0.9 * sh.radius_mm))).astype(np.float32)
+    mesh = build_jelly_mesh(sh, h, 192)
+    ext, hw = (120.0, 120.0), (96, 96)  # the footprint and a margin
+    truth = MeshScene(np.asarray(mesh.vertices), np.asarray(mesh.faces), IOR).render(
+        LIGHT, ext, hw, 64, seed=1).image
+    seen = {}
+    for fold in (False, True):
+        fr = FastRenderer(sh, LIGHT, IOR, ext, hw, 16, seed=1)
+        fr.hold_in_image, fr.flank_fold = True, fold
+        seen[fold] = fr.render(mi.TensorXf(h), sample_set=0).numpy().astype(np.float64)
+    r = {k: pearson(judged(v), judged(truth)) for k, v in seen.items()}
+    assert r[True] > 0.98 and r[True] > r[False] + 0.03, r
+    assert seen[True].sum() == pytest.approx(seen[False].sum(), rel=1e-4)
+    assert not np.allclose(seen[True], seen[False])
+
+
 @pytest.mark.parametrize("facets", [False, True], ids=["smooth", "facets"])
 def test_gradient_matches_finite_differences(cube, facets):
     if facets:  # the exported mesh's flat facets (24 vertices a side) over the same heights

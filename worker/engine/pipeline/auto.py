@@ -51,8 +51,9 @@ CREASE_BY_SHAPE = {"cube": 0.0}
 LINE_ART_DARK_WEIGHT = 8.0
 # The haze term's weight for line art (optimize.haze_potential; benchmarks/results-haze).
 # The box shapes take it strongly; the hemisphere less: pulled harder, its flanks bend light
-# outward into paths that meet the top again from inside (which the fast renderer does not
-# follow), and those scatter a haze of their own.
+# outward into paths that meet the top again from inside, and those scatter a haze of their
+# own (with the flank's reflection followed, fastrender._flank_fold, text at 1.0 still read
+# 0.752 against 0.775: results-plate/stray.md).
 LINE_ART_HAZE_WEIGHT = 3.0
 LINE_ART_HAZE_WEIGHT_BY_SHAPE = {"hemisphere": 0.3}
 # A photograph's start on the cube and the half-cylinder sends 70 % of the margin's light

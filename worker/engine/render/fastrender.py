@@ -7,10 +7,13 @@ carries the flux ``I * max(0, -(P - L) . N) / |P - L|^3 * dx dy`` with ``N = P_x
 (the incident irradiance times the surface's area element), times the unpolarized Fresnel
 transmittance; it refracts once (exact vector Snell; total internal reflection cannot happen
 entering a denser medium and would be dropped) and travels straight to the plate z = 0, where
-a bilinear (tent) splat deposits it into the extent image. The jelly shapes are convex, so a
-straight path from the top to a point of the extent stays inside the jelly. A ray that would
-land beyond a vertical side wall (box shapes, the half-cylinder's end caps) meets the wall at
-grazing incidence and is totally reflected: its landing point is folded back about the wall.
+a bilinear (tent) splat deposits it into the extent image. A ray that would land beyond a
+vertical side wall (box shapes, the half-cylinder's end caps) meets the wall at grazing
+incidence and is totally reflected: its landing point is folded back about the wall. On the
+hemisphere a ray that leaves the dome's sphere above the plate meets its flank from inside,
+as steeply, and is reflected there too (``_flank_fold``). The relief can still send a ray
+into a bump of the top from inside, or its reflected part into the top again from outside;
+those paths are not followed.
 
 The heightmap is interpolated with Catmull-Rom splines (C1, and interpolating, so the surface
 goes through the grid values that the exported mesh uses). The samples are jittered anew on
@@ -220,6 +223,9 @@ class FastRenderer:
         # True: light landing beyond the image is laid on its border pixels (a plate window,
         # where it costs as light beside the picture does) instead of dropped
         self.hold_in_image = False
+        # True: the hemisphere's refracted rays that meet its flank from inside are
+        # reflected there (``_flank_fold``), as the exported mesh's light is
+        self.flank_fold = True
 
     def _incident_estimate(self) -> tuple[int, float]:
         """(samples, flux in W) striking the undisplaced top: the first jittered set of the
@@ -487,6 +493,28 @@ class FastRenderer:
         sa, ca = dr.sincos(2.0 * math.pi * unit(b))
         return mi.Vector3f(rho * ca, rho * sa, H)
 
+    def _flank_fold(self, P, t, lx, ly, ok):
+        """The hemisphere's flank: a refracted ray (from P along the unit t) that leaves the
+        dome's sphere above the plate meets the flank from inside there, at grazing
+        incidence, and is totally reflected (every such ray of the exported mesh is:
+        benchmarks/results-plate/stray.md); it then lands from that point along the mirrored
+        direction. The flank is the undisplaced sphere (the displacement fades to 0 over
+        the rim's ``Shape.fade_margin_mm``). A reflected ray that goes up is dropped."""
+        dr = self.dr
+        r = self.shape.radius_mm
+        b = dr.dot(P, t)
+        disc = b * b - (dr.squared_norm(P) - r * r)
+        s_out = -b + dr.safe_sqrt(disc)  # where the ray leaves the sphere
+        Q = P + s_out * t
+        meets = ok & (disc > 0.0) & (s_out > 0.0) & (Q.z > 0.0)
+        n = Q * (1.0 / r)
+        m = t - 2.0 * dr.dot(t, n) * n
+        down = m.z < -1e-6
+        s2 = -Q.z / dr.select(meets & down, m.z, -1.0)
+        fold = meets & down
+        return (dr.select(fold, Q.x + s2 * m.x, lx), dr.select(fold, Q.y + s2 * m.y, ly),
+                ok & ~(meets & ~down))
+
     def _transport(self, P, N, weight, key):
         """The caustic image of surface samples at ``P`` with area vectors ``N`` (pointing up
         and out, area per unit of ``weight``), of the sample set ``key``: refraction,
@@ -524,6 +552,8 @@ class FastRenderer:
             lx = dr.select(lx > hxw, 2.0 * hxw - lx, dr.select(lx < -hxw, -2.0 * hxw - lx, lx))
         if self.shape.flat_top:
             ly = dr.select(ly > hyw, 2.0 * hyw - ly, dr.select(ly < -hyw, -2.0 * hyw - ly, ly))
+        if self.shape.kind == "hemisphere" and self.flank_fold:
+            lx, ly, ok = self._flank_fold(P, t, lx, ly, ok)
 
         H, W = self.image_hw
         ex, ey = self.extent_mm
