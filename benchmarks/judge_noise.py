@@ -22,9 +22,8 @@ prints:
   difference over the square root of two, scaled pixel by pixel as shot noise is (by the
   square root of the target's level over the render's, blurred 3 px): what a perfect
   caustic scores under this judge if its top scatters the judge's rays as this design's
-  does. A flat top under as many rays a pixel carries less (a 60 mm box at 16 rays a
-  pixel: 0.018, against the camera's 0.047): a designed top's facets, each crossed by a
-  few of the judge's rays, scatter them.
+  does (a designed top's facets, each crossed by a few of the judge's rays, scatter them
+  more than a flat top does: benchmarks/results-plate/noise.md).
 """
 
 from __future__ import annotations

@@ -51,9 +51,8 @@ CREASE_BY_SHAPE = {"cube": 0.0}
 LINE_ART_DARK_WEIGHT = 8.0
 # The haze term's weight for line art (optimize.haze_potential; benchmarks/results-haze).
 # The box shapes take it strongly; the hemisphere less: pulled harder, its flanks bend light
-# outward into paths that meet the top again from inside, and those scatter a haze of their
-# own (with the flank's reflection followed, fastrender._flank_fold, text at 1.0 still read
-# 0.752 against 0.775: results-plate/stray.md).
+# outward into paths that meet the top again, and its text comes out hazier
+# (benchmarks/results-haze, results-plate/stray.md).
 LINE_ART_HAZE_WEIGHT = 3.0
 LINE_ART_HAZE_WEIGHT_BY_SHAPE = {"hemisphere": 0.3}
 # A photograph's start on the cube and the half-cylinder sends 70 % of the margin's light
@@ -172,9 +171,9 @@ def start_refines_image(target: np.ndarray) -> bool:
     """Whether the optimal-transport start ends with its image refinement
     (``ot.refine_image``): for a photograph (``line_art_share`` under one half), not for line
     art. The refinement fits the target at 64 px, where a line drawing's strokes are a pixel
-    or two: where its 64 px loss lets it be kept on line art, it has scattered the strokes'
-    light into an even grey that the optimiser never gathers again; a photograph's tones
-    are broad enough for it, and its correlation needs it (benchmarks/results-plate/README.md)."""
+    or two, so on line art it scatters the strokes' light into an even grey that the
+    optimiser does not gather again; a photograph's tones are broad enough for it, and its
+    correlation needs it (benchmarks/results-plate/README.md)."""
     return line_art_share(target) < 0.5
 
 
