@@ -161,7 +161,7 @@ def test_code_alone_takes_the_whole_square_lit_region():
 
 def test_picture_beside_a_code_sees_its_printed_top_on_the_grid():
     """The last level's printed view of a picture beside a code on the hemisphere (standard,
-    fdm-0.1: 0.49 rays a cell of the 0.1 mm grid) is the verification's grid, not the
+    fdm-0.1: 0.61 rays a cell of the 0.1 mm grid) is the verification's grid, not the
     staircase model on the facets; a view of the draft preset's rays (64 px, 4 a pixel)
     keeps that model."""
     from worker.engine import design
@@ -171,7 +171,7 @@ def test_picture_beside_a_code_sees_its_printed_top_on_the_grid():
     prm = DesignParams.from_preset("standard", tag=URL)
     p = plan(tag.design_target(np.ones((64, 64)), prm), prm)
     rays = p.params.spp * p.image_hw[0] * p.image_hw[1]
-    assert 0.25 <= rays / grid_cells(p.shape) < 0.5
+    assert 0.25 <= rays / grid_cells(p.shape) < 1.0
     assert design._grid_model(p, p.image_hw, p.params.spp, p.print_block)
     assert not design._grid_model(p, (32, 64), 4, p.print_block)
 
@@ -244,17 +244,42 @@ def test_too_long_names_the_longest_text_that_fits():
 
 
 def test_picture_and_code_side_by_side():
-    rng = np.random.default_rng(3)
-    picture = rng.random((90, 120))
-    prm = DesignParams.from_preset("standard", tag="JELLY-7Q")
-    target = tag.design_target(picture, prm)
-    h, w = target.shape
-    assert w / h == pytest.approx(120 / 90 + 1, abs=0.01)
-    code, left = target[:, w - h:], target[:, : w - h]
-    assert tag.zxing_read(_u8(code)) == ["JELLY-7Q"]
+    """The picture at the -x side, the code's square at the +x side: on the cube the
+    picture's part is the picture's own aspect; on the hemisphere at most
+    PICTURE_SLOT_BY_SHAPE of the code's side, the picture fitted into it on the lit ground,
+    and the code's modules larger than at the picture's own aspect."""
     from worker.engine.images import resize_to
 
-    assert np.corrcoef(left.ravel(), resize_to(picture, left.shape).ravel())[0, 1] > 0.95
+    rng = np.random.default_rng(3)
+    picture = rng.random((90, 120))
+    cube = DesignParams.from_preset("standard", tag="JELLY-7Q", shape="cube")
+    square = rng.random((90, 90))
+    target = tag.design_target(square, cube)
+    h, w = target.shape
+    assert w / h == pytest.approx(2.0, abs=0.01)
+    code, left = target[:, w - h:], target[:, : w - h]
+    assert tag.zxing_read(_u8(code)) == ["JELLY-7Q"]
+    assert np.corrcoef(left.ravel(), resize_to(square, left.shape).ravel())[0, 1] > 0.95
+
+    hemi = cube.model_copy(update={"shape": "hemisphere"})
+    slot = tag.PICTURE_SLOT_BY_SHAPE["hemisphere"]
+    assert slot < 1.0
+    target = tag.design_target(picture, hemi)
+    h, w = target.shape
+    assert w / h == pytest.approx(slot + 1, abs=0.01)
+    code, left = target[:, w - h:], target[:, : w - h]
+    assert tag.zxing_read(_u8(code)) == ["JELLY-7Q"]
+    fh = round(left.shape[1] * 90 / 120)  # the picture fitted into the slot, centred
+    oy = (h - fh) // 2
+    inner = left[oy:oy + fh]
+    assert np.corrcoef(inner.ravel(), resize_to(picture, inner.shape).ravel())[0, 1] > 0.95
+    g = tag.PICTURE_GROUND_BY_SHAPE["hemisphere"]
+    assert np.allclose(left[:oy - 1], g) and np.allclose(left[oy + fh + 1:], g)
+    from worker.engine.geometry.shapes import Shape
+
+    own_aspect = tag.choose_code("JELLY-7Q", hemi,
+                                 Shape.make("hemisphere", None).default_extent(120 / 90 + 1))
+    assert tag.plan_tag(hemi, 120 / 90).module_mm > 1.2 * own_aspect.module_mm
 
 
 def test_a_picture_beside_a_code_on_the_hemisphere_lies_on_a_lit_ground():
@@ -277,7 +302,9 @@ def test_a_picture_beside_a_code_on_the_hemisphere_lies_on_a_lit_ground():
         h, w = target.shape
         code, left = target[:, w - h:], target[:, : w - h]
         assert left.min() == pytest.approx(ground) and left.max() == pytest.approx(1.0)
-        assert np.corrcoef(left.ravel(), resize_to(heart, left.shape).ravel())[0, 1] > 0.95
+        oy = (h - left.shape[1]) // 2  # the square picture fitted into its part, centred
+        fitted = left[oy:oy + left.shape[1]]
+        assert np.corrcoef(fitted.ravel(), resize_to(heart, fitted.shape).ravel())[0, 1] > 0.95
         assert code.min() == 0.0 and tag.zxing_read(_u8(code)) == ["JELLY-7Q"]
         p = plan(target, prm)
         assert (p.params.dark_weight, p.params.plate_weight) == (tag.LINE_ART_DARK_WEIGHT, 0.0)

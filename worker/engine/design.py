@@ -803,7 +803,7 @@ def _grid_model(p: Plan, hw: tuple[int, int], spp: int, block: dict | None) -> b
     to the grid's heights runs through every cell whatever the rays, so a view of far fewer
     rays (the draft preset: 0.02 a cell on the hemisphere) would pay for the cells it does
     not sample; those keep the staircase model on the facets or the smooth surface. A
-    picture beside a code on the hemisphere (standard: 0.49 a cell) is on the grid, whose
+    picture beside a code on the hemisphere (standard: 0.61 a cell) is on the grid, whose
     picture is the printed render's (benchmarks/results-tags/after-grid)."""
     from .render.printed import grid_cells
 

@@ -10,7 +10,8 @@ four modules, and a smaller quiet zone leaves larger modules in the same square)
 Where the code lies: a square of side ``min(ex, ey)`` of the extent, at its +x end when the
 extent is wider than tall (at its -y end otherwise). ``--tag TEXT`` alone makes the extent
 that square (the whole picture is the code); with a picture the extent is the picture's
-aspect plus one square, the picture at the -x side and the code at the +x side. The layout
+aspect (at most ``PICTURE_SLOT_BY_SHAPE``) plus one square, the picture fitted into the -x
+side and the code at the +x side. The layout
 depends on the extent alone, so the design reads its own code from ``Plan.extent_mm``.
 
 How large: the modules must be at least ``min_module_mm`` on the plate, the largest of
@@ -119,6 +120,12 @@ HAZE_BY_SHAPE = {"hemisphere": 1.0}
 # picture's half across to the code's, 20-40 mm sideways, which its relief cannot; the light
 # left behind hazed the picture and starved the code (benchmarks/results-tags/after-ground).
 PICTURE_GROUND_BY_SHAPE = {"hemisphere": 0.3}
+# ... and its part of the extent is at most this many of the code's side wide (the picture
+# is fitted into it): inside the hemisphere's lit disk a narrower extent is a taller one, so
+# the code's square and its modules are larger (the heart beside the judge's 30-character
+# URL: 1.47 mm modules against 1.24 at the picture's own aspect of 1; 11-12 reads of 12
+# against 9-11, benchmarks/results-tags/after-slot).
+PICTURE_SLOT_BY_SHAPE = {"hemisphere": 0.6}
 
 
 class TagTooLong(ValueError):
@@ -159,12 +166,17 @@ def code_box(extent_mm: tuple[float, float]) -> tuple[float, float, float, float
 
 def tag_extent(params: DesignParams, picture_aspect: float | None) -> tuple[float, float]:
     """The extent of a tag design: ``params.extent_mm``, or ``default_tag_extent`` for a
-    square (the code alone) or for the picture's aspect (width / height) plus one square."""
+    square (the code alone) or for the picture's aspect (width / height), at most the
+    shape's ``PICTURE_SLOT_BY_SHAPE``, plus one square."""
     if params.extent_mm is not None:
         return (float(params.extent_mm[0]), float(params.extent_mm[1]))
     from .geometry.shapes import Shape
 
-    aspect = 1.0 if picture_aspect is None else float(picture_aspect) + 1.0
+    if picture_aspect is None:
+        aspect = 1.0
+    else:
+        slot = PICTURE_SLOT_BY_SHAPE.get(params.shape, math.inf)
+        aspect = min(float(picture_aspect), slot) + 1.0
     return default_tag_extent(Shape.make(params.shape, params.size_mm), aspect)
 
 
