@@ -102,6 +102,12 @@ class DesignParams(BaseModel):
         "picture costs and the picture gets it. Fast renderer only; off: the picture's "
         "rectangle alone.",
     )
+    judged_loss: bool = Field(
+        True, description="The image term scores the render blurred as every reported "
+        "figure is (a Gaussian of 1 px of the picture, checks.metrics.JUDGE_BLUR_PX), so the "
+        "optimiser makes the top whose caustic, so seen, is the picture. Off: the raw render, "
+        "as the poster's Eq. (1).",
+    )
     plate_weight: float | None = Field(
         None, ge=0.0, le=100.0, description="Weight of the light beside the picture times "
         "its distance (px) from the picture, with whole_plate: it pulls that light toward "
@@ -254,7 +260,7 @@ PRESETS: dict[str, dict[str, object]] = {
     "paper": dict(
         renderer="mitsuba", render_res=256, heightmap_res=256, upsampling_steps=3,
         iterations=1000, learning_rate=0.03, level_lr_scale=1.0, final_lr_decay=1.0, spp=256,
-        smoothing=1.0e7, crease=0.0,
+        smoothing=1.0e7, crease=0.0, judged_loss=False,
         init="flat", mesh_res=256, verify_spp=256, preview_every=10, checkpoint_every=25,
     ),
 }

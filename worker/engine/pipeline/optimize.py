@@ -12,6 +12,11 @@ a mean squared error of unit-mean images: independent of the light's power.
 The fast presets replace ``(L h)^2`` by ``smoothing_penalty``'s Charbonnier term, the same
 for small Laplacians and linear beyond ``params.crease`` (``paper`` keeps the poster's).
 
+The image term scores the render as every reported figure does (``judged_loss``, on by
+default): blurred by ``checks.metrics.JUDGE_BLUR_PX`` (1 px of the last level's picture),
+so the optimiser makes the top whose caustic, so seen, is the picture (``paper`` keeps the
+poster's raw render).
+
 Line art adds two image terms (weights from ``auto``; 0 for a photograph): the squared
 error of square roots (``dark_weight``), and the light on the target's black background
 times its distance from the nearest stroke (``haze_weight``, ``haze_potential``), whose
@@ -31,6 +36,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from ..checks.metrics import JUDGE_BLUR_PX
 from ..geometry.shapes import Shape, resample_heightmap
 from ..params import DesignParams
 from .auto import (
@@ -196,6 +202,7 @@ def optimize(
     plate = resolved_plate_weight(params.plate_weight, target)
     beside = resolved_outside_weight(target)
     crease = resolved_crease(params.crease, shape.kind)
+    blur = JUDGE_BLUR_PX if params.judged_loss else 0.0
 
     h_np = np.asarray(state.heightmap, np.float64)
     it = state.iteration
@@ -229,6 +236,7 @@ def optimize(
         if view.outside_px is not None:  # beside the picture: the plate term's alone
             potential = np.where(view.outside_px > 0, plate * view.outside_px * px_scale,
                                  potential)
+        kernel = judged_kernel(blur / px_scale)  # 1 px of the last level's picture
         wmap = view.weights(beside)
         if wmap is not None:
             wmap = mi.TensorXf(wmap.astype(np.float32))
@@ -255,12 +263,12 @@ def optimize(
                 step, arrays = frozen[id(r)]
                 grad, img, image_loss, smooth_loss = step(
                     dr.detach(h), r.next_key(), t_unit, pot, wmap, arrays, lam, dark, crease,
-                    npix, npix_final)
+                    npix, npix_final, kernel)
                 dr.set_grad(h, grad)
             else:
                 img = r.render(h)
                 image_loss, smooth_loss = _loss_terms(dr, h, img, t_unit, pot, wmap, lam,
-                                                      dark, crease, npix, npix_final)
+                                                      dark, crease, npix, npix_final, kernel)
                 dr.backward(image_loss + smooth_loss)
                 if FREEZE and level < len(levels) - 1 and hasattr(r, "device_state"):
                     frozen[id(r)] = (_frozen_step(dr, r), r.device_state())  # caches built
@@ -297,19 +305,54 @@ def _picture(image: np.ndarray, crop: Callable[[np.ndarray], np.ndarray] | None
     return crop(image) if crop is not None else image
 
 
+def judged_kernel(sigma_px: float) -> tuple[float, ...] | None:
+    """The 1-D taps of ``metrics.judged``'s Gaussian of ``sigma_px`` pixels, truncated at 3
+    sigma (scipy's reaches 4; the taps between weigh 1e-4 of the whole); None for none."""
+    if sigma_px <= 0:
+        return None
+    r = max(1, int(3.0 * sigma_px + 0.5))
+    k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma_px) ** 2)
+    return tuple(float(v) for v in k / k.sum())
+
+
+def _judged(dr: Any, img: Any, kernel: tuple[float, ...] | None) -> Any:
+    """``img`` (an (H, W) Dr.Jit tensor) blurred along both axes by ``kernel``, reflected at
+    its border as scipy's ``gaussian_filter`` is (``metrics.judged``); the image itself for
+    None. Shifted slices of the padded image, which a frozen step records (``drjit.convolve``
+    keeps a buffer from before the recording)."""
+    if kernel is None:
+        return img
+    r = len(kernel) // 2
+    for axis in (0, 1):
+        n = img.shape[axis]
+        if axis == 0:
+            rows = [img[i:i + 1, :] for i in range(r - 1, -1, -1)] + [img] + \
+                [img[i:i + 1, :] for i in range(n - 1, n - 1 - r, -1)]
+            pad = dr.concat(rows, axis=0)
+            img = sum(w * pad[k:k + n, :] for k, w in enumerate(kernel))
+        else:
+            cols = [img[:, i:i + 1] for i in range(r - 1, -1, -1)] + [img] + \
+                [img[:, i:i + 1] for i in range(n - 1, n - 1 - r, -1)]
+            pad = dr.concat(cols, axis=1)
+            img = sum(w * pad[:, k:k + n] for k, w in enumerate(kernel))
+    return img
+
+
 def _loss_terms(dr: Any, h: Any, img: Any, t_unit: Any, pot: Any, wmap: Any, lam: float,
-                dark: float, crease: float, npix: float, npix_final: float
-                ) -> tuple[Any, Any]:
+                dark: float, crease: float, npix: float, npix_final: float,
+                kernel: tuple[float, ...] | None = None) -> tuple[Any, Any]:
     """Eq. (1)'s two terms for heights ``h`` (mm) and their caustic ``img``: the image term
     (the caustic at unit mean over the ``npix`` picture pixels; with the square roots' term
     when ``dark``, and the light on the potential ``pot``, the haze and the plate terms, when
-    given; each pixel's squared errors weighed by ``wmap`` when given) and the smoothing
-    term (0 when ``lam`` is)."""
+    given; each pixel's squared errors weighed by ``wmap`` when given; both squared terms of
+    the caustic blurred by ``kernel``, as judged) and the smoothing term (0 when ``lam``
+    is)."""
     mean = dr.maximum(dr.sum(img, axis=None) / npix, 1e-30)
-    diff = img / mean - t_unit
+    seen = _judged(dr, img, kernel)
+    diff = seen / mean - t_unit
     sq = diff * diff
     if dark > 0:  # the same on square roots: a dim background costs as a bright one
-        droot = dr.sqrt(img / mean + ROOT_EPS) - dr.sqrt(t_unit + ROOT_EPS)
+        droot = dr.sqrt(seen / mean + ROOT_EPS) - dr.sqrt(t_unit + ROOT_EPS)
         sq = sq + dark * droot * droot
     image_loss = dr.sum(sq if wmap is None else sq * wmap, axis=None) / npix
     if pot is not None:  # every background ray is pulled toward the nearest stroke
@@ -329,12 +372,12 @@ def _frozen_step(dr: Any, renderer: Any) -> Any:
     renderer in Python is about half of a coarse level's iteration."""
 
     def step(h: Any, key: Any, t_unit: Any, pot: Any, wmap: Any, state: Any, lam: float,
-             dark: float, crease: float, npix: float, npix_final: float
-             ) -> tuple[Any, Any, Any, Any]:
+             dark: float, crease: float, npix: float, npix_final: float,
+             kernel: tuple[float, ...] | None = None) -> tuple[Any, Any, Any, Any]:
         dr.enable_grad(h)
         img = renderer.render(h, key=key)
         image_loss, smooth_loss = _loss_terms(dr, h, img, t_unit, pot, wmap, lam, dark, crease,
-                                              npix, npix_final)
+                                              npix, npix_final, kernel)
         dr.backward(image_loss + smooth_loss)
         return dr.grad(h), dr.detach(img), dr.detach(image_loss), dr.detach(smooth_loss)
 
