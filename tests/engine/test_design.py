@@ -440,7 +440,8 @@ def test_the_reported_figures_agree_with_an_independent_render(finished):
     perfect = fidelity(ndimage.gaussian_filter(p.target, 1.0), p.target)
     assert fid["ceiling"]["ssim"] == pytest.approx(perfect["ssim"], abs=1e-4)
     assert fid["ceiling"]["correlation"] == pytest.approx(perfect["correlation"], abs=1e-4)
-    assert fid["ssim"] < fid["ceiling"]["ssim"]
+    # (the design itself may score above that ceiling: its loss blurs the render as the
+    # figures do, so it can draw a caustic sharper than the target, whose blur scores more)
     row = next(r for r in result["tolerance"]["lamp_sizes"] if r["diameter_mm"] == 3.0)
     disk, _ = _independent_render(out, lamp_mm=3.0)
     want = aligned_figures(disk, p.target, p.extent_mm)

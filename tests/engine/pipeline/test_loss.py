@@ -1,0 +1,64 @@
+"""The image term scores the render as every figure is judged (optimize.judged_loss)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from worker.engine.checks.metrics import JUDGE_BLUR_PX, judged
+from worker.engine.params import DesignParams
+from worker.engine.render.backend import init_mitsuba
+
+
+def test_the_loss_blur_is_the_figures_blur():
+    """``_judged`` on the device is ``metrics.judged`` (scipy's Gaussian, reflected at the
+    border) within 5e-4 of the brightest pixel (its taps stop at 3 sigma), with light
+    on its border; at a coarse level's half size it is half the pixels' blur."""
+    mi = init_mitsuba()
+    import drjit as dr
+
+    from worker.engine.pipeline.optimize import _judged, judged_kernel
+
+    img = np.random.default_rng(4).random((48, 64)).astype(np.float32)
+    img[:, :3] += 5.0  # a bright border, where the reflection matters
+    got = _judged(dr, mi.TensorXf(img), judged_kernel(JUDGE_BLUR_PX)).numpy()
+    np.testing.assert_allclose(got, judged(img), atol=5e-4 * float(img.max()))
+    half = _judged(dr, mi.TensorXf(img), judged_kernel(JUDGE_BLUR_PX / 2)).numpy()
+    np.testing.assert_allclose(half, ndimage.gaussian_filter(img.astype(np.float64), 0.5),
+                               atol=5e-4 * float(img.max()))
+    assert judged_kernel(0.0) is None
+
+
+def test_the_image_term_is_the_squared_error_of_the_judged_render():
+    """With a kernel the image term is the mean squared error of the blurred render (unit
+    mean) against the target, not of the raw one; without, the poster's raw Eq. (1)."""
+    mi = init_mitsuba()
+    import drjit as dr
+
+    from worker.engine.pipeline.optimize import _loss_terms, judged_kernel
+
+    rng = np.random.default_rng(5)
+    img = rng.random((32, 32)).astype(np.float32)
+    img[10:20, 10:20] += 3.0
+    t = np.zeros((32, 32))
+    t[10:20, 10:20] = 1.0
+    t_unit = t * t.size / t.sum()
+    h = mi.TensorXf(np.zeros((8, 8), np.float32))
+
+    def term(kernel):
+        li, _ = _loss_terms(dr, h, mi.TensorXf(img), mi.TensorXf(t_unit.astype(np.float32)),
+                            None, None, 0.0, 0.0, 0.0, float(t.size), float(t.size), kernel)
+        return float(li.array[0])
+
+    unit = img / img.mean()
+    assert term(judged_kernel(JUDGE_BLUR_PX)) == pytest.approx(
+        np.mean((judged(unit) - t_unit) ** 2), rel=1e-3)
+    assert term(None) == pytest.approx(np.mean((unit - t_unit) ** 2), rel=1e-4)
+    assert term(None) != pytest.approx(term(judged_kernel(JUDGE_BLUR_PX)), rel=1e-2)
+
+
+def test_every_preset_but_the_posters_judges_its_loss():
+    for name in ("draft", "standard", "fine"):
+        assert DesignParams.from_preset(name).judged_loss
+    assert not DesignParams.from_preset("paper").judged_loss
