@@ -207,7 +207,8 @@ def test_hemisphere_tag_starts_where_the_modules_are_resolved():
     assert plan(tag.design_target(None, fewer), fewer).params == fewer.model_copy(
         update={"smoothing": tag.SMOOTHING_BY_SHAPE["hemisphere"],
                 "haze_weight": tag.HAZE_BY_SHAPE["hemisphere"],
-                "dark_weight": tag.LINE_ART_DARK_WEIGHT, "plate_weight": 0.0})
+                "dark_weight": tag.LINE_ART_DARK_WEIGHT, "plate_weight": 0.0,
+                "judged_loss": False})
     # the hemisphere's tag smooths its top more and pulls light out of its dark modules
     # harder than line art does, unless the request says how much
     from worker.engine.pipeline.auto import LINE_ART_HAZE_WEIGHT_BY_SHAPE, resolved_haze_weight

@@ -102,11 +102,12 @@ class DesignParams(BaseModel):
         "picture costs and the picture gets it. Fast renderer only; off: the picture's "
         "rectangle alone.",
     )
-    judged_loss: bool = Field(
-        True, description="The image term scores the render blurred as every reported "
+    judged_loss: bool | None = Field(
+        None, description="The image term scores the render blurred as every reported "
         "figure is (a Gaussian of 1 px of the picture, checks.metrics.JUDGE_BLUR_PX), so the "
         "optimiser makes the top whose caustic, so seen, is the picture. Off: the raw render, "
-        "as the poster's Eq. (1).",
+        "as the poster's Eq. (1). None: on, but off for a tag (a phone reads the code from "
+        "the plate as it is, pixel by pixel).",
     )
     plate_weight: float | None = Field(
         None, ge=0.0, le=100.0, description="Weight of the light beside the picture times "

@@ -355,8 +355,9 @@ def tag_params(params: DesignParams, target_aspect: float) -> DesignParams:
     request's: the standard preset's 600 over four levels are 300 over two; beside a picture
     the same iterations over fewer levels) and, unless the request sets its own, the
     shape's ``SMOOTHING_BY_SHAPE`` (beside a picture ``PICTURE_SMOOTHING_BY_SHAPE``) and
-    ``HAZE_BY_SHAPE`` and line art's dark weight and plate weight
-    (``auto.LINE_ART_DARK_WEIGHT``, 0); ``params`` itself without a tag."""
+    ``HAZE_BY_SHAPE``, line art's dark weight and plate weight
+    (``auto.LINE_ART_DARK_WEIGHT``, 0) and the raw render's loss (``judged_loss`` False);
+    ``params`` itself without a tag."""
     if not params.tag:
         return params
     update: dict[str, Any] = {}
@@ -378,6 +379,11 @@ def tag_params(params: DesignParams, target_aspect: float) -> DesignParams:
         update["dark_weight"] = LINE_ART_DARK_WEIGHT
     if params.plate_weight is None:
         update["plate_weight"] = 0.0
+    # the readers read the render as it is: the raw caustic must hold the modules, which a
+    # loss blurred as the figures are lets speckle at the pixel's scale (heart + URL on the
+    # hemisphere read 7 of 12 with it, against 11-12; benchmarks/results-tags/after-slot)
+    if params.judged_loss is None:
+        update["judged_loss"] = False
     return params.model_copy(update=update) if update else params
 
 

@@ -58,7 +58,18 @@ def test_the_image_term_is_the_squared_error_of_the_judged_render():
     assert term(None) != pytest.approx(term(judged_kernel(JUDGE_BLUR_PX)), rel=1e-2)
 
 
-def test_every_preset_but_the_posters_judges_its_loss():
+def test_every_preset_but_the_posters_judges_its_loss_and_a_tag_does_not():
+    """None is on; paper keeps the poster's raw loss, and a tag's design the raw one too (a
+    reader reads the render as it is), unless the request says otherwise."""
+    from worker.engine.pipeline.plan import plan
+    from worker.engine.tag import design_target
+
     for name in ("draft", "standard", "fine"):
-        assert DesignParams.from_preset(name).judged_loss
-    assert not DesignParams.from_preset("paper").judged_loss
+        assert DesignParams.from_preset(name).judged_loss is None
+    assert DesignParams.from_preset("paper").judged_loss is False
+    tag = DesignParams.from_preset("standard", tag="JELLY-7Q")
+    assert plan(design_target(None, tag), tag).params.judged_loss is False
+    own = tag.model_copy(update={"judged_loss": True})
+    assert plan(design_target(None, own), own).params.judged_loss is True
+    picture = DesignParams.from_preset("standard")
+    assert plan(np.ones((32, 32)), picture).params.judged_loss is None

@@ -12,10 +12,10 @@ a mean squared error of unit-mean images: independent of the light's power.
 The fast presets replace ``(L h)^2`` by ``smoothing_penalty``'s Charbonnier term, the same
 for small Laplacians and linear beyond ``params.crease`` (``paper`` keeps the poster's).
 
-The image term scores the render as every reported figure does (``judged_loss``, on by
-default): blurred by ``checks.metrics.JUDGE_BLUR_PX`` (1 px of the last level's picture),
-so the optimiser makes the top whose caustic, so seen, is the picture (``paper`` keeps the
-poster's raw render).
+The image term scores the render as every reported figure does, blurred by
+``checks.metrics.JUDGE_BLUR_PX`` (1 px of the last level's picture), so the optimiser makes
+the top whose caustic, so seen, is the picture; ``judged_loss`` False keeps the raw render
+(``paper``, as the poster, and a tag's design, ``tag.tag_params``).
 
 Line art adds two image terms (weights from ``auto``; 0 for a photograph): the squared
 error of square roots (``dark_weight``), and the light on the target's black background
@@ -202,7 +202,7 @@ def optimize(
     plate = resolved_plate_weight(params.plate_weight, target)
     beside = resolved_outside_weight(target)
     crease = resolved_crease(params.crease, shape.kind)
-    blur = JUDGE_BLUR_PX if params.judged_loss else 0.0
+    blur = 0.0 if params.judged_loss is False else JUDGE_BLUR_PX  # None: on
 
     h_np = np.asarray(state.heightmap, np.float64)
     it = state.iteration
