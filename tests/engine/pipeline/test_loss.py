@@ -32,11 +32,12 @@ def test_the_loss_blur_is_the_figures_blur():
 
 def test_the_image_term_is_the_squared_error_of_the_judged_render():
     """With a kernel the image term is the mean squared error of the blurred render (unit
-    mean) against the target, not of the raw one; without, the poster's raw Eq. (1)."""
+    mean) against the target, with RAW_SHARE of the raw one's (no detail finer than the blur
+    goes unseen); without, the poster's raw Eq. (1)."""
     mi = init_mitsuba()
     import drjit as dr
 
-    from worker.engine.pipeline.optimize import _loss_terms, judged_kernel
+    from worker.engine.pipeline.optimize import RAW_SHARE, _loss_terms, judged_kernel
 
     rng = np.random.default_rng(5)
     img = rng.random((32, 32)).astype(np.float32)
@@ -52,10 +53,13 @@ def test_the_image_term_is_the_squared_error_of_the_judged_render():
         return float(li.array[0])
 
     unit = img / img.mean()
+    raw = np.mean((unit - t_unit) ** 2)
+    blurred = np.mean((judged(unit) - t_unit) ** 2)
+    assert 0.0 < RAW_SHARE < 1.0
     assert term(judged_kernel(JUDGE_BLUR_PX)) == pytest.approx(
-        np.mean((judged(unit) - t_unit) ** 2), rel=1e-3)
-    assert term(None) == pytest.approx(np.mean((unit - t_unit) ** 2), rel=1e-4)
-    assert term(None) != pytest.approx(term(judged_kernel(JUDGE_BLUR_PX)), rel=1e-2)
+        (1.0 - RAW_SHARE) * blurred + RAW_SHARE * raw, rel=1e-3)
+    assert term(None) == pytest.approx(raw, rel=1e-4)
+    assert abs(blurred - raw) > 0.05 * raw  # the two differ, so the test tells them apart
 
 
 def test_every_preset_but_the_posters_judges_its_loss_and_a_tag_does_not():

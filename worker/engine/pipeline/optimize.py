@@ -12,10 +12,12 @@ a mean squared error of unit-mean images: independent of the light's power.
 The fast presets replace ``(L h)^2`` by ``smoothing_penalty``'s Charbonnier term, the same
 for small Laplacians and linear beyond ``params.crease`` (``paper`` keeps the poster's).
 
-The image term scores the render as every reported figure does, blurred by
+The image term scores the render mostly as every reported figure does, blurred by
 ``checks.metrics.JUDGE_BLUR_PX`` (1 px of the last level's picture), so the optimiser makes
-the top whose caustic, so seen, is the picture; ``judged_loss`` False keeps the raw render
-(``paper``, as the poster, and a tag's design, ``tag.tag_params``).
+the top whose caustic, so seen, is the picture; the raw render keeps ``RAW_SHARE`` of the
+squared error, so that no detail finer than the blur hides in it. ``judged_loss`` False
+keeps the raw render alone (``paper``, as the poster, and a tag's design,
+``tag.tag_params``).
 
 Line art adds two image terms (weights from ``auto``; 0 for a photograph): the squared
 error of square roots (``dark_weight``), and the light on the target's black background
@@ -305,6 +307,16 @@ def _picture(image: np.ndarray, crop: Callable[[np.ndarray], np.ndarray] | None
     return crop(image) if crop is not None else image
 
 
+
+# With the judged loss, the raw render's share of the squared error: the blurred render alone
+# is blind to detail at the pixel's scale, and the optimiser drew text's strokes as stripes a
+# pixel wide that the 1 px blur hides (text on the hemisphere at 1024 rays a pixel, unblurred:
+# r 0.990 -> 0.821; cat 0.897 -> 0.671). At 0.3 the raw render is as before (0.977, 0.900)
+# and the judged figures keep most of the gain (text 0.805 -> 0.797, the cat 0.874 -> 0.847;
+# at 0.5, 0.790 and 0.830): benchmarks/results-plate/judged-loss.
+RAW_SHARE = 0.3
+
+
 def judged_kernel(sigma_px: float) -> tuple[float, ...] | None:
     """The 1-D taps of ``metrics.judged``'s Gaussian of ``sigma_px`` pixels, truncated at 3
     sigma (scipy's reaches 4; the taps between weigh 1e-4 of the whole); None for none."""
@@ -344,13 +356,17 @@ def _loss_terms(dr: Any, h: Any, img: Any, t_unit: Any, pot: Any, wmap: Any, lam
     """Eq. (1)'s two terms for heights ``h`` (mm) and their caustic ``img``: the image term
     (the caustic at unit mean over the ``npix`` picture pixels; with the square roots' term
     when ``dark``, and the light on the potential ``pot``, the haze and the plate terms, when
-    given; each pixel's squared errors weighed by ``wmap`` when given; both squared terms of
-    the caustic blurred by ``kernel``, as judged) and the smoothing term (0 when ``lam``
-    is)."""
+    given; each pixel's squared errors weighed by ``wmap`` when given; with ``kernel`` the
+    squared error is of the caustic blurred by it, as judged, and ``RAW_SHARE`` of the raw
+    caustic's, and the square roots' of the blurred one) and the smoothing term (0 when
+    ``lam`` is)."""
     mean = dr.maximum(dr.sum(img, axis=None) / npix, 1e-30)
     seen = _judged(dr, img, kernel)
     diff = seen / mean - t_unit
     sq = diff * diff
+    if kernel is not None:  # and the raw render's, which no blur hides stripes from
+        raw = img / mean - t_unit
+        sq = (1.0 - RAW_SHARE) * sq + RAW_SHARE * raw * raw
     if dark > 0:  # the same on square roots: a dim background costs as a bright one
         droot = dr.sqrt(seen / mean + ROOT_EPS) - dr.sqrt(t_unit + ROOT_EPS)
         sq = sq + dark * droot * droot
