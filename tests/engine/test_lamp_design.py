@@ -77,8 +77,8 @@ def test_tolerance_is_after_the_best_shift_and_scale_with_lamp_sizes(lamp_design
     off = next(c for c in tol["cases"] if c["case"] == "lamp 5 mm off axis")
     assert -2.0 < off["shift_mm"][0] < -0.4 and abs(off["shift_mm"][1]) < 0.5
     # a 20 mm lamp blurs the picture more than a point (judged blurred 1 px, as every
-    # figure is). The design is made for its 10 mm lamp and the judged blur, so a point
-    # loses little to it: SSIM 0.776 / 0.756, r 0.968 / 0.945 for point / 20 mm here
+    # figure is); the design is made for its 10 mm lamp and the judged blur, so the SSIM
+    # it loses between the two is small
     rows = {r["diameter_mm"]: r for r in tol["lamp_sizes"]}
     assert rows[20.0]["ssim"] < rows[0.0]["ssim"] - 0.005
     assert rows[20.0]["correlation"] < rows[0.0]["correlation"] - 0.01

@@ -11,8 +11,8 @@ Where the code lies: a square of side ``min(ex, ey)`` of the extent, at its +x e
 extent is wider than tall (at its -y end otherwise). ``--tag TEXT`` alone makes the extent
 that square (the whole picture is the code); with a picture the extent is the picture's
 aspect (at most ``PICTURE_SLOT_BY_SHAPE``) plus one square, the picture fitted into the -x
-side and the code at the +x side. The layout
-depends on the extent alone, so the design reads its own code from ``Plan.extent_mm``.
+side and the code at the +x side. The layout depends on the extent alone, so the design
+reads its own code from ``Plan.extent_mm``.
 
 How large: the modules must be at least ``min_module_mm`` on the plate, the largest of
 ``MIN_PX_PER_MODULE`` pixels of the optimiser's picture, ``LAMP_BLURS`` times the declared
@@ -122,9 +122,8 @@ HAZE_BY_SHAPE = {"hemisphere": 1.0}
 PICTURE_GROUND_BY_SHAPE = {"hemisphere": 0.3}
 # ... and its part of the extent is at most this many of the code's side wide (the picture
 # is fitted into it): inside the hemisphere's lit disk a narrower extent is a taller one, so
-# the code's square and its modules are larger (the heart beside the judge's 30-character
-# URL: 1.47 mm modules against 1.24 at the picture's own aspect of 1; 11-12 reads of 12
-# against 9-11, benchmarks/results-tags/after-slot).
+# the code's square and its modules are larger, and the readers meet less ray noise a
+# module (benchmarks/results-tags/after-slot).
 PICTURE_SLOT_BY_SHAPE = {"hemisphere": 0.6}
 
 
@@ -380,8 +379,8 @@ def tag_params(params: DesignParams, target_aspect: float) -> DesignParams:
     if params.plate_weight is None:
         update["plate_weight"] = 0.0
     # the readers read the render as it is: the raw caustic must hold the modules, which a
-    # loss blurred as the figures are lets speckle at the pixel's scale (heart + URL on the
-    # hemisphere read 7 of 12 with it, against 11-12; benchmarks/results-tags/after-slot)
+    # loss blurred as the figures are leaves speckled at the pixel's scale
+    # (benchmarks/results-tags/after-slot)
     if params.judged_loss is None:
         update["judged_loss"] = False
     return params.model_copy(update=update) if update else params

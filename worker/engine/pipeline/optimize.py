@@ -307,13 +307,10 @@ def _picture(image: np.ndarray, crop: Callable[[np.ndarray], np.ndarray] | None
     return crop(image) if crop is not None else image
 
 
-
 # With the judged loss, the raw render's share of the squared error: the blurred render alone
-# is blind to detail at the pixel's scale, and the optimiser drew text's strokes as stripes a
-# pixel wide that the 1 px blur hides (text on the hemisphere at 1024 rays a pixel, unblurred:
-# r 0.990 -> 0.821; cat 0.897 -> 0.671). At 0.3 the raw render is as before (0.977, 0.900)
-# and the judged figures keep most of the gain (text 0.805 -> 0.797, the cat 0.874 -> 0.847;
-# at 0.5, 0.790 and 0.830): benchmarks/results-plate/judged-loss.
+# is blind to detail at the pixel's scale, where the optimiser would otherwise draw stripes a
+# pixel wide that the 1 px blur hides and a diner under a point lamp sees
+# (benchmarks/results-plate/judged-loss).
 RAW_SHARE = 0.3
 
 
@@ -337,17 +334,16 @@ def _judged(dr: Any, img: Any, kernel: tuple[float, ...] | None) -> Any:
     r = len(kernel) // 2
     for axis in (0, 1):
         n = img.shape[axis]
-        if axis == 0:
-            rows = [img[i:i + 1, :] for i in range(r - 1, -1, -1)] + [img] + \
-                [img[i:i + 1, :] for i in range(n - 1, n - 1 - r, -1)]
-            pad = dr.concat(rows, axis=0)
-            img = sum(w * pad[k:k + n, :] for k, w in enumerate(kernel))
-        else:
-            cols = [img[:, i:i + 1] for i in range(r - 1, -1, -1)] + [img] + \
-                [img[:, i:i + 1] for i in range(n - 1, n - 1 - r, -1)]
-            pad = dr.concat(cols, axis=1)
-            img = sum(w * pad[:, k:k + n] for k, w in enumerate(kernel))
+        edge = [_cut(img, i, i + 1, axis) for i in range(r - 1, -1, -1)], \
+            [_cut(img, i, i + 1, axis) for i in range(n - 1, n - 1 - r, -1)]
+        pad = dr.concat(edge[0] + [img] + edge[1], axis=axis)
+        img = sum(w * _cut(pad, k, k + n, axis) for k, w in enumerate(kernel))
     return img
+
+
+def _cut(a: Any, lo: int, hi: int, axis: int) -> Any:
+    """Rows (axis 0) or columns (axis 1) lo..hi of the (H, W) tensor ``a``."""
+    return a[lo:hi, :] if axis == 0 else a[:, lo:hi]
 
 
 def _loss_terms(dr: Any, h: Any, img: Any, t_unit: Any, pot: Any, wmap: Any, lam: float,
