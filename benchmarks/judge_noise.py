@@ -42,6 +42,19 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 FLAT_SD = 0.02  # a flat pixel: the target's local sd (7 x 7, at unit mean) under this
 
 
+def with_judge_noise(perfect: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``perfect`` (at unit mean) with the ray noise of two renders ``a`` and ``b`` of one
+    top (two seeds) added: their difference at unit mean over the square root of two,
+    scaled pixel by pixel as shot noise is, by the square root of ``perfect``'s level over
+    the renders' (blurred 3 px)."""
+    from scipy import ndimage
+
+    a_u, b_u = a / a.mean(), b / b.mean()
+    level = np.sqrt(np.clip(perfect, 1e-6, None)
+                    / np.clip(ndimage.gaussian_filter(0.5 * (a_u + b_u), 3.0), 1e-6, None))
+    return perfect + (a_u - b_u) / np.sqrt(2.0) * level
+
+
 def measure(out: Path, rays: float = 4e6, truth_rays: float = 64e6) -> dict:
     from plate_judge import load
     from scipy import ndimage
@@ -67,14 +80,10 @@ def measure(out: Path, rays: float = 4e6, truth_rays: float = 64e6) -> dict:
 
     a, b, truth = picture(rays, 7), picture(rays, 8), picture(truth_rays, 7)
     t = unit_mean(target)
-    a_u, b_u = a / a.mean(), b / b.mean()
-    noise = (a_u - b_u) / np.sqrt(2.0)
+    noise = (a / a.mean() - b / b.mean()) / np.sqrt(2.0)
     m = ndimage.uniform_filter(t, 7)
     flat = np.sqrt(np.maximum(ndimage.uniform_filter(t * t, 7) - m * m, 0.0)) < FLAT_SD
-    perfect = ndimage.gaussian_filter(t, JUDGE_BLUR_PX)
-    level = np.sqrt(np.clip(perfect, 1e-6, None)
-                    / np.clip(ndimage.gaussian_filter(0.5 * (a_u + b_u), 3.0), 1e-6, None))
-    noisy = perfect + noise * level
+    noisy = with_judge_noise(ndimage.gaussian_filter(t, JUDGE_BLUR_PX), a, b)
     return {
         "design": out.name,
         "judge": {"ssim": round(ssim(a, target), 4), "correlation": round(pearson(a, target), 4)},

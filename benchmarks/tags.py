@@ -18,7 +18,8 @@ counts only when it is exactly the text.
 The texts are ones the project has never seen: a URL of 30 characters and a short code.
 Cases: the code alone on the hemisphere, the cube and the rectangular prism; a picture with
 the code beside it on the hemisphere (also scored: SSIM of the render over the extent
-against the product's own composed target.png); and, for the time, the same picture alone
+against the product's own composed target.png, with what a perfect caustic scores beside it:
+``vs_target``); and, for the time, the same picture alone
 (a picture design of today's product in the same process). Wall time is each design's,
 Mitsuba already started (the first case also starts it).
 
@@ -37,8 +38,9 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+for _path in (ROOT, ROOT / "benchmarks"):
+    if str(_path) not in sys.path:
+        sys.path.insert(0, str(_path))
 
 URL = "https://pati.example.eu/t/9fQ2"  # 30 characters, not seen by the project
 SHORT = "GF-2611"
@@ -62,6 +64,7 @@ JUDGE_LAMP_MM = 5.0
 TILT_DEG = 15.0
 JPEG_QUALITY = 70
 PHONE_SCALE = 2  # the phone's pixels across the plate, per render pixel
+VS_TARGET_SPP = 64  # the render scored against target.png: rays a pixel of the extent
 
 
 def tone(img, metered, white_percentile: float = 99.5):
@@ -147,7 +150,6 @@ def run_case(name: str, a: argparse.Namespace) -> dict:
     import trimesh
 
     from worker.engine import images
-    from worker.engine.checks.metrics import fidelity
     from worker.engine.checks.verify import verify_printed
     from worker.engine.design import design, plan
     from worker.engine.params import DesignParams
@@ -219,16 +221,48 @@ def run_case(name: str, a: argparse.Namespace) -> dict:
                                           for r in k.values()),
                denoised_reads=diagnostic)
     if with_picture:  # the render over the extent against the product's composed target.png
-        ext = scene.render(params.light_height_mm, p.extent_mm, p.image_hw, 64,
-                           seed=9004).image
-        composed = images.load_target(out / "target.png")
-        fid = fidelity(np.asarray(ext, np.float64), images.resize_to(composed, p.image_hw))
-        fid1 = fidelity(np.asarray(ext, np.float64), images.resize_to(composed, p.image_hw),
-                        blur_px=1.0)
-        row["vs_target"] = {"ssim": round(fid["ssim"], 4), "ssim_blur1px": round(fid1["ssim"], 4),
-                            "correlation": round(fid["correlation"], 4)}
+        row["vs_target"] = vs_target(scene, params, p, code,
+                                     images.load_target(out / "target.png"))
     _sheet(tiles, text, Path(a.results) / f"{name}.png")
     return row
+
+
+def vs_target(scene, params, p, code, composed) -> dict:
+    """The render over the extent (VS_TARGET_SPP rays a pixel) against the composed target:
+    SSIM as is and blurred 1 px (the product's figures' convention), correlation, and each
+    figure's limit. ``ceiling``: the target itself blurred 1 px (``metrics.ceiling``, a
+    perfect caustic without noise). ``noisy_perfect``: the target with this render's own ray
+    noise added (two seeds' difference over the square root of two, scaled pixel by pixel as
+    shot noise is, by the square root of the target's level over the render's), scored as
+    is and blurred 1 px: what a perfect caustic scores under this judge. ``parts``: the
+    blurred SSIM over the picture's part and over the code's square alone."""
+    import numpy as np
+    from judge_noise import with_judge_noise
+    from scipy import ndimage
+
+    from worker.engine import images
+    from worker.engine.checks.metrics import ceiling, fidelity, ssim
+
+    def render(seed: int) -> np.ndarray:
+        return np.asarray(scene.render(params.light_height_mm, p.extent_mm, p.image_hw,
+                                       VS_TARGET_SPP, seed=seed).image, np.float64)
+
+    t = images.resize_to(composed, p.image_hw)
+    a, b = render(9004), render(9005)
+    fid, fid1 = fidelity(a, t), fidelity(a, t, blur_px=1.0)
+    noisy = with_judge_noise(t / t.mean(), a, b)
+    h, w = t.shape
+    x_mm = (np.arange(w) + 0.5) * p.extent_mm[0] / w - p.extent_mm[0] / 2
+    in_code = (x_mm >= code.box_mm[0]) & (x_mm <= code.box_mm[2])
+    blurred = ndimage.gaussian_filter(a, 1.0)
+    parts = {name: round(ssim(blurred[:, cols], t[:, cols]), 4)
+             for name, cols in (("picture", ~in_code), ("code", in_code)) if cols.any()}
+    return {"ssim": round(fid["ssim"], 4), "ssim_blur1px": round(fid1["ssim"], 4),
+            "correlation": round(fid["correlation"], 4),
+            "ceiling_blur1px": round(ceiling(t)["ssim"], 4),
+            "noisy_perfect": {"ssim": round(ssim(noisy, t), 4),
+                              "ssim_blur1px": round(fidelity(noisy, t, 1.0)["ssim"], 4)},
+            "parts_blur1px": parts, "rays_per_pixel": VS_TARGET_SPP}
 
 
 def _sheet(tiles, text: str, path: Path) -> None:
@@ -322,7 +356,11 @@ def _markdown(rows: list[dict], a: argparse.Namespace) -> str:
         own_reads = ", ".join(f"{k} {'+' if v['exact'] else '-'}"
                               for k, v in (own.get("reads") or {}).items())
         vs = r.get("vs_target")
-        ssim = f"{vs['ssim']:.3f} (blur 1 px {vs['ssim_blur1px']:.3f})" if vs else "-"
+        ssim = (f"{vs['ssim']:.3f} (perfect {vs['noisy_perfect']['ssim']:.3f}); blur 1 px "
+                f"{vs['ssim_blur1px']:.3f} (perfect {vs['noisy_perfect']['ssim_blur1px']:.3f}, "
+                f"noiseless {vs['ceiling_blur1px']:.3f}; picture part "
+                f"{vs['parts_blur1px'].get('picture', float('nan')):.3f}, code "
+                f"{vs['parts_blur1px'].get('code', float('nan')):.3f})") if vs else "-"
         rd = r["reads"]
         den = " ".join(_cell({n: {"exact": v} for n, v in d.items()})
                        for d in r.get("denoised_reads", {}).values())
