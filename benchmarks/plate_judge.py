@@ -9,8 +9,9 @@ plate (issue "the whole plate"):
 For each design folder (written by ``edible-caustics design``) it prints and returns:
 
 * ``in_picture``: the share of the light through the jelly (every landing on the plate)
-  that lands inside the picture's extent;
-* ``around_peak``: the 99th percentile of the light per pixel outside the extent (the render
+  that lands inside the picture: its extent, or for a round picture (``picture_outline``
+  round) the ellipse inside the extent; ``in_extent``: inside the extent, either way;
+* ``around_peak``: the 99th percentile of the light per pixel outside the picture (the render
   blurred 1 px), as a multiple of the picture's mean lit level (the mean over the extent's
   pixels where the target is brighter than half its white);
 * ``ssim`` and ``correlation`` of the extent's crop against ``target.png``, blurred 1 px
@@ -100,6 +101,11 @@ def judge(out: Path, rays: float = 4e6, seed: int = 7, printed: bool = False,
     crop = img[r0:r0 + H, c0:c0 + W]
     inside = np.zeros(win_hw, bool)
     inside[r0:r0 + H, c0:c0 + W] = True
+    in_extent = float(img[inside].sum() / max(r.flux_on_plate, 1e-30))
+    if prm.get("picture_outline") == "round":  # the picture is the ellipse inside the extent
+        yy, xx = np.mgrid[0:H, 0:W]
+        inside[r0:r0 + H, c0:c0 + W] = (((xx + 0.5) / W - 0.5) ** 2
+                                        + ((yy + 0.5) / H - 0.5) ** 2) <= 0.25
     lit = target > 0.5 * float(target.max())
     lit_level = float(blurred[r0:r0 + H, c0:c0 + W][lit].mean())
     fid = fidelity(crop, target, blur_px=1.0)
@@ -108,6 +114,7 @@ def judge(out: Path, rays: float = 4e6, seed: int = 7, printed: bool = False,
         "design": out.name,
         "shape": prm["shape"],
         "in_picture": round(float(img[inside].sum() / max(r.flux_on_plate, 1e-30)), 4),
+        "in_extent": round(in_extent, 4),
         "in_window": round(float(img.sum() / max(r.flux_on_plate, 1e-30)), 4),
         "around_peak": round(float(np.percentile(blurred[~inside], 99)) / lit_level, 3),
         "ssim": round(fid["ssim"], 4), "correlation": round(fid["correlation"], 4),
