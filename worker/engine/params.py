@@ -52,8 +52,9 @@ class DesignParams(BaseModel):
     picture_outline: OutlineKind = Field(
         "rectangle", description="The picture's outline on the plate: its rectangle, or "
         "round: the ellipse inside the extent (on the hemisphere by default a disk of "
-        "ROUND_FILL of its radius), dark beyond it, showing the picture's middle cut to the "
-        "extent's aspect (a rectangle's extent of another aspect stretches the picture).",
+        "0.9 of its radius for line art, 0.8 for a photograph: auto.round_fill), dark "
+        "beyond it, showing the picture's middle cut to the extent's aspect (a "
+        "rectangle's extent of another aspect stretches the picture).",
     )
 
     # --- the optimisation ------------------------------------------------------------------

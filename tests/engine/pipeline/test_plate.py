@@ -69,12 +69,28 @@ def test_round_picture_is_dark_beyond_its_ellipse_and_fits_the_hemisphere():
     r = plate.round_picture(t)
     assert r[0, 0] == 0 and r[-1, -1] == 0 and r[20, 30] == 1 and 0 < r[20, 0] < 1
     p = plan(np.ones((32, 32)), DesignParams.from_preset("draft", picture_outline="round"))
-    d = 2 * plate.ROUND_FILL * p.shape.radius_mm
+    d = 2 * auto.ROUND_FILL_LINE_ART * p.shape.radius_mm  # flat white reads as line art
     assert p.extent_mm == pytest.approx((d, d))
     assert p.target[0, 0] == 0 and p.target[16, 16] == 1
     with pytest.raises(ValueError, match="does not fit"):
         plan(np.ones((32, 32)), DesignParams.from_preset(
             "draft", picture_outline="round", extent_mm=(110.0, 110.0)))
+
+
+def test_round_photograph_takes_a_smaller_disk_than_line_art():
+    """A round photograph's default disk stays inside the hemisphere's lit disk, where its
+    tones can be made (0.8 of the radius); a ring's takes 0.9, its black near the rim taking
+    the light the rim band cannot steer."""
+    yy, xx = np.mgrid[:64, :64]
+    photo = 0.2 + 0.6 * (xx + yy) / 126.0  # a smooth ramp: every tone, no black or white
+    ring = (np.abs(np.hypot(yy - 31.5, xx - 31.5) - 20) < 4).astype(float)
+    radius = plan(ring, DesignParams.from_preset("draft")).shape.radius_mm
+    extents = {name: plan(t, DesignParams.from_preset("draft", picture_outline="round")
+                          ).extent_mm for name, t in (("photo", photo), ("ring", ring))}
+    assert extents["photo"] == pytest.approx((2 * 0.8 * radius,) * 2)
+    assert extents["ring"] == pytest.approx((2 * 0.9 * radius,) * 2)
+    rect = plan(photo, DesignParams.from_preset("draft")).extent_mm  # a rectangle: unchanged
+    assert rect == pytest.approx(Shape.make("hemisphere", None).default_extent(1.0))
 
 
 def test_round_picture_figures_count_the_light_inside_its_outline():

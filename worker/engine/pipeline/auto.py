@@ -156,6 +156,25 @@ def picture_fill(target: np.ndarray, shape_kind: str) -> float:
     return float((1.0 - w) * 1.0 + w * DEFAULT_FILL[shape_kind])
 
 
+# A round picture on the hemisphere (plate.round_extent): a disk of this share of the
+# footprint's radius for line art, whose black background near the rim takes the light that
+# the rim band cannot steer, and a smaller one for a photograph, which has no black to spare:
+# at 0.9 the disk reaches past the lit disk into that band and its tones there wash out.
+# Standard, the judge (benchmarks/results-plate/round.md), in the disk / around / SSIM / r:
+# the cat 0.94 / 0.41 / 0.710 / 0.982 at 0.9, 0.96 / 0.31 / 0.793 / 0.985 at 0.85, 0.95 /
+# 0.22 / 0.816 / 0.988 at 0.8; the ring 0.95 / 0.01 / 0.949 / 0.987 at 0.9 (0.738 at 0.8).
+ROUND_FILL_LINE_ART = 0.9
+ROUND_FILL_PHOTO = 0.8
+
+
+def round_fill(target: np.ndarray) -> float:
+    """The share of the hemisphere's radius that a round picture's disk takes by default
+    (``plate.round_extent``): between ``ROUND_FILL_PHOTO`` and ``ROUND_FILL_LINE_ART`` by
+    ``line_art_share``."""
+    w = line_art_share(target)
+    return float((1.0 - w) * ROUND_FILL_PHOTO + w * ROUND_FILL_LINE_ART)
+
+
 def resolved_outside_weight(target: np.ndarray) -> float:
     """The weight of the squared errors beside the picture, with the whole plate, against 1
     on it: between ``OUTSIDE_WEIGHT_PHOTO`` and ``OUTSIDE_WEIGHT_LINE_ART`` by

@@ -26,6 +26,7 @@ from .auto import (
     resolved_haze_weight,
     resolved_plate_weight,
     resolved_smoothing,
+    round_fill,
 )
 from .plate import Window, round_extent, round_picture, window
 
@@ -67,7 +68,8 @@ def plan(target: np.ndarray, params: DesignParams) -> Plan:
     shape = Shape.make(params.shape, params.size_mm)
     h_px, w_px = target.shape
     round_ = params.picture_outline == "round"
-    extent = params.extent_mm or (round_extent(shape) if round_ else None) \
+    extent = params.extent_mm or (round_extent(shape, round_fill(target / target.max()))
+                                  if round_ else None) \
         or (default_tag_extent(shape, w_px / h_px) if params.tag
             else shape.default_extent(w_px / h_px, picture_fill(target / target.max(),
                                                                shape.kind)))

@@ -23,7 +23,6 @@ from ..geometry.shapes import Shape
 
 MARGIN = 0.04  # of the footprint's size, on each side beyond it, and at least ...
 MARGIN_PX = 2  # ... this many of the picture's pixels: the tent splat's reach and then some
-ROUND_FILL = 0.9  # a round picture on the hemisphere: this share of the footprint's radius
 
 
 @dataclass(frozen=True)
@@ -114,12 +113,13 @@ def round_picture(picture: np.ndarray) -> np.ndarray:
     return t * _ellipse_weight(*t.shape)
 
 
-def round_extent(shape: Shape) -> tuple[float, float] | None:
+def round_extent(shape: Shape, fill: float) -> tuple[float, float] | None:
     """The default extent of a round picture: on the hemisphere the square around a disk of
-    ``ROUND_FILL`` of its radius; None on the other shapes (their own default)."""
+    ``fill`` of its radius (``auto.round_fill``); None on the other shapes (their own
+    default)."""
     if shape.kind != "hemisphere":
         return None
-    d = 2.0 * ROUND_FILL * shape.radius_mm
+    d = 2.0 * fill * shape.radius_mm
     return d, d
 
 
