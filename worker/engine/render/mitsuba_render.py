@@ -234,8 +234,10 @@ class _Tracer:
             ray = self._camera_rays(idx, k, seed, cos_max)
             si = self.scene.ray_intersect(ray)
             active = si.is_valid()
-            incident += _count(active) * w_ray
             landed = self._loop(img, si, idx, active, seed, self._opaque(w_ray), also)
+            hits = mi.UInt32(active)
+            dr.eval(hits, landed)  # one kernel: counting the hits first traced them twice
+            incident += float(dr.sum(hits)[0]) * w_ray
             plate += float(dr.sum(landed)[0])
         return incident, plate
 
