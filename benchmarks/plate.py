@@ -5,7 +5,7 @@ independent 4M-ray render over the footprint plus 10 %): the share of the light 
 picture, the peak around it, SSIM and correlation on the picture, and the same as printed
 and finished with ``--printed``.
 
-    python benchmarks/plate.py [--cases ring:hemisphere,cat:rectangular_prism,...]
+    python benchmarks/plate.py [--cases ring:hemisphere,cat:hemisphere:round,...]
         [--preset standard] [--printed] [--out benchmarks/out/plate] [--extra "--seed 1"]
 
 Pictures are ``unseen_pictures``' (ring, star, text_jelly, text_love, camera, astronaut)
@@ -29,7 +29,8 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 DEFAULT_CASES = ("ring:hemisphere,star:hemisphere,text_jelly:hemisphere,cat:hemisphere,"
                  "camera:hemisphere,coffee:hemisphere,text_jelly:cube,cat:cube,"
-                 "text_jelly:rectangular_prism,cat:rectangular_prism")
+                 "text_jelly:rectangular_prism,cat:rectangular_prism,"
+                 "ring:hemisphere:round,cat:hemisphere:round")
 
 
 def make_pictures(folder: Path) -> dict[str, Path]:
@@ -64,13 +65,15 @@ def main(argv: list[str] | None = None) -> int:
     pics = make_pictures(a.out / "pictures")
     rows = []
     for case in a.cases.split(","):
-        name, _, shape = case.partition(":")
-        if name not in pics or not shape:
-            ap.error(f"bad case {case!r}: use picture:shape with a picture of {', '.join(pics)}")
-        out = a.out / f"{name}-{shape}"
+        name, _, rest = case.partition(":")
+        shape, _, outline = rest.partition(":")
+        if name not in pics or not shape or outline not in ("", "round", "rectangle"):
+            ap.error(f"bad case {case!r}: use picture:shape[:round] with a picture of "
+                     f"{', '.join(pics)}")
+        out = a.out / (f"{name}-{shape}" + (f"-{outline}" if outline else ""))
         cmd = [sys.executable, "-m", "worker.cli", "design", str(pics[name]), "--shape", shape,
                "--preset", a.preset, "--out", str(out), "--quiet", "--force",
-               *shlex.split(a.extra)]
+               *(["--picture-outline", outline] if outline else []), *shlex.split(a.extra)]
         t0 = time.perf_counter()
         subprocess.run(cmd, cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
         wall = time.perf_counter() - t0
