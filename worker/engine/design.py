@@ -32,6 +32,7 @@ from .pipeline.auto import (
     plate_reach_mm,
     resolved_crease,
     resolved_haze_weight,
+    resolved_low_pass_weight,
     resolved_plate_weight,
     resolved_smoothing,
     start_refines_image,
@@ -687,6 +688,8 @@ def _result(run: _Run, start: Start, opt: Optimised, exported: Exported, verifie
         "lambda": resolved_smoothing(prm.smoothing, p.target, p.shape.kind),
         "crease": resolved_crease(prm.crease, p.shape.kind),
         "haze_weight": resolved_haze_weight(prm.haze_weight, p.target, p.shape.kind),
+        "low_pass_weight": resolved_low_pass_weight(prm.low_pass_weight, p.target,
+                                                    p.shape.kind),
         "plate_weight": resolved_plate_weight(prm.plate_weight, p.target)
         if prm.whole_plate else 0.0,
         "iterations": state.iteration,

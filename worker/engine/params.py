@@ -110,6 +110,15 @@ class DesignParams(BaseModel):
         "as the poster's Eq. (1). None: on, but off for a tag (a phone reads the code from "
         "the plate as it is, pixel by pixel).",
     )
+    low_pass_weight: float | None = Field(
+        None, ge=0.0, le=100.0, description="Weight of the squared error of the caustic's "
+        "and the target's means over blocks of 8 px (optimize.LOW_PASS_PX), on top of the "
+        "per-pixel error: it keeps the light's large-scale balance, which a per-pixel error "
+        "barely sees. None chooses it from the target and the shape "
+        "(auto.resolved_low_pass_weight: on for a photograph on the cube and the prism, "
+        "else off); 0 "
+        "switches it off.",
+    )
     plate_weight: float | None = Field(
         None, ge=0.0, le=100.0, description="Weight of the light beside the picture times "
         "its distance (px) from the picture, with whole_plate: it pulls that light toward "

@@ -77,3 +77,56 @@ def test_every_preset_but_the_posters_judges_its_loss_and_a_tag_does_not():
     assert plan(design_target(None, own), own).params.judged_loss is True
     picture = DesignParams.from_preset("standard")
     assert plan(np.ones((32, 32)), picture).params.judged_loss is None
+
+
+def test_the_low_pass_term_charges_the_lights_large_scale_balance():
+    """``low`` = (weight, k) adds weight times the squared error of the k x k block means,
+    each block counted for its k^2 pixels: a render whose left half is 20 % too bright and
+    its right 20 % too dark pays for it; pixel-scale noise of about the same squared error
+    pays next to nothing; weight 0 is the term off."""
+    mi = init_mitsuba()
+    import drjit as dr
+
+    from worker.engine.pipeline.optimize import _block_mean, _loss_terms
+
+    rng = np.random.default_rng(6)
+    t = 0.5 + rng.random((40, 48))
+    t_unit = t / t.mean()
+    tilted = t_unit.copy()
+    tilted[:, :24] *= 1.2
+    tilted[:, 24:] *= 0.8
+    tilted /= tilted.mean()
+    noisy = t_unit + rng.choice([-1.0, 1.0], t.shape) * np.sqrt(np.mean((tilted - t_unit) ** 2))
+    h = mi.TensorXf(np.zeros((8, 8), np.float32))
+    blocks = _block_mean(dr, mi.TensorXf(t.astype(np.float32)), 8).numpy()
+    np.testing.assert_allclose(blocks, t[:40, :48].reshape(5, 8, 6, 8).mean(axis=(1, 3)),
+                               rtol=1e-5)
+
+    def term(img, low):
+        li, _ = _loss_terms(dr, h, mi.TensorXf(img.astype(np.float32)),
+                            mi.TensorXf(t_unit.astype(np.float32)), None, None, 0.0, 0.0, 0.0,
+                            float(t.size), float(t.size), None, low)
+        return float(li.array[0])
+
+    for img in (tilted, noisy):
+        off = term(img, None)
+        assert off == pytest.approx(np.mean((img / img.mean() - t_unit) ** 2), rel=1e-3)
+        coarse = (img / img.mean() - t_unit).reshape(5, 8, 6, 8).mean(axis=(1, 3))
+        assert term(img, (4.0, 8)) == pytest.approx(off + 4.0 * 64 * np.sum(coarse ** 2)
+                                                    / t.size, rel=1e-3)
+    assert term(tilted, (4.0, 8)) > 4.0 * term(tilted, None)  # the tilt: mostly coarse
+    assert term(noisy, (4.0, 8)) < 1.2 * term(noisy, None)  # the noise: next to none
+
+
+def test_the_low_pass_term_is_on_for_a_photograph_on_the_box_shapes_only():
+    from worker.engine.pipeline.auto import resolved_low_pass_weight
+
+    yy, xx = np.mgrid[:64, :64]
+    photo = 0.2 + 0.6 * (xx + yy) / 126.0
+    text = (xx // 8 % 2 == 0).astype(float)
+    assert resolved_low_pass_weight(None, photo, "cube") > 0
+    assert resolved_low_pass_weight(None, photo, "rectangular_prism") > 0
+    for shape in ("hemisphere", "half_cylinder"):
+        assert resolved_low_pass_weight(None, photo, shape) == 0
+    assert resolved_low_pass_weight(None, text, "cube") == 0
+    assert resolved_low_pass_weight(2.5, text, "hemisphere") == 2.5

@@ -175,6 +175,29 @@ def round_fill(target: np.ndarray) -> float:
     return float((1.0 - w) * ROUND_FILL_PHOTO + w * ROUND_FILL_LINE_ART)
 
 
+# The low-pass term's weight for a photograph, per shape (optimize._loss_terms ``low``; 0 on
+# the others). On the cube a per-pixel error leaves the cat's light 10-30 % off over blocks
+# of 12 px (too bright down the middle, too dark at the sides). The judge, standard, SSIM /
+# r, weight 0 -> 4 on the cube: cat 0.853 / 0.900 -> 0.853 / 0.957 (seed 1: 0.851 / 0.958),
+# camera 0.660 / 0.932 -> 0.666 / 0.954, coffee 0.831 / 0.966 -> 0.838 / 0.979 (the cat at 1:
+# 0.855 / 0.934, at 10: 0.832 / 0.959). The prism's cat 0.854 / 0.959 -> 0.857 / 0.968 at 1
+# (seed 1: 0.858 / 0.969), but at 4 it broke once (SSIM 0.30: the optimiser's picture no
+# longer that of its mesh). The hemisphere's photographs moved by at most 0.004 at 1 and lost
+# 0.005-0.022 of SSIM at 4, so they keep none (benchmarks/results-plate/low-pass.md).
+LOW_PASS_WEIGHT_PHOTO_BY_SHAPE = {"cube": 4.0, "rectangular_prism": 1.0}
+
+
+def resolved_low_pass_weight(low_pass_weight: float | None, target: np.ndarray,
+                             shape_kind: str | None = None) -> float:
+    """The weight of the low-pass term: the given one, or for None the shape's
+    ``LOW_PASS_WEIGHT_PHOTO_BY_SHAPE`` (default 0) for a photograph, 0 for line art, linear
+    between them by ``line_art_share``."""
+    if low_pass_weight is not None:
+        return float(low_pass_weight)
+    return LOW_PASS_WEIGHT_PHOTO_BY_SHAPE.get(shape_kind or "", 0.0) * (
+        1.0 - line_art_share(target))
+
+
 def resolved_outside_weight(target: np.ndarray) -> float:
     """The weight of the squared errors beside the picture, with the whole plate, against 1
     on it: between ``OUTSIDE_WEIGHT_PHOTO`` and ``OUTSIDE_WEIGHT_LINE_ART`` by

@@ -45,6 +45,7 @@ from .auto import (
     resolved_crease,
     resolved_dark_weight,
     resolved_haze_weight,
+    resolved_low_pass_weight,
     resolved_outside_weight,
     resolved_plate_weight,
     resolved_smoothing,
@@ -203,6 +204,7 @@ def optimize(
     haze = resolved_haze_weight(params.haze_weight, target, shape.kind)
     plate = resolved_plate_weight(params.plate_weight, target)
     beside = resolved_outside_weight(target)
+    low_weight = resolved_low_pass_weight(params.low_pass_weight, target, shape.kind)
     crease = resolved_crease(params.crease, shape.kind)
     blur = 0.0 if params.judged_loss is False else JUDGE_BLUR_PX  # None: on
 
@@ -239,6 +241,8 @@ def optimize(
             potential = np.where(view.outside_px > 0, plate * view.outside_px * px_scale,
                                  potential)
         kernel = judged_kernel(blur / px_scale)  # 1 px of the last level's picture
+        blocks = low_pass_blocks(px_scale)
+        low = (low_weight, blocks) if low_weight > 0 and blocks is not None else None
         wmap = view.weights(beside)
         if wmap is not None:
             wmap = mi.TensorXf(wmap.astype(np.float32))
@@ -265,12 +269,13 @@ def optimize(
                 step, arrays = frozen[id(r)]
                 grad, img, image_loss, smooth_loss = step(
                     dr.detach(h), r.next_key(), t_unit, pot, wmap, arrays, lam, dark, crease,
-                    npix, npix_final, kernel)
+                    npix, npix_final, kernel, low)
                 dr.set_grad(h, grad)
             else:
                 img = r.render(h)
                 image_loss, smooth_loss = _loss_terms(dr, h, img, t_unit, pot, wmap, lam,
-                                                      dark, crease, npix, npix_final, kernel)
+                                                      dark, crease, npix, npix_final, kernel,
+                                                      low)
                 dr.backward(image_loss + smooth_loss)
                 if FREEZE and level < len(levels) - 1 and hasattr(r, "device_state"):
                     frozen[id(r)] = (_frozen_step(dr, r), r.device_state())  # caches built
@@ -312,6 +317,9 @@ def _picture(image: np.ndarray, crop: Callable[[np.ndarray], np.ndarray] | None
 # pixel wide that the 1 px blur hides and a diner under a point lamp sees
 # (benchmarks/results-plate/judged-loss).
 RAW_SHARE = 0.3
+# The low-pass term (``_loss_terms`` ``low``): the squared error of the render's and the
+# target's means over blocks of this many of the last level's pixels.
+LOW_PASS_PX = 8
 
 
 def judged_kernel(sigma_px: float) -> tuple[float, ...] | None:
@@ -341,6 +349,22 @@ def _judged(dr: Any, img: Any, kernel: tuple[float, ...] | None) -> Any:
     return img
 
 
+def _block_mean(dr: Any, img: Any, k: int) -> Any:
+    """The (H, W) tensor ``img`` as the means of its k x k blocks (the rows and columns past
+    the last whole block dropped)."""
+    h, w = img.shape[0] // k * k, img.shape[1] // k * k
+    blocks = dr.reshape(type(img), img[:h, :w], (h // k, k, w // k, k))
+    return dr.sum(dr.sum(blocks, axis=3), axis=1) / (k * k)
+
+
+def low_pass_blocks(px_scale: float) -> int | None:
+    """The low-pass term's block on a level whose pixels are ``px_scale`` of the last
+    level's: ``LOW_PASS_PX`` of the last level's pixels, None where that is under 2 of
+    this level's."""
+    k = int(round(LOW_PASS_PX / px_scale))
+    return k if k >= 2 else None
+
+
 def _cut(a: Any, lo: int, hi: int, axis: int) -> Any:
     """Rows (axis 0) or columns (axis 1) lo..hi of the (H, W) tensor ``a``."""
     return a[lo:hi, :] if axis == 0 else a[:, lo:hi]
@@ -348,7 +372,8 @@ def _cut(a: Any, lo: int, hi: int, axis: int) -> Any:
 
 def _loss_terms(dr: Any, h: Any, img: Any, t_unit: Any, pot: Any, wmap: Any, lam: float,
                 dark: float, crease: float, npix: float, npix_final: float,
-                kernel: tuple[float, ...] | None = None) -> tuple[Any, Any]:
+                kernel: tuple[float, ...] | None = None,
+                low: tuple[float, int] | None = None) -> tuple[Any, Any]:
     """Eq. (1)'s two terms for heights ``h`` (mm) and their caustic ``img``: the image term
     (the caustic at unit mean over the ``npix`` picture pixels; with the square roots' term
     when ``dark``, and the light on the potential ``pot``, the haze and the plate terms, when
@@ -367,6 +392,10 @@ def _loss_terms(dr: Any, h: Any, img: Any, t_unit: Any, pot: Any, wmap: Any, lam
         droot = dr.sqrt(seen / mean + ROOT_EPS) - dr.sqrt(t_unit + ROOT_EPS)
         sq = sq + dark * droot * droot
     image_loss = dr.sum(sq if wmap is None else sq * wmap, axis=None) / npix
+    if low is not None:  # (weight, block): the light's large-scale balance, weighed again
+        weight, k = low
+        coarse = _block_mean(dr, seen / mean, k) - _block_mean(dr, t_unit, k)
+        image_loss = image_loss + weight * k * k * dr.sum(coarse * coarse, axis=None) / npix
     if pot is not None:  # every background ray is pulled toward the nearest stroke
         image_loss = image_loss + dr.sum(img / mean * pot, axis=None) / npix
     if lam <= 0:
@@ -385,11 +414,12 @@ def _frozen_step(dr: Any, renderer: Any) -> Any:
 
     def step(h: Any, key: Any, t_unit: Any, pot: Any, wmap: Any, state: Any, lam: float,
              dark: float, crease: float, npix: float, npix_final: float,
-             kernel: tuple[float, ...] | None = None) -> tuple[Any, Any, Any, Any]:
+             kernel: tuple[float, ...] | None = None,
+             low: tuple[float, int] | None = None) -> tuple[Any, Any, Any, Any]:
         dr.enable_grad(h)
         img = renderer.render(h, key=key)
         image_loss, smooth_loss = _loss_terms(dr, h, img, t_unit, pot, wmap, lam, dark, crease,
-                                              npix, npix_final, kernel)
+                                              npix, npix_final, kernel, low)
         dr.backward(image_loss + smooth_loss)
         return dr.grad(h), dr.detach(img), dr.detach(image_loss), dr.detach(smooth_loss)
 

@@ -24,6 +24,7 @@ from .auto import (
     resolved_crease,
     resolved_dark_weight,
     resolved_haze_weight,
+    resolved_low_pass_weight,
     resolved_plate_weight,
     resolved_smoothing,
     round_fill,
@@ -114,7 +115,9 @@ def plan(target: np.ndarray, params: DesignParams) -> Plan:
                         resolved_haze_weight(params.haze_weight, tgt, shape.kind),
                         margin_density(tgt, shape.kind, params.whole_plate),
                         plate_reach_mm(tgt) if params.whole_plate else 0.0,
-                        resolved_plate_weight(params.plate_weight, tgt))).encode())
+                        resolved_plate_weight(params.plate_weight, tgt),
+                        resolved_low_pass_weight(params.low_pass_weight, tgt,
+                                                 shape.kind))).encode())
     print_block = get_printer(params.printer).print_block(shape)
     return Plan(params, shape, (ex, ey), image_hw, tgt, digest.hexdigest()[:16], print_block,
                 window(shape, (ex, ey), image_hw, round_outline=round_))
