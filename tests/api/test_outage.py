@@ -66,3 +66,36 @@ def test_api_answers_503_while_redis_is_down(client, settings, own_redis):
     assert [p.name for p in s.storage_dir.iterdir() if p.is_dir()] == [job_id]
     # the job itself is still there (DELETE was refused, not half done)
     assert (s.storage_dir / job_id / "params.json").is_file()
+
+
+def test_a_poll_gives_up_on_a_frozen_redis_by_its_deadline(client, settings, own_redis,
+                                                           monkeypatch):
+    """A status poll whose Redis read hangs (the server stopped, SIGSTOP: it answers nothing)
+    is a 503 with Retry-After by ``POLL_DEADLINE_S``, whatever the client's own socket
+    timeout: here the deadline is set under it, 1 s against 5 s."""
+    import os
+    import signal
+    import time
+
+    from app.api.routes import jobs
+    from core.config import get_settings
+
+    proc, url = own_redis
+    s = settings.model_copy(update={"redis_url": url, "status_cache_s": 0.0})
+    client.app.dependency_overrides[get_settings] = lambda: s
+    r = client.post("/api/jobs", data={"preset": "draft"},
+                    files={"image": ("t.png", target_png(), "image/png")})
+    assert r.status_code == 202
+    job_id, auth = r.json()["id"], bearer(r.json()["token"])
+    assert client.get(f"/api/jobs/{job_id}", headers=auth).status_code == 200
+    monkeypatch.setattr(jobs, "POLL_DEADLINE_S", 1.0)
+    os.kill(proc.pid, signal.SIGSTOP)
+    try:
+        t0 = time.monotonic()
+        frozen = client.get(f"/api/jobs/{job_id}", headers=auth)
+        took = time.monotonic() - t0
+    finally:
+        os.kill(proc.pid, signal.SIGCONT)
+    assert frozen.status_code == 503 and int(frozen.headers["retry-after"]) > 0
+    assert "Redis" in frozen.json()["detail"]
+    assert took < 4.0, took  # the deadline's 1 s, not the socket's 5 s

@@ -25,9 +25,12 @@ import uuid
 from pathlib import Path
 from typing import Annotated, Any
 
+import anyio
+import anyio.to_thread
 from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, StreamingResponse
+from redis.exceptions import TimeoutError as RedisTimeoutError
 from rq import Retry
 from rq.command import send_stop_job_command
 from rq.job import Job, JobStatus
@@ -633,6 +636,20 @@ def list_jobs(settings: SettingsDep, redis: RedisDep, queue: QueueDep, caller: C
     return JobList(jobs=jobs, total=total, next=nxt)
 
 
+# A status poll's Redis reads answer by then, or the poll is a 503: each read has its own
+# socket timeout (deps._redis_for, 5 s), but a poll in the full test suite once waited 30 s
+# on a frozen Redis, and a poll must never hang while a backing service is down.
+POLL_DEADLINE_S = 8.0
+
+
+async def _within_poll_deadline(fn: Any) -> Any:
+    """``fn()`` in the thread pool, given up after ``POLL_DEADLINE_S`` as Redis unreachable
+    (a 503 with Retry-After); the thread is left to finish or fail on its own."""
+    with anyio.move_on_after(POLL_DEADLINE_S):
+        return await anyio.to_thread.run_sync(fn, abandon_on_cancel=True)
+    raise RedisTimeoutError(f"no answer within {POLL_DEADLINE_S:g} s")  # the deadline passed
+
+
 @router.get("/{job_id}", response_model=JobInfo, operation_id="get_job",
             summary="Status and progress of a job",
             responses=errors(404, 422, 503))
@@ -652,7 +669,7 @@ async def get_job(job_id: str, response: Response, settings: SettingsDep, redis:
             info["links"] = _links(job_id, storage).model_dump()  # after: an ended job's
             return info                                          # files, freshly listed
 
-        info = await run_in_threadpool(answer)
+        info = await _within_poll_deadline(answer)
         store.STATUS.put(job_id, info)
     return JobInfo(**_signed_info(info, settings))
 
