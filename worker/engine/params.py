@@ -115,8 +115,8 @@ class DesignParams(BaseModel):
         "and the target's means over blocks of 8 px (optimize.LOW_PASS_PX), on top of the "
         "per-pixel error: it keeps the light's large-scale balance, which a per-pixel error "
         "barely sees. None chooses it from the target and the shape "
-        "(auto.resolved_low_pass_weight: on for a photograph on the cube and the prism, "
-        "else off); 0 "
+        "(auto.resolved_low_pass_weight: on for a photograph on the box shapes and the "
+        "half-cylinder, off on the hemisphere and for line art); 0 "
         "switches it off.",
     )
     plate_weight: float | None = Field(

@@ -118,15 +118,14 @@ def test_the_low_pass_term_charges_the_lights_large_scale_balance():
     assert term(noisy, (4.0, 8)) < 1.2 * term(noisy, None)  # the noise: next to none
 
 
-def test_the_low_pass_term_is_on_for_a_photograph_on_the_box_shapes_only():
+def test_the_low_pass_term_is_on_for_a_photograph_but_on_the_hemisphere():
     from worker.engine.pipeline.auto import resolved_low_pass_weight
 
     yy, xx = np.mgrid[:64, :64]
     photo = 0.2 + 0.6 * (xx + yy) / 126.0
     text = (xx // 8 % 2 == 0).astype(float)
-    assert resolved_low_pass_weight(None, photo, "cube") > 0
-    assert resolved_low_pass_weight(None, photo, "rectangular_prism") > 0
-    for shape in ("hemisphere", "half_cylinder"):
-        assert resolved_low_pass_weight(None, photo, shape) == 0
+    for shape in ("cube", "half_cylinder", "rectangular_prism"):
+        assert resolved_low_pass_weight(None, photo, shape) > 0
+    assert resolved_low_pass_weight(None, photo, "hemisphere") == 0
     assert resolved_low_pass_weight(None, text, "cube") == 0
     assert resolved_low_pass_weight(2.5, text, "hemisphere") == 2.5

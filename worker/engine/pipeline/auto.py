@@ -182,9 +182,11 @@ def round_fill(target: np.ndarray) -> float:
 # camera 0.660 / 0.932 -> 0.666 / 0.954, coffee 0.831 / 0.966 -> 0.838 / 0.979 (the cat at 1:
 # 0.855 / 0.934, at 10: 0.832 / 0.959). The prism's cat 0.854 / 0.959 -> 0.857 / 0.968 at 1
 # (seed 1: 0.858 / 0.969), but at 4 it broke once (SSIM 0.30: the optimiser's picture no
-# longer that of its mesh). The hemisphere's photographs moved by at most 0.004 at 1 and lost
-# 0.005-0.022 of SSIM at 4, so they keep none (benchmarks/results-plate/low-pass.md).
-LOW_PASS_WEIGHT_PHOTO_BY_SHAPE = {"cube": 4.0, "rectangular_prism": 1.0}
+# longer that of its mesh). The half-cylinder at 4: cat 0.862 / 0.931 -> 0.860 / 0.953,
+# coffee 0.833 / 0.973 -> 0.830 / 0.978. The hemisphere's photographs moved by at most 0.004
+# at 1 and lost 0.005-0.022 of SSIM at 4, so they keep none
+# (benchmarks/results-plate/low-pass.md).
+LOW_PASS_WEIGHT_PHOTO_BY_SHAPE = {"cube": 4.0, "half_cylinder": 4.0, "rectangular_prism": 1.0}
 
 
 def resolved_low_pass_weight(low_pass_weight: float | None, target: np.ndarray,
