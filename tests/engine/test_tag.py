@@ -230,6 +230,31 @@ def test_hemisphere_tag_starts_where_the_modules_are_resolved():
     assert plan(np.ones((64, 64)), picture).params.haze_weight is None
 
 
+def test_a_picture_beside_a_code_on_the_hemisphere_weighs_its_light_balance():
+    """Beside a picture on the hemisphere a tag's design takes the low-pass term
+    (``PICTURE_LOW_PASS_BY_SHAPE``), which its lit ground needs to stay even; a code alone,
+    the cube's picture beside a code and a request's own weight are left as they were."""
+    from worker.engine.pipeline.auto import resolved_low_pass_weight
+    from worker.engine.pipeline.plan import plan
+
+    prm = DesignParams.from_preset("standard", tag=URL)
+    heart = np.zeros((64, 64))
+    heart[20:44, 20:44] = 1.0
+    beside = plan(tag.design_target(heart, prm), prm)
+    assert beside.params.low_pass_weight == tag.PICTURE_LOW_PASS_BY_SHAPE["hemisphere"] > 0
+    assert resolved_low_pass_weight(beside.params.low_pass_weight, beside.target,
+                                    "hemisphere") == tag.PICTURE_LOW_PASS_BY_SHAPE["hemisphere"]
+    alone = plan(tag.design_target(None, prm), prm)
+    assert alone.params.low_pass_weight is None
+    assert resolved_low_pass_weight(None, alone.target, "hemisphere") == 0.0
+    own = prm.model_copy(update={"low_pass_weight": 0.0})
+    assert plan(tag.design_target(heart, own), own).params.low_pass_weight == 0.0
+    cube = prm.model_copy(update={"shape": "cube", "tag": "AB-12"})
+    assert plan(tag.design_target(heart, cube), cube).params.low_pass_weight is None
+    # and the plan's fingerprint follows it: a checkpoint of the old weight is not resumed
+    assert beside.fingerprint != plan(tag.design_target(heart, own), own).fingerprint
+
+
 def test_too_long_names_the_longest_text_that_fits():
     text = "https://shop.example.org/menus/" + "abcdefghij" * 30
     prm = DesignParams.from_preset("standard", tag=text, shape="rectangular_prism")

@@ -115,6 +115,15 @@ PICTURE_SMOOTHING_BY_SHAPE = {"hemisphere": 1.0e9}
 # and timing lines is what OpenCV's decoder gives up on when it reads a render as it is
 # (benchmarks/results-tags/after-haze).
 HAZE_BY_SHAPE = {"hemisphere": 1.0}
+# ... and beside a picture weighs the light's large-scale balance again (the low-pass term,
+# optimize._loss_terms ``low``): the picture's lit ground otherwise falls dark toward the
+# rim and glows about the picture. Heart beside the code, standard, the tag judge
+# (benchmarks/tags.py; SSIM against target.png blurred 1 px, its picture part, reads of 12),
+# weight 0 -> 4 -> 8: URL 0.655 / 0.281 / 11 -> 0.674 / 0.337 / 11 -> 0.688 / 0.377 / 11,
+# short code 0.631 / 0.285 / 11 -> 0.650 / 0.336 / 12 -> 0.654 / 0.357 / 12. The code's own
+# square loses 0.01 at 4 and 0.015 at 8, and at 8 its denoised reads miss for the first
+# time, so it stays at 4 (benchmarks/results-tags/after-low-pass).
+PICTURE_LOW_PASS_BY_SHAPE = {"hemisphere": 4.0}
 # With a picture, the picture's part is drawn on a lit ground of this share of its white
 # (tag_target): a black ground there asks the dome to carry the light that falls on the
 # picture's half across to the code's, 20-40 mm sideways, which its relief cannot; the light
@@ -354,7 +363,8 @@ def tag_params(params: DesignParams, target_aspect: float) -> DesignParams:
     request's: the standard preset's 600 over four levels are 300 over two; beside a picture
     the same iterations over fewer levels) and, unless the request sets its own, the
     shape's ``SMOOTHING_BY_SHAPE`` (beside a picture ``PICTURE_SMOOTHING_BY_SHAPE``) and
-    ``HAZE_BY_SHAPE``, line art's dark weight and plate weight
+    ``HAZE_BY_SHAPE`` (beside a picture also ``PICTURE_LOW_PASS_BY_SHAPE``'s low-pass
+    weight), line art's dark weight and plate weight
     (``auto.LINE_ART_DARK_WEIGHT``, 0) and the raw render's loss (``judged_loss`` False);
     ``params`` itself without a tag."""
     if not params.tag:
@@ -372,6 +382,8 @@ def tag_params(params: DesignParams, target_aspect: float) -> DesignParams:
         update["smoothing"] = smoothing
     if params.haze_weight is None and params.shape in HAZE_BY_SHAPE:
         update["haze_weight"] = HAZE_BY_SHAPE[params.shape]
+    if not alone and params.low_pass_weight is None and params.shape in PICTURE_LOW_PASS_BY_SHAPE:
+        update["low_pass_weight"] = PICTURE_LOW_PASS_BY_SHAPE[params.shape]
     # a code is line art, whatever a lit ground beside it makes of the composed target's
     # tones (auto.line_art_share reads a picture's grey ground as a photograph's)
     if params.dark_weight is None:
