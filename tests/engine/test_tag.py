@@ -602,3 +602,63 @@ def test_a_code_alone_starts_sharp_not_grey(tmp_path):
     img = np.asarray(r.render(mi.TensorXf(np.asarray(h, np.float32))).numpy(), np.float64)
     g = ndimage.gaussian_filter(img, 1.5)
     assert g.std() / g.mean() > 0.35
+
+
+def test_a_picture_beside_a_code_smooths_the_top_under_its_ground():
+    """Beside a picture on the hemisphere the smoothing term weighs each cell of the top by
+    where its light goes (``tag.smoothing_weights``): 1 where it goes to the code, the
+    shape's factor where it goes to the picture's ground, the split where the light's flux
+    over the top reaches the target's share on the picture's side; the optimiser's smoothing
+    term is multiplied cell by cell by those weights. A code alone, a picture without a code
+    and the cube have none."""
+    from worker.engine.pipeline.optimize import _loss_terms
+    from worker.engine.pipeline.ot import source_flux
+    from worker.engine.pipeline.plan import plan
+    from worker.engine.render.backend import init_mitsuba
+
+    prm = DesignParams.from_preset("standard", tag=URL)
+    heart = np.zeros((64, 64))
+    heart[20:44, 20:44] = 1.0
+    p = plan(tag.design_target(heart, prm), prm)
+    w = tag.smoothing_weights(p)((64, 64))
+    factor = tag.GROUND_SMOOTHING_BY_SHAPE["hemisphere"]
+    assert w.shape == (64, 64) and w.min() == pytest.approx(1.0)
+    assert w.max() == pytest.approx(factor)
+    assert (np.diff(w, axis=1) <= 1e-12).all()  # the picture (left) first, the code (right)
+    x, y = p.shape.grid_xy(64, 64)
+    m = source_flux(p.shape, prm.light_height_mm, x, y)
+    ex = p.extent_mm[0]
+    x0 = tag.code_box(p.extent_mm)[0]
+    cols = (np.arange(p.target.shape[1]) + 0.5) * ex / p.target.shape[1] - ex / 2 < x0
+    share = p.target[:, cols].sum() / p.target.sum()
+    assert 0.2 < share < 0.6
+    split = x[0][np.argmax(w[0] <= 1.0 + 1e-9)]  # the first column of weight 1
+    assert m[x < split].sum() / m.sum() == pytest.approx(share, abs=0.03)
+    assert m[w > 1.0 + 1e-9].sum() / m.sum() < share  # the ramp lies on the picture's side
+    for other in (plan(tag.design_target(None, prm), prm),
+                  plan(heart, DesignParams.from_preset("standard")),
+                  plan(*(lambda c: (tag.design_target(heart, c), c))(
+                      prm.model_copy(update={"shape": "cube", "tag": "AB-12"})))):
+        assert tag.smoothing_weights(other) is None
+
+    mi = init_mitsuba()
+    import drjit as dr
+
+    rng = np.random.default_rng(3)
+    hm = rng.normal(0.0, 0.5, (16, 16)).astype(np.float32)
+    img = mi.TensorXf(np.ones((8, 8), np.float32))
+
+    def smooth(smap):
+        _, ls = _loss_terms(dr, mi.TensorXf(hm), img, img, None, None, 1e8, 0.0, 0.0,
+                            64.0, 64.0, None, None,
+                            None if smap is None else mi.TensorXf(smap.astype(np.float32)))
+        return float(ls.array[0])
+
+    base = smooth(None)
+    assert base > 0
+    assert smooth(np.ones((14, 14))) == pytest.approx(base, rel=1e-6)
+    half = np.ones((14, 14))
+    half[:, :7] = factor
+    lap = (hm[2:, 1:-1] + hm[:-2, 1:-1] + hm[1:-1, 2:] + hm[1:-1, :-2] - 4 * hm[1:-1, 1:-1])
+    pen = (1e-3 * lap) ** 2
+    assert smooth(half) == pytest.approx(base * (pen * half).sum() / pen.sum(), rel=1e-4)

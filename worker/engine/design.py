@@ -41,6 +41,7 @@ from .pipeline.eta import Clock, optimise_part, stage_estimates
 from .pipeline.optimize import Cancelled, State, Step, View, level_resolutions, optimize
 from .pipeline.plan import MIN_LEVEL_RENDER, PRINTER_BED_MM, Plan, _image_hw, plan
 from .pipeline.plate import plate_figures, window
+from .tag import smoothing_weights
 
 __all__ = ["design", "plan", "Plan", "Progress", "STAGES", "Cancelled", "PRINTER_BED_MM"]
 
@@ -416,7 +417,8 @@ def _optimise(run: _Run, start: Start, final: Future) -> Optimised:
     state = optimize(final.result() if views is None else None, p.target, p.shape, prm,
                      start.state, on_step=on_step, should_cancel=run.should_cancel,
                      on_checkpoint=lambda st: _save_checkpoint(out, p.fingerprint, st),
-                     detail=start.detail, views=views)
+                     detail=start.detail, views=views,
+                     smoothing_weights=smoothing_weights(p))
     renderer = final.result()
     run.iteration = prm.iterations
     run.loss = state.losses[-1][1] if state.losses else None

@@ -124,6 +124,20 @@ HAZE_BY_SHAPE = {"hemisphere": 1.0}
 # square loses 0.01 at 4 and 0.015 at 8, and at 8 its denoised reads miss for the first
 # time, so it stays at 4 (benchmarks/results-tags/after-low-pass).
 PICTURE_LOW_PASS_BY_SHAPE = {"hemisphere": 4.0}
+# ... and smooths the top this many times more where its light falls on the picture's side
+# (``smoothing_weights``) than under the code. The picture's flat ground is drawn by a gentle
+# curvature that the code's smoothing leaves speckled at the pixel's scale; a top smoother
+# everywhere blurs the code's modules. Heart beside the code, standard, the tag judge
+# (benchmarks/tags.py), SSIM against target.png blurred 1 px / the picture's part / the
+# code's square, the mean of the runs, and the judge's reads (as is and from the phone):
+# factor 1 (4 runs of the URL, 2 of the short code): URL 0.673 / 0.33 / 0.813, short code
+# 0.647 / 0.33 / 0.777, reads 69 of 72 (phone 35 of 36); 4 (3 and 2 runs): 0.707 / 0.43 /
+# 0.813, 0.677 / 0.41 / 0.779, reads 55 of 60; 10 (3 and 3 runs): 0.738 / 0.54 / 0.811,
+# 0.705 / 0.50 / 0.779, reads 66 of 72 (phone 36 of 36; every miss OpenCV or zxing reading
+# the render as it is). 10 times smoother everywhere: the ground 0.56, the code's square
+# 0.76 (benchmarks/results-tags/after-ground-smoothing).
+GROUND_SMOOTHING_BY_SHAPE = {"hemisphere": 10.0}
+GROUND_SMOOTHING_RAMP_MM = 6.0  # from the code's side's weight to the ground's, on the top
 # With a picture, the picture's part is drawn on a lit ground of this share of its white
 # (tag_target): a black ground there asks the dome to carry the light that falls on the
 # picture's half across to the code's, 20-40 mm sideways, which its relief cannot; the light
@@ -407,6 +421,47 @@ def start_refines(params: DesignParams, extent_mm: tuple[float, float]) -> bool:
     grey (benchmarks/results-tags/after-start). A picture beside a code keeps it."""
     ex, ey = extent_mm
     return not (params.tag and _square(ex / ey))
+
+
+def smoothing_weights(p: Any) -> Any:
+    """For a plan (``plan.Plan``) of a picture beside a code on a shape of
+    ``GROUND_SMOOTHING_BY_SHAPE``, the smoothing term's weight per heightmap cell
+    (``optimize.optimize``'s ``smoothing_weights``): a function of the grid's (rows, columns)
+    that gives 1 where the top's light goes to the code and the shape's factor where it goes
+    to the picture, rising over ``GROUND_SMOOTHING_RAMP_MM`` of the top; None otherwise
+    (a code alone, a picture without a code, the other shapes). Where the light
+    goes is read from the light's flux over the undisplaced top, in the order of the axis
+    along which the picture and the code lie side by side: the top's share before the split
+    is the target's share on the picture's side (a transport map keeps that order)."""
+    prm = p.params
+    factor = GROUND_SMOOTHING_BY_SHAPE.get(prm.shape)
+    ex, ey = (float(v) for v in p.extent_mm)
+    if not prm.tag or factor is None or _square(ex / ey):
+        return None
+    x0, _, _, y1 = code_box((ex, ey))
+    t = np.asarray(p.target, np.float64)
+    h, w = t.shape
+    if ex >= ey:  # the code on the right: the picture where x < x0
+        cols = (np.arange(w) + 0.5) * ex / w - ex / 2 < x0
+        share, split_at = float(t[:, cols].sum() / t.sum()), x0
+    else:  # the code below: the picture where y > y1
+        rows = ey / 2 - (np.arange(h) + 0.5) * ey / h > y1
+        share, split_at = float(t[rows].sum() / t.sum()), -y1
+
+    def weights(grid_hw: tuple[int, int]) -> np.ndarray:
+        from .pipeline.ot import source_flux
+
+        x, y = p.shape.grid_xy(*grid_hw)
+        u = x if ex >= ey else -y  # the picture's side first
+        m = source_flux(p.shape, prm.light_height_mm, x, y).ravel()
+        order = np.argsort(u.ravel(), kind="stable")
+        cum = np.cumsum(m[order])
+        k = min(int(np.searchsorted(cum, share * cum[-1])), order.size - 1)
+        split = float(u.ravel()[order[k]]) if cum[-1] > 0 else split_at
+        ramp = np.clip((split - u) / GROUND_SMOOTHING_RAMP_MM, 0.0, 1.0)
+        return 1.0 + (factor - 1.0) * ramp * ramp * (3.0 - 2.0 * ramp)
+
+    return weights
 
 
 def _square(aspect: float) -> bool:

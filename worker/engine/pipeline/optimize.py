@@ -167,6 +167,7 @@ def optimize(
     on_checkpoint: Callable[[State], None] | None = None,
     detail: np.ndarray | None = None,
     views: Callable[[int], View] | None = None,
+    smoothing_weights: Callable[[tuple[int, int]], np.ndarray] | None = None,
 ) -> State:
     """Run the remaining iterations of ``state`` and return the final state.
 
@@ -184,6 +185,11 @@ def optimize(
     counts the light beside the picture (``plate``), charged by ``plate_weight`` times its
     distance from the picture on top of the image term. ``renderer`` (every level's, and
     ``target`` its image size) is needed only without ``views``.
+
+    ``smoothing_weights(grid_hw)`` may weigh the smoothing term cell by cell (an array of
+    the level's heightmap size, 1 where the term is as ``params`` says): a picture beside
+    an edible tag smooths the top under its flat ground more than under the code
+    (``tag.smoothing_weights``).
     """
     from ..render.backend import init_mitsuba
 
@@ -247,6 +253,10 @@ def optimize(
         if wmap is not None:
             wmap = mi.TensorXf(wmap.astype(np.float32))
         pot = mi.TensorXf(potential.astype(np.float32)) if potential.any() else None
+        smap = None
+        if smoothing_weights is not None:  # the smoothing term's weight per interior cell
+            smap = mi.TensorXf(np.ascontiguousarray(smoothing_weights(grid)[1:-1, 1:-1],
+                                                    np.float32))
         crop = view.crop
         lr0 = params.learning_rate * params.level_lr_scale ** level
         opt = mi.ad.Adam(lr=lr0)
@@ -269,13 +279,13 @@ def optimize(
                 step, arrays = frozen[id(r)]
                 grad, img, image_loss, smooth_loss = step(
                     dr.detach(h), r.next_key(), t_unit, pot, wmap, arrays, lam, dark, crease,
-                    npix, npix_final, kernel, low)
+                    npix, npix_final, kernel, low, smap)
                 dr.set_grad(h, grad)
             else:
                 img = r.render(h)
                 image_loss, smooth_loss = _loss_terms(dr, h, img, t_unit, pot, wmap, lam,
                                                       dark, crease, npix, npix_final, kernel,
-                                                      low)
+                                                      low, smap)
                 dr.backward(image_loss + smooth_loss)
                 if FREEZE and level < len(levels) - 1 and hasattr(r, "device_state"):
                     frozen[id(r)] = (_frozen_step(dr, r), r.device_state())  # caches built
@@ -373,14 +383,14 @@ def _cut(a: Any, lo: int, hi: int, axis: int) -> Any:
 def _loss_terms(dr: Any, h: Any, img: Any, t_unit: Any, pot: Any, wmap: Any, lam: float,
                 dark: float, crease: float, npix: float, npix_final: float,
                 kernel: tuple[float, ...] | None = None,
-                low: tuple[float, int] | None = None) -> tuple[Any, Any]:
+                low: tuple[float, int] | None = None, smap: Any = None) -> tuple[Any, Any]:
     """Eq. (1)'s two terms for heights ``h`` (mm) and their caustic ``img``: the image term
     (the caustic at unit mean over the ``npix`` picture pixels; with the square roots' term
     when ``dark``, and the light on the potential ``pot``, the haze and the plate terms, when
     given; each pixel's squared errors weighed by ``wmap`` when given; with ``kernel`` the
     squared error is of the caustic blurred by it, as judged, and ``RAW_SHARE`` of the raw
     caustic's, and the square roots' of the blurred one) and the smoothing term (0 when
-    ``lam`` is)."""
+    ``lam`` is; each interior cell's weighed by ``smap``, (H - 2, W - 2), when given)."""
     mean = dr.maximum(dr.sum(img, axis=None) / npix, 1e-30)
     seen = _judged(dr, img, kernel)
     diff = seen / mean - t_unit
@@ -402,7 +412,10 @@ def _loss_terms(dr: Any, h: Any, img: Any, t_unit: Any, pot: Any, wmap: Any, lam
         return image_loss, image_loss * 0.0
     hm = h * 1e-3  # 5-point Laplacian filter in metres (the poster's unit), on the grid
     lap = hm[2:, 1:-1] + hm[:-2, 1:-1] + hm[1:-1, 2:] + hm[1:-1, :-2] - 4.0 * hm[1:-1, 1:-1]
-    return image_loss, lam * dr.sum(smoothing_penalty(lap, crease), axis=None) / npix_final
+    penalty = smoothing_penalty(lap, crease)
+    if smap is not None:
+        penalty = penalty * smap
+    return image_loss, lam * dr.sum(penalty, axis=None) / npix_final
 
 
 def _frozen_step(dr: Any, renderer: Any) -> Any:
@@ -415,11 +428,12 @@ def _frozen_step(dr: Any, renderer: Any) -> Any:
     def step(h: Any, key: Any, t_unit: Any, pot: Any, wmap: Any, state: Any, lam: float,
              dark: float, crease: float, npix: float, npix_final: float,
              kernel: tuple[float, ...] | None = None,
-             low: tuple[float, int] | None = None) -> tuple[Any, Any, Any, Any]:
+             low: tuple[float, int] | None = None, smap: Any = None
+             ) -> tuple[Any, Any, Any, Any]:
         dr.enable_grad(h)
         img = renderer.render(h, key=key)
         image_loss, smooth_loss = _loss_terms(dr, h, img, t_unit, pot, wmap, lam, dark, crease,
-                                              npix, npix_final, kernel, low)
+                                              npix, npix_final, kernel, low, smap)
         dr.backward(image_loss + smooth_loss)
         return dr.grad(h), dr.detach(img), dr.detach(image_loss), dr.detach(smooth_loss)
 
