@@ -116,26 +116,15 @@ PICTURE_SMOOTHING_BY_SHAPE = {"hemisphere": 1.0e9}
 # (benchmarks/results-tags/after-haze).
 HAZE_BY_SHAPE = {"hemisphere": 1.0}
 # ... and beside a picture weighs the light's large-scale balance again (the low-pass term,
-# optimize._loss_terms ``low``): the picture's lit ground otherwise falls dark toward the
-# rim and glows about the picture. Heart beside the code, standard, the tag judge
-# (benchmarks/tags.py; SSIM against target.png blurred 1 px, its picture part, reads of 12),
-# weight 0 -> 4 -> 8: URL 0.655 / 0.281 / 11 -> 0.674 / 0.337 / 11 -> 0.688 / 0.377 / 11,
-# short code 0.631 / 0.285 / 11 -> 0.650 / 0.336 / 12 -> 0.654 / 0.357 / 12. The code's own
-# square loses 0.01 at 4 and 0.015 at 8, and at 8 its denoised reads miss for the first
-# time, so it stays at 4 (benchmarks/results-tags/after-low-pass).
+# optimize._loss_terms ``low``), without which the picture's lit ground falls dark toward the
+# rim and glows about the picture; more of it starts to cost the code's reads
+# (benchmarks/results-tags/after-low-pass has the weights tried) ...
 PICTURE_LOW_PASS_BY_SHAPE = {"hemisphere": 4.0}
 # ... and smooths the top this many times more where its light falls on the picture's side
-# (``smoothing_weights``) than under the code. The picture's flat ground is drawn by a gentle
-# curvature that the code's smoothing leaves speckled at the pixel's scale; a top smoother
-# everywhere blurs the code's modules. Heart beside the code, standard, the tag judge
-# (benchmarks/tags.py), SSIM against target.png blurred 1 px / the picture's part / the
-# code's square, the mean of the runs, and the judge's reads (as is and from the phone):
-# factor 1 (4 runs of the URL, 2 of the short code): URL 0.673 / 0.33 / 0.813, short code
-# 0.647 / 0.33 / 0.777, reads 69 of 72 (phone 35 of 36); 4 (3 and 2 runs): 0.707 / 0.43 /
-# 0.813, 0.677 / 0.41 / 0.779, reads 55 of 60; 10 (3 and 3 runs): 0.738 / 0.54 / 0.811,
-# 0.705 / 0.50 / 0.779, reads 66 of 72 (phone 36 of 36; every miss OpenCV or zxing reading
-# the render as it is). 10 times smoother everywhere: the ground 0.56, the code's square
-# 0.76 (benchmarks/results-tags/after-ground-smoothing).
+# (``smoothing_weights``) than under the code: the picture's flat ground is drawn by a gentle
+# curvature that the code's smoothing leaves speckled at the pixel's scale, and a top that
+# smooth everywhere blurs the code's modules (benchmarks/results-tags/after-ground-smoothing
+# has the factors tried and the reads).
 GROUND_SMOOTHING_BY_SHAPE = {"hemisphere": 10.0}
 GROUND_SMOOTHING_RAMP_MM = 6.0  # from the code's side's weight to the ground's, on the top
 # With a picture, the picture's part is drawn on a lit ground of this share of its white
@@ -442,24 +431,22 @@ def smoothing_weights(p: Any) -> Any:
     t = np.asarray(p.target, np.float64)
     h, w = t.shape
     if ex >= ey:  # the code on the right: the picture where x < x0
-        cols = (np.arange(w) + 0.5) * ex / w - ex / 2 < x0
-        share, split_at = float(t[:, cols].sum() / t.sum()), x0
+        share = float(t[:, (np.arange(w) + 0.5) * ex / w - ex / 2 < x0].sum() / t.sum())
     else:  # the code below: the picture where y > y1
-        rows = ey / 2 - (np.arange(h) + 0.5) * ey / h > y1
-        share, split_at = float(t[rows].sum() / t.sum()), -y1
+        share = float(t[ey / 2 - (np.arange(h) + 0.5) * ey / h > y1].sum() / t.sum())
 
     def weights(grid_hw: tuple[int, int]) -> np.ndarray:
+        from .geometry.shapes import smoothstep
         from .pipeline.ot import source_flux
 
         x, y = p.shape.grid_xy(*grid_hw)
-        u = x if ex >= ey else -y  # the picture's side first
+        u = (x if ex >= ey else -y).ravel()  # the picture's side first
         m = source_flux(p.shape, prm.light_height_mm, x, y).ravel()
-        order = np.argsort(u.ravel(), kind="stable")
+        order = np.argsort(u, kind="stable")
         cum = np.cumsum(m[order])
-        k = min(int(np.searchsorted(cum, share * cum[-1])), order.size - 1)
-        split = float(u.ravel()[order[k]]) if cum[-1] > 0 else split_at
-        ramp = np.clip((split - u) / GROUND_SMOOTHING_RAMP_MM, 0.0, 1.0)
-        return 1.0 + (factor - 1.0) * ramp * ramp * (3.0 - 2.0 * ramp)
+        split = u[order[min(int(np.searchsorted(cum, share * cum[-1])), u.size - 1)]]
+        ramp = smoothstep((split - u.reshape(x.shape)) / GROUND_SMOOTHING_RAMP_MM)
+        return 1.0 + (factor - 1.0) * ramp
 
     return weights
 

@@ -637,8 +637,8 @@ def list_jobs(settings: SettingsDep, redis: RedisDep, queue: QueueDep, caller: C
 
 
 # A status poll's Redis reads answer by then, or the poll is a 503: each read has its own
-# socket timeout (deps._redis_for, 5 s), but a poll in the full test suite once waited 30 s
-# on a frozen Redis, and a poll must never hang while a backing service is down.
+# socket timeout (deps._redis_for, 5 s), which does not bound a poll of several reads, and a
+# poll must never hang while a backing service is down.
 POLL_DEADLINE_S = 8.0
 
 

@@ -46,7 +46,8 @@ DEFAULT_FILL: dict[str, float] = {"hemisphere": 1.0, "cube": 0.7, "half_cylinder
                                   "rectangular_prism": 0.85}
 
 
-def _smoothstep(t: np.ndarray) -> np.ndarray:
+def smoothstep(t: np.ndarray) -> np.ndarray:
+    """3 t^2 - 2 t^3 of ``t`` clipped to [0, 1]."""
     t = np.clip(t, 0.0, 1.0)
     return t * t * (3.0 - 2.0 * t)
 
@@ -107,7 +108,7 @@ class Shape:
 
     def fade(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Weight in [0, 1] of the displacement: 0 on the boundary, 1 a margin inside."""
-        return _smoothstep(self.boundary_distance(x, y) / self.fade_margin_mm)
+        return smoothstep(self.boundary_distance(x, y) / self.fade_margin_mm)
 
     # --- the undisplaced top -------------------------------------------------------------
     def top(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -158,11 +158,9 @@ def picture_fill(target: np.ndarray, shape_kind: str) -> float:
 
 # A round picture on the hemisphere (plate.round_extent): a disk of this share of the
 # footprint's radius for line art, whose black background near the rim takes the light that
-# the rim band cannot steer, and a smaller one for a photograph, which has no black to spare:
-# at 0.9 the disk reaches past the lit disk into that band and its tones there wash out.
-# Standard, the judge (benchmarks/results-plate/round.md), in the disk / around / SSIM / r:
-# the cat 0.94 / 0.41 / 0.710 / 0.982 at 0.9, 0.96 / 0.31 / 0.793 / 0.985 at 0.85, 0.95 /
-# 0.22 / 0.816 / 0.988 at 0.8; the ring 0.95 / 0.01 / 0.949 / 0.987 at 0.9 (0.738 at 0.8).
+# the rim band cannot steer, and a smaller one for a photograph, which has no black to spare
+# and whose tones wash out where the disk reaches into that band
+# (benchmarks/results-plate/round.md has the fills tried).
 ROUND_FILL_LINE_ART = 0.9
 ROUND_FILL_PHOTO = 0.8
 
@@ -176,16 +174,10 @@ def round_fill(target: np.ndarray) -> float:
 
 
 # The low-pass term's weight for a photograph, per shape (optimize._loss_terms ``low``; 0 on
-# the others). On the cube a per-pixel error leaves the cat's light 10-30 % off over blocks
-# of 12 px (too bright down the middle, too dark at the sides). The judge, standard, SSIM /
-# r, weight 0 -> 4 on the cube: cat 0.853 / 0.900 -> 0.853 / 0.957 (seed 1: 0.851 / 0.958),
-# camera 0.660 / 0.932 -> 0.666 / 0.954, coffee 0.831 / 0.966 -> 0.838 / 0.979 (the cat at 1:
-# 0.855 / 0.934, at 10: 0.832 / 0.959). The prism's cat 0.854 / 0.959 -> 0.857 / 0.968 at 1
-# (seed 1: 0.858 / 0.969), but at 4 it broke once (SSIM 0.30: the optimiser's picture no
-# longer that of its mesh). The half-cylinder at 4: cat 0.862 / 0.931 -> 0.860 / 0.953,
-# coffee 0.833 / 0.973 -> 0.830 / 0.978. The hemisphere's photographs moved by at most 0.004
-# at 1 and lost 0.005-0.022 of SSIM at 4, so they keep none
-# (benchmarks/results-plate/low-pass.md).
+# the others): on the box shapes a per-pixel error leaves a photograph's light off by 10-30 %
+# over blocks of a dozen pixels, which the term evens out; on the prism a larger weight once
+# broke the design (the optimiser's picture no longer that of its mesh), and on the
+# hemisphere it costs its photographs SSIM (benchmarks/results-plate/low-pass.md).
 LOW_PASS_WEIGHT_PHOTO_BY_SHAPE = {"cube": 4.0, "half_cylinder": 4.0, "rectangular_prism": 1.0}
 
 

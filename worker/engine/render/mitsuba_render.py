@@ -236,7 +236,7 @@ class _Tracer:
             active = si.is_valid()
             landed = self._loop(img, si, idx, active, seed, self._opaque(w_ray), also)
             hits = mi.UInt32(active)
-            dr.eval(hits, landed)  # one kernel: counting the hits first traced them twice
+            dr.eval(hits, landed)  # in one kernel, which traces the paths once
             incident += float(dr.sum(hits)[0]) * w_ray
             plate += float(dr.sum(landed)[0])
         return incident, plate
