@@ -180,8 +180,9 @@ def test_hemisphere_tag_starts_where_the_modules_are_resolved():
     """A tag's design on the hemisphere makes one coarse-to-fine step (its first level's
     picture is 128 px, over 3 px a module of this URL's code), each level of a code alone of
     as many iterations as the preset's levels (150 of standard's 600 over four, so 300), a
-    picture beside a code the preset's iterations over the two; the cube, a picture without
-    a tag and a request of fewer steps keep theirs."""
+    picture beside a code the preset's iterations over the two, its last level as many as a
+    picture's last level (150) and its first the other 450; the cube, a picture without a
+    tag and a request of fewer steps keep theirs."""
     from worker.engine.pipeline.optimize import level_iterations
     from worker.engine.pipeline.plan import plan
 
@@ -192,6 +193,9 @@ def test_hemisphere_tag_starts_where_the_modules_are_resolved():
         [len(level_iterations(k, prm)) for k in range(2)] == [150, 150]
     beside = plan(tag.design_target(np.ones((64, 64)), prm), prm).params
     assert (beside.upsampling_steps, beside.iterations) == (1, prm.iterations)
+    assert [len(level_iterations(k, beside)) for k in range(2)] == [450, 150]
+    assert len(level_iterations(beside.upsampling_steps, beside)) == \
+        len(level_iterations(prm.upsampling_steps, prm))
     code = tag.choose_code(URL, p.params, p.extent_mm)
     first_px = p.params.render_res / 2 ** p.params.upsampling_steps
     assert code.module_mm / (max(p.extent_mm) / first_px) >= tag.MIN_PX_PER_MODULE

@@ -66,6 +66,11 @@ class DesignParams(BaseModel):
         3, ge=0, le=6, description="Coarse-to-fine levels after the first; each doubles the res."
     )
     iterations: int = Field(200, ge=0, le=100_000)
+    last_level_iterations: int | None = Field(
+        None, ge=1, le=100_000, description="Iterations of the last, finest level, the "
+        "costliest; the coarser levels share the rest equally. None: every level takes an "
+        "equal share. At most iterations.",
+    )
     learning_rate: float = Field(0.02, gt=0.0, le=100.0, description="Adam step, mm.")
     level_lr_scale: float = Field(
         0.5, gt=0.0, le=1.0,
@@ -187,6 +192,12 @@ class DesignParams(BaseModel):
     def _check(self) -> DesignParams:
         resolve_size(self.shape, self.size_mm)  # raises ValueError saying what does not fit
         self._check_budget()
+        if self.last_level_iterations is not None and (
+                self.last_level_iterations > self.iterations
+                or (self.upsampling_steps == 0 and self.last_level_iterations != self.iterations)):
+            raise ValueError(
+                f"last_level_iterations {self.last_level_iterations} must be at most the "
+                f"{self.iterations} iterations (and all of them without upsampling steps)")
         if self.heightmap_res >> self.upsampling_steps < 4:
             raise ValueError(
                 f"heightmap_res {self.heightmap_res} with {self.upsampling_steps} upsampling "

@@ -364,12 +364,13 @@ def tag_params(params: DesignParams, target_aspect: float) -> DesignParams:
     ``UPSAMPLING_STEPS_BY_SHAPE`` coarse-to-fine steps (for a code alone, a target of
     ``target_aspect`` (width / height) 1, fewer levels of as many iterations each as the
     request's: the standard preset's 600 over four levels are 300 over two; beside a picture
-    the same iterations over fewer levels) and, unless the request sets its own, the
-    shape's ``SMOOTHING_BY_SHAPE`` (beside a picture ``PICTURE_SMOOTHING_BY_SHAPE``) and
-    ``HAZE_BY_SHAPE`` (beside a picture also ``PICTURE_LOW_PASS_BY_SHAPE``'s low-pass
-    weight), line art's dark weight and plate weight
-    (``auto.LINE_ART_DARK_WEIGHT``, 0) and the raw render's loss (``judged_loss`` False);
-    ``params`` itself without a tag."""
+    the same iterations over fewer levels, the last taking as many as a level of the
+    request's, 150 of the standard 600, and the coarse level the rest) and, unless the
+    request sets its own, the shape's ``SMOOTHING_BY_SHAPE`` (beside a picture
+    ``PICTURE_SMOOTHING_BY_SHAPE``) and ``HAZE_BY_SHAPE`` (beside a picture also
+    ``PICTURE_LOW_PASS_BY_SHAPE``'s low-pass weight), line art's dark weight and plate
+    weight (``auto.LINE_ART_DARK_WEIGHT``, 0) and the raw render's loss (``judged_loss``
+    False); ``params`` itself without a tag."""
     if not params.tag:
         return params
     update: dict[str, Any] = {}
@@ -377,9 +378,13 @@ def tag_params(params: DesignParams, target_aspect: float) -> DesignParams:
     steps = UPSAMPLING_STEPS_BY_SHAPE.get(params.shape)
     if steps is not None and params.upsampling_steps > steps:
         update["upsampling_steps"] = steps
-        if alone:  # a level's iterations as the request's levels have them
-            per_level = math.ceil(params.iterations / (params.upsampling_steps + 1))
+        # a level's iterations as the request's levels have them; beside a picture the
+        # coarse level takes the rest, so the last, costliest level is a picture's
+        per_level = math.ceil(params.iterations / (params.upsampling_steps + 1))
+        if alone:
             update["iterations"] = min(params.iterations, per_level * (steps + 1))
+        elif params.last_level_iterations is None:
+            update["last_level_iterations"] = min(params.iterations, per_level)
     smoothing = (SMOOTHING_BY_SHAPE if alone else PICTURE_SMOOTHING_BY_SHAPE).get(params.shape)
     if params.smoothing is None and smoothing is not None:
         update["smoothing"] = smoothing

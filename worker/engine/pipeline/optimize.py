@@ -125,21 +125,30 @@ def level_resolutions(shape: Shape, params: DesignParams) -> list[tuple[int, int
             for k in range(steps + 1)]
 
 
-def _per_level(params: DesignParams) -> int:
-    return max(1, math.ceil(params.iterations / (params.upsampling_steps + 1)))
+def level_starts(params: DesignParams) -> list[int]:
+    """The first iteration (0-based) of each level, and the iterations' count last: the
+    coarser levels share equally what ``last_level_iterations`` leaves (without it, every
+    level an equal share, the last one what remains)."""
+    n, steps = params.iterations, params.upsampling_steps
+    last = params.last_level_iterations
+    if last is None:
+        per = max(1, math.ceil(n / (steps + 1)))
+        return [min(k * per, n) for k in range(steps + 1)] + [n]
+    coarse = max(0, n - min(last, n))
+    per = math.ceil(coarse / steps) if steps else 0
+    return [min(k * per, coarse) for k in range(steps)] + [coarse, n]
 
 
 def level_of(iteration: int, params: DesignParams) -> int:
     """The level (0-based) that iteration ``iteration`` (0-based) belongs to."""
-    return min(params.upsampling_steps, iteration // _per_level(params))
+    starts = level_starts(params)
+    return max(k for k in range(params.upsampling_steps + 1) if starts[k] <= iteration)
 
 
 def level_iterations(level: int, params: DesignParams) -> range:
     """The iterations (0-based) of level ``level``, as ``level_of`` assigns them."""
-    per = _per_level(params)
-    last = level == params.upsampling_steps
-    return range(min(level * per, params.iterations),
-                 params.iterations if last else min((level + 1) * per, params.iterations))
+    starts = level_starts(params)
+    return range(starts[level], starts[level + 1])
 
 
 def height_bounds(shape: Shape, grid_hw: tuple[int, int], max_disp: float,
