@@ -47,6 +47,8 @@ def test_non_finite_numbers_are_422_with_json_body(client, settings, redis_conn,
     ({"iterations": "100000", "spp": "4096", "render_res": "2048"}, "params",
      "compute budget is too large"),
     ({"printer": "laser-cutter"}, "printer", "fdm-0.1"),
+    ({"iterations": "40", "last_level_iterations": "50"}, "params",
+     "at most the 40 iterations"),
     ({"lambda": "3"}, "lambda", "not a design parameter"),
 ])
 def test_bad_requests_are_422_before_queueing(client, settings, redis_conn, data, where, words):
