@@ -124,8 +124,9 @@ PICTURE_LOW_PASS_BY_SHAPE = {"hemisphere": 4.0}
 # (``smoothing_weights``) than under the code: the picture's flat ground is drawn by a gentle
 # curvature that the code's smoothing leaves speckled at the pixel's scale, and a top that
 # smooth everywhere blurs the code's modules (benchmarks/results-tags/after-ground-smoothing
-# has the factors tried and the reads).
-GROUND_SMOOTHING_BY_SHAPE = {"hemisphere": 10.0}
+# and after-ground-30 have the factors tried and the reads; past 30 the heart's strokes
+# soften more than its ground gains).
+GROUND_SMOOTHING_BY_SHAPE = {"hemisphere": 30.0}
 GROUND_SMOOTHING_RAMP_MM = 6.0  # from the code's side's weight to the ground's, on the top
 # With a picture, the picture's part is drawn on a lit ground of this share of its white
 # (tag_target): a black ground there asks the dome to carry the light that falls on the
