@@ -379,9 +379,11 @@ def tag_params(params: DesignParams, target_aspect: float) -> DesignParams:
     steps = UPSAMPLING_STEPS_BY_SHAPE.get(params.shape)
     if steps is not None and params.upsampling_steps > steps:
         update["upsampling_steps"] = steps
+        from .pipeline.optimize import level_share
+
         # a level's iterations as the request's levels have them; beside a picture the
         # coarse level takes the rest, so the last, costliest level is a picture's
-        per_level = math.ceil(params.iterations / (params.upsampling_steps + 1))
+        per_level = level_share(params)
         if alone:
             update["iterations"] = min(params.iterations, per_level * (steps + 1))
         elif params.last_level_iterations is None:
@@ -441,10 +443,10 @@ def smoothing_weights(p: Any) -> Any:
     else:  # the code below: the picture where y > y1
         share = float(t[ey / 2 - (np.arange(h) + 0.5) * ey / h > y1].sum() / t.sum())
 
-    def weights(grid_hw: tuple[int, int]) -> np.ndarray:
-        from .geometry.shapes import smoothstep
-        from .pipeline.ot import source_flux
+    from .geometry.shapes import smoothstep
+    from .pipeline.ot import source_flux
 
+    def weights(grid_hw: tuple[int, int]) -> np.ndarray:
         x, y = p.shape.grid_xy(*grid_hw)
         u = (x if ex >= ey else -y).ravel()  # the picture's side first
         m = source_flux(p.shape, prm.light_height_mm, x, y).ravel()

@@ -125,14 +125,19 @@ def level_resolutions(shape: Shape, params: DesignParams) -> list[tuple[int, int
             for k in range(steps + 1)]
 
 
+def level_share(params: DesignParams) -> int:
+    """A level's iterations when every level takes an equal share (the last what remains)."""
+    return max(1, math.ceil(params.iterations / (params.upsampling_steps + 1)))
+
+
 def level_starts(params: DesignParams) -> list[int]:
     """The first iteration (0-based) of each level, and the iterations' count last: the
     coarser levels share equally what ``last_level_iterations`` leaves (without it, every
-    level an equal share, the last one what remains)."""
+    level ``level_share``, the last one what remains)."""
     n, steps = params.iterations, params.upsampling_steps
     last = params.last_level_iterations
     if last is None:
-        per = max(1, math.ceil(n / (steps + 1)))
+        per = level_share(params)
         return [min(k * per, n) for k in range(steps + 1)] + [n]
     coarse = max(0, n - min(last, n))
     per = math.ceil(coarse / steps) if steps else 0
@@ -273,7 +278,7 @@ def optimize(
         span = level_iterations(level, params)
         frozen: dict[int, tuple[Any, Any]] = {}  # per renderer of this level
         decay = level == len(levels) - 1 and params.final_lr_decay < 1.0
-        while it < params.iterations and level_of(it, params) == level:
+        while it < span.stop:
             if decay:
                 opt.set_learning_rate(lr0 * final_lr_factor((it - span.start) / len(span),
                                                             params.final_lr_decay))

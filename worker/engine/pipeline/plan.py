@@ -16,7 +16,12 @@ from ..fabrication.printers import get_printer
 from ..fabrication.recipe import check_ior
 from ..geometry.shapes import Shape
 from ..params import DesignParams
-from ..tag import GROUND_SMOOTHING_BY_SHAPE, default_tag_extent, tag_params
+from ..tag import (
+    GROUND_SMOOTHING_BY_SHAPE,
+    GROUND_SMOOTHING_RAMP_MM,
+    default_tag_extent,
+    tag_params,
+)
 from .auto import (
     margin_density,
     picture_fill,
@@ -118,7 +123,8 @@ def plan(target: np.ndarray, params: DesignParams) -> Plan:
                         resolved_plate_weight(params.plate_weight, tgt),
                         resolved_low_pass_weight(params.low_pass_weight, tgt,
                                                  shape.kind),
-                        GROUND_SMOOTHING_BY_SHAPE.get(shape.kind) if params.tag else None)
+                        (GROUND_SMOOTHING_BY_SHAPE.get(shape.kind), GROUND_SMOOTHING_RAMP_MM)
+                        if params.tag else None)
                        ).encode())
     print_block = get_printer(params.printer).print_block(shape)
     return Plan(params, shape, (ex, ey), image_hw, tgt, digest.hexdigest()[:16], print_block,
